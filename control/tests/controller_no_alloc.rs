@@ -436,13 +436,9 @@ fn sticking_contact_ticks_do_not_allocate() {
     run_sequence(Actuation::Servo, cfg, "external", false);
 }
 
-/// The real requirement: no allocation at all in a running tick. It fails today, in Clarabel's
-/// solve (clarabel 0.11.1, `src/timers/timers.rs:82`, `SubTimersMap::start_subtimer`: the nested
-/// timer maps cleared by `InnerTimer::reset` at the start of every solve, via `DefaultInfo::reset`,
-/// `src/solver/implementations/default/info.rs:92`, are re-created): exactly one allocation
-/// per solve; Clarabel has no setting to turn its timers off.
+/// The real requirement: no allocation at all in a running tick, Clarabel's solve included
+/// (its per-solve timer allocation is kept away by `Qp::keep_solver_timers`).
 #[test]
-#[ignore = "Clarabel 0.11's solve allocates in its timers on every call"]
 fn running_ticks_allocate_nothing_at_all() {
     run_sequence(
         Actuation::Torque,

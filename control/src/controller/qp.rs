@@ -222,7 +222,24 @@ impl InnerQp {
         };
         me.solver = DefaultSolver::new(&p_csc, &me.q, &a_csc, &me.b_con, &cones, settings)
             .map_err(|e| format!("clarabel: {e}"))?;
+        me.keep_solver_timers();
         Ok(me)
+    }
+
+    /// Makes Clarabel's solves allocation-free after the first one.
+    ///
+    /// Clarabel 0.11 times every solve in a tree of hash maps. Each solve starts by resetting the
+    /// root timer `"solve"` (`DefaultInfo::reset`), which drops its nested timers and their maps,
+    /// so the next solve re-creates one of them: one heap allocation per solve, and no setting
+    /// turns the timers off. With a timer of our own left running at the root, every solve's
+    /// `"solve"` timer is created under it and is never reset, so after the first solve all the
+    /// maps exist and stay. The reset still hits the (empty) root `"solve"`. The one thing lost
+    /// is `info.solve_time` (it sums the root timers, which now stay zero): the controller never
+    /// reads it and sets no `time_limit` (it bounds iterations instead).
+    fn keep_solver_timers(&mut self) {
+        if let Some(t) = self.solver.timers.as_mut() {
+            t.start_as_current("spinesweep");
+        }
     }
 
     /// Fills `A`, `b`, `P`, `q` and the constraint data from the inputs (no solve).
