@@ -543,7 +543,10 @@ fn free_fall_conserves_energy() {
     // A generic configuration, released at rest. Without joint limits or damping the arm whips its
     // wrist up to 100–200 rad/s, so at 1 kHz RK4's own truncation error shows: the drift measured
     // is 6.8e-6 of the largest kinetic energy (not < 1e-6), falling as dt⁴ with the step
-    // (1.0e-4, 6.8e-6, 6.4e-7, 1.7e-8 at 2, 1, 0.5, 0.25 ms). A dynamics inconsistency would leave a
+    // (1.0e-4, 6.8e-6, 6.4e-7, 1.7e-8 at 2, 1, 0.5, 0.25 ms). Over 12 releases (this one and 11
+    // uniform in [-2, 2] rad per joint, seed 7) the 1 kHz drift spread from 3.5e-7 to 6.8e-6,
+    // growing with the peak joint speed reached (75 to 250 rad/s, i.e. up to 0.25 rad per step);
+    // 6 of 12 were under 1e-6. A dynamics inconsistency would leave a
     // drift that does not vanish with the step, so the test checks both the 1 kHz run and a 4 kHz
     // run, and that the drift shrank by at least the 4th-order factor's order of magnitude.
     let q0 = [0.3, -0.7, -1.1, 0.9, 0.6, -0.4];

@@ -170,7 +170,18 @@ impl InnerQp {
                 SupportedConeT::NonnegativeConeT(2 * m),
             ]
         };
+        // Clarabel's defaults, but for two measured choices. Ruiz equilibration off: these
+        // problems are small and their scale is set by the task weights on purpose, and
+        // equilibrating them took 9.3 interior-point iterations per tick on the board run against
+        // 5.3 without (`cargo bench --bench tick`, `qp_iterations_mean`), with the same board
+        // figures to the fourth digit. Gap and feasibility tolerances 1e-7 instead of 1e-8: a
+        // newton-metre torque and a newton force solved to 1e-7 relative is far below the
+        // sensor's 0.01 N resolution, and saves about 0.4 iterations more.
         let settings: DefaultSettings<f64> = DefaultSettingsBuilder::default()
+            .equilibrate_enable(false)
+            .tol_gap_abs(1e-7)
+            .tol_gap_rel(1e-7)
+            .tol_feas(1e-7)
             .verbose(false)
             .presolve_enable(false)
             .input_sparse_dropzeros(false)
