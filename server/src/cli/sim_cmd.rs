@@ -61,6 +61,9 @@ pub struct BoardArgs {
 struct SimFile {
     controller: control::controller::ControllerConfig,
     sim: control::sim::SimConfig,
+    /// `spinesweep serve`'s table, read (strictly) by `spinesweep_server::config`.
+    #[serde(rename = "server")]
+    _server: Option<toml::Value>,
 }
 
 pub(crate) fn parse_actuation(s: &str) -> Result<Actuation, String> {

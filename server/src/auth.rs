@@ -1,0 +1,299 @@
+//! Who is calling: session cookies for people, Bearer API keys for tablets, and the role checks.
+//!
+//! Passwords are argon2id hashes. Session tokens, API keys and the setup token are 256-bit random
+//! secrets, so the database keeps only their SHA-256 (a slow hash adds nothing to a secret with
+//! that much entropy, and lookups stay one indexed query).
+use crate::audit::Actor;
+use crate::error::ApiError;
+use crate::AppState;
+use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
+use argon2::Argon2;
+use axum::extract::FromRequestParts;
+use axum::http::header::{AUTHORIZATION, COOKIE};
+use axum::http::request::Parts;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use utoipa::ToSchema;
+
+/// Name of the session cookie.
+pub const SESSION_COOKIE: &str = "spinesweep_session";
+
+/// Roles of a person's account.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Manages accounts and API keys, reads the audit trail, and can do all an operator can.
+    Admin,
+    /// Registers patients, creates, starts and aborts scans.
+    Operator,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Admin => "admin",
+            Role::Operator => "operator",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Role> {
+        match s {
+            "admin" => Some(Role::Admin),
+            "operator" => Some(Role::Operator),
+            _ => None,
+        }
+    }
+}
+
+/// A logged-in person.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, ToSchema)]
+pub struct User {
+    pub id: i64,
+    pub name: String,
+    pub role: Role,
+}
+
+/// An authenticated caller.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Caller {
+    User(User),
+    ApiKey { id: i64, name: String },
+}
+
+impl Caller {
+    pub fn actor(&self) -> Actor {
+        match self {
+            Caller::User(u) => Actor {
+                kind: "user",
+                id: Some(u.id),
+                name: u.name.clone(),
+            },
+            Caller::ApiKey { id, name } => Actor {
+                kind: "api_key",
+                id: Some(*id),
+                name: name.clone(),
+            },
+        }
+    }
+}
+
+/// 32 random bytes as 64 hex digits.
+pub fn random_token() -> Result<String, ApiError> {
+    let mut b = [0u8; 32];
+    getrandom::fill(&mut b).map_err(ApiError::internal)?;
+    Ok(hex(&b))
+}
+
+/// SHA-256 of a secret, hex.
+pub fn token_hash(token: &str) -> String {
+    hex(&Sha256::digest(token.as_bytes()))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    use std::fmt::Write as _;
+    bytes
+        .iter()
+        .fold(String::with_capacity(bytes.len() * 2), |mut s, b| {
+            let _ = write!(s, "{b:02x}");
+            s
+        })
+}
+
+/// argon2id hash (PHC string) with a random salt.
+pub fn hash_password(password: &str) -> Result<String, ApiError> {
+    let mut salt = [0u8; 16];
+    getrandom::fill(&mut salt).map_err(ApiError::internal)?;
+    let salt = SaltString::encode_b64(&salt).map_err(ApiError::internal)?;
+    Argon2::default()
+        .hash_password(password.as_bytes(), &salt)
+        .map(|h| h.to_string())
+        .map_err(ApiError::internal)
+}
+
+pub fn verify_password(password: &str, phc: &str) -> bool {
+    PasswordHash::new(phc)
+        .map(|h| {
+            Argon2::default()
+                .verify_password(password.as_bytes(), &h)
+                .is_ok()
+        })
+        .unwrap_or(false)
+}
+
+/// Rules for account names and passwords (the same for the API and the command line).
+pub fn check_name(name: &str) -> Result<(), &'static str> {
+    let ok = (1..=64).contains(&name.len())
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+    ok.then_some(())
+        .ok_or("1–64 characters: letters, digits, '.', '_' or '-'")
+}
+
+pub fn check_password(password: &str) -> Result<(), &'static str> {
+    (password.chars().count() >= 10 && password.len() <= 1024)
+        .then_some(())
+        .ok_or("at least 10 characters")
+}
+
+pub fn now_unix() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0)
+}
+
+fn bearer(parts: &Parts) -> Option<&str> {
+    let v = parts.headers.get(AUTHORIZATION)?.to_str().ok()?;
+    v.strip_prefix("Bearer ").map(str::trim)
+}
+
+/// The session cookie's value, if any.
+pub fn session_cookie(headers: &axum::http::HeaderMap) -> Option<String> {
+    headers
+        .get_all(COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|kv| kv.trim().split_once('='))
+        .find(|(k, _)| *k == SESSION_COOKIE)
+        .map(|(_, v)| v.to_string())
+}
+
+async fn caller_of(parts: &Parts, state: &AppState) -> Result<Caller, ApiError> {
+    if let Some(key) = bearer(parts) {
+        let row: Option<(i64, String)> = sqlx::query_as(
+            "SELECT id, name FROM api_keys WHERE key_hash = ? AND revoked_at IS NULL",
+        )
+        .bind(token_hash(key))
+        .fetch_optional(&state.db)
+        .await?;
+        return row
+            .map(|(id, name)| Caller::ApiKey { id, name })
+            .ok_or(ApiError::Unauthorized);
+    }
+    let token = session_cookie(&parts.headers).ok_or(ApiError::Unauthorized)?;
+    let row: Option<(i64, String, String)> = sqlx::query_as(
+        "SELECT u.id, u.name, u.role FROM sessions s JOIN users u ON u.id = s.user_id
+         WHERE s.token_hash = ? AND s.expires_at > ?",
+    )
+    .bind(token_hash(&token))
+    .bind(now_unix())
+    .fetch_optional(&state.db)
+    .await?;
+    let (id, name, role) = row.ok_or(ApiError::Unauthorized)?;
+    let role = Role::parse(&role).ok_or_else(|| ApiError::internal("bad role in users"))?;
+    Ok(Caller::User(User { id, name, role }))
+}
+
+impl FromRequestParts<AppState> for Caller {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        caller_of(parts, state).await
+    }
+}
+
+/// A person with the operator role or above (API keys: 403).
+#[derive(Debug, Clone)]
+pub struct Operator(pub User);
+
+impl FromRequestParts<AppState> for Operator {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        match caller_of(parts, state).await? {
+            Caller::User(u) => Ok(Operator(u)),
+            Caller::ApiKey { .. } => Err(ApiError::Forbidden(
+                "API keys have read-only access to scans, frames and results".into(),
+            )),
+        }
+    }
+}
+
+/// A person with the admin role.
+#[derive(Debug, Clone)]
+pub struct Admin(pub User);
+
+impl FromRequestParts<AppState> for Admin {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let Operator(u) = Operator::from_request_parts(parts, state).await?;
+        if u.role == Role::Admin {
+            Ok(Admin(u))
+        } else {
+            Err(ApiError::Forbidden("this needs the admin role".into()))
+        }
+    }
+}
+
+impl Operator {
+    pub fn actor(&self) -> Actor {
+        Caller::User(self.0.clone()).actor()
+    }
+}
+
+impl Admin {
+    pub fn actor(&self) -> Actor {
+        Caller::User(self.0.clone()).actor()
+    }
+}
+
+/// Creates an account (API, setup and command line share this).
+pub async fn create_user(
+    db: &sqlx::SqlitePool,
+    name: &str,
+    role: Role,
+    password: &str,
+) -> Result<i64, ApiError> {
+    let mut f = crate::error::Fields::default();
+    f.check(
+        check_name(name).is_ok(),
+        "name",
+        "1–64 characters: letters, digits, '.', '_' or '-'",
+    );
+    f.check(
+        check_password(password).is_ok(),
+        "password",
+        "at least 10 characters",
+    );
+    f.finish()?;
+    let pw = password.to_string();
+    let hash = tokio::task::spawn_blocking(move || hash_password(&pw))
+        .await
+        .map_err(ApiError::internal)??;
+    let res = sqlx::query("INSERT INTO users (name, role, password_hash) VALUES (?, ?, ?)")
+        .bind(name)
+        .bind(role.as_str())
+        .bind(hash)
+        .execute(db)
+        .await;
+    match res {
+        Ok(r) => Ok(r.last_insert_rowid()),
+        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+            Err(ApiError::Conflict(format!("a user named '{name}' exists")))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Creates an API key; returns its id and the key (shown once, stored hashed).
+pub async fn create_api_key(db: &sqlx::SqlitePool, name: &str) -> Result<(i64, String), ApiError> {
+    if check_name(name).is_err() {
+        return Err(ApiError::field(
+            "name",
+            "1–64 characters: letters, digits, '.', '_' or '-'",
+        ));
+    }
+    let key = format!("ssk_{}", random_token()?);
+    let res = sqlx::query("INSERT INTO api_keys (name, key_hash) VALUES (?, ?)")
+        .bind(name)
+        .bind(token_hash(&key))
+        .execute(db)
+        .await;
+    match res {
+        Ok(r) => Ok((r.last_insert_rowid(), key)),
+        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(ApiError::Conflict(
+            format!("an API key named '{name}' exists"),
+        )),
+        Err(e) => Err(e.into()),
+    }
+}

@@ -1,0 +1,302 @@
+//! The `[server]` table of a configuration file: where the server listens, where it keeps its
+//! records, and the BMI → force setpoint policy (`[server.force_policy]`).
+//!
+//! Like the other tables it is strict: an unknown field is refused, naming it. Other tables of the
+//! same file (`[controller]`, `[sim]`, `[hardware]`, ...) are left to their owners. Relative paths
+//! are taken from the directory of the configuration file.
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The lowest and highest force setpoint ever used, N: the policy's table and any operator override
+/// are clamped to this range.
+pub const FORCE_CLAMP_N: (f64, f64) = (3.0, 20.0);
+
+/// The `[server]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// `host:port` to listen on.
+    pub bind: String,
+    /// Directory of the database, the full-rate telemetry and the frames.
+    pub data_dir: PathBuf,
+    /// SQLite database file (relative: inside `data_dir`).
+    pub database: PathBuf,
+    /// Static files served at `/` (the operator console).
+    pub web_dir: PathBuf,
+    /// How long a login session lasts, hours.
+    pub session_hours: f64,
+    /// The phantom the embedded simulator scans.
+    pub phantom: PathBuf,
+    /// Robot description.
+    pub urdf: PathBuf,
+    /// `realtime` (wall clock) or `max` (simulated clock, as fast as possible; tests, benchmarks).
+    pub speed: String,
+    /// `servo` or `torque`.
+    pub actuation: String,
+    /// SCHED_FIFO priority of the real-time thread (0: the default policy).
+    pub rt_priority: u8,
+    /// How long a command to the control thread may wait for its acknowledgement, ms.
+    pub command_timeout_ms: u64,
+    /// Telemetry rows kept in the database and sent on the live streams, per second.
+    pub live_rate_hz: f64,
+    /// Ultrasound frames sent on the live streams, per second.
+    pub live_frames_per_s: f64,
+    pub force_policy: ForcePolicy,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            bind: "127.0.0.1:8080".into(),
+            data_dir: PathBuf::from("../data"),
+            database: PathBuf::from("spinesweep.db"),
+            web_dir: PathBuf::from("../web"),
+            session_hours: 12.0,
+            phantom: PathBuf::from("phantoms/straight.toml"),
+            urdf: PathBuf::from("robots/xarm6.urdf"),
+            speed: "realtime".into(),
+            actuation: "servo".into(),
+            rt_priority: 80,
+            command_timeout_ms: 2000,
+            live_rate_hz: 50.0,
+            live_frames_per_s: 10.0,
+            force_policy: ForcePolicy::default(),
+        }
+    }
+}
+
+/// BMI → contact-force setpoint: `force_n[i]` applies below `bmi_below[i]`, the last entry of
+/// `force_n` at and above the last threshold. The result is clamped to `[min_n, max_n]`, itself
+/// inside [`FORCE_CLAMP_N`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForcePolicy {
+    pub bmi_below: Vec<f64>,
+    pub force_n: Vec<f64>,
+    pub min_n: f64,
+    pub max_n: f64,
+}
+
+impl Default for ForcePolicy {
+    fn default() -> Self {
+        Self {
+            bmi_below: vec![18.5, 25.0, 30.0],
+            force_n: vec![7.0, 10.0, 12.0, 15.0],
+            min_n: FORCE_CLAMP_N.0,
+            max_n: FORCE_CLAMP_N.1,
+        }
+    }
+}
+
+impl ForcePolicy {
+    /// The setpoint for a BMI, clamped.
+    pub fn force_for_bmi(&self, bmi: f64) -> f64 {
+        let i = self.bmi_below.iter().take_while(|&&t| bmi >= t).count();
+        let f = self.force_n.get(i).copied().unwrap_or(self.max_n);
+        self.clamp(f)
+    }
+
+    pub fn clamp(&self, force_n: f64) -> f64 {
+        force_n.clamp(self.min_n, self.max_n)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let (lo, hi) = FORCE_CLAMP_N;
+        if !(self.min_n >= lo && self.max_n <= hi && self.min_n <= self.max_n) {
+            return Err(invalid(
+                "force_policy.min_n",
+                format!("min_n ≤ max_n inside [{lo}, {hi}] N"),
+            ));
+        }
+        if self.force_n.len() != self.bmi_below.len() + 1 {
+            return Err(invalid(
+                "force_policy.force_n",
+                "needs one more entry than bmi_below",
+            ));
+        }
+        if !self.bmi_below.windows(2).all(|w| w[0] < w[1])
+            || !self.bmi_below.iter().all(|b| b.is_finite())
+        {
+            return Err(invalid(
+                "force_policy.bmi_below",
+                "thresholds must be finite and increasing",
+            ));
+        }
+        if !self.force_n.iter().all(|f| f.is_finite()) {
+            return Err(invalid("force_policy.force_n", "forces must be finite"));
+        }
+        Ok(())
+    }
+}
+
+/// Why a `[server]` table is not usable.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: {reason}")]
+    Read { path: String, reason: String },
+    #[error("{0}")]
+    Parse(String),
+    #[error("server.{field}: {reason}")]
+    Invalid { field: String, reason: String },
+}
+
+fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+/// Only the `[server]` table of a whole configuration file.
+#[derive(Debug, Default, Deserialize)]
+struct FileWithServer {
+    #[serde(default)]
+    server: Option<toml::Value>,
+}
+
+impl ServerConfig {
+    /// Reads the `[server]` table of a whole configuration file (defaults when it has none) and
+    /// makes its relative paths relative to `base_dir` (the file's directory).
+    pub fn from_config_file_str(text: &str, base_dir: &Path) -> Result<Self, ConfigError> {
+        let file: FileWithServer =
+            toml::from_str(text).map_err(|e| ConfigError::Parse(e.message().to_string()))?;
+        let mut cfg = match file.server {
+            Some(v) => {
+                let t = toml::to_string(&v).map_err(|e| ConfigError::Parse(e.to_string()))?;
+                toml::from_str::<Self>(&t)
+                    .map_err(|e| ConfigError::Parse(format!("[server]: {}", e.message())))?
+            }
+            None => Self::default(),
+        };
+        cfg.validate()?;
+        for p in [
+            &mut cfg.data_dir,
+            &mut cfg.web_dir,
+            &mut cfg.phantom,
+            &mut cfg.urdf,
+        ] {
+            if p.is_relative() {
+                *p = base_dir.join(&*p);
+            }
+        }
+        if cfg.database.is_relative() {
+            cfg.database = cfg.data_dir.join(&cfg.database);
+        }
+        Ok(cfg)
+    }
+
+    /// Reads a configuration file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Self::from_config_file_str(&text, base).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.bind.parse::<std::net::SocketAddr>().is_err() && !self.bind.contains(':') {
+            return Err(invalid("bind", "expected host:port"));
+        }
+        if !(self.session_hours > 0.0 && self.session_hours <= 24.0 * 30.0) {
+            return Err(invalid("session_hours", "must be in (0, 720]"));
+        }
+        if !matches!(self.speed.as_str(), "realtime" | "max") {
+            return Err(invalid("speed", "realtime or max"));
+        }
+        if !matches!(self.actuation.as_str(), "servo" | "torque") {
+            return Err(invalid("actuation", "servo or torque"));
+        }
+        if self.rt_priority > 99 {
+            return Err(invalid("rt_priority", "0..=99"));
+        }
+        if !(self.live_rate_hz > 0.0 && self.live_rate_hz <= 1000.0) {
+            return Err(invalid("live_rate_hz", "must be in (0, 1000]"));
+        }
+        if !(self.live_frames_per_s > 0.0 && self.live_frames_per_s <= 100.0) {
+            return Err(invalid("live_frames_per_s", "must be in (0, 100]"));
+        }
+        if self.command_timeout_ms == 0 {
+            return Err(invalid("command_timeout_ms", "must be positive"));
+        }
+        self.force_policy.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_default_config_holds_the_defaults() {
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../config"));
+        let text = std::fs::read_to_string(dir.join("default.toml")).expect("default.toml");
+        let file: FileWithServer = toml::from_str(&text).expect("parses");
+        let v = file.server.expect("a [server] table");
+        let cfg: ServerConfig = toml::from_str(&toml::to_string(&v).expect("text")).expect("ok");
+        assert_eq!(cfg, ServerConfig::default());
+        let loaded = ServerConfig::load(&dir.join("default.toml")).expect("loads");
+        assert!(loaded.phantom.exists(), "{}", loaded.phantom.display());
+        assert!(loaded.urdf.exists(), "{}", loaded.urdf.display());
+    }
+
+    #[test]
+    fn an_unknown_field_is_refused_by_name() {
+        let e = ServerConfig::from_config_file_str("[server]\nbind_addr = \"x\"\n", Path::new("."))
+            .expect_err("refused");
+        assert!(e.to_string().contains("bind_addr"), "{e}");
+        let e = ServerConfig::from_config_file_str(
+            "[server.force_policy]\nmax = 3.0\n",
+            Path::new("."),
+        )
+        .expect_err("refused");
+        assert!(e.to_string().contains("max"), "{e}");
+    }
+
+    #[test]
+    fn other_tables_are_left_to_their_owners() {
+        let c = ServerConfig::from_config_file_str(
+            "[controller]\nforce_max_n = 30.0\n",
+            Path::new("/x"),
+        )
+        .expect("ok");
+        assert_eq!(c.data_dir, PathBuf::from("/x/../data"));
+        assert_eq!(c.database, PathBuf::from("/x/../data/spinesweep.db"));
+    }
+
+    #[test]
+    fn the_default_policy_follows_the_bmi_bands_and_clamps() {
+        let p = ForcePolicy::default();
+        assert_eq!(p.force_for_bmi(17.0), 7.0);
+        assert_eq!(p.force_for_bmi(18.5), 10.0);
+        assert_eq!(p.force_for_bmi(24.99), 10.0);
+        assert_eq!(p.force_for_bmi(25.0), 12.0);
+        assert_eq!(p.force_for_bmi(29.9), 12.0);
+        assert_eq!(p.force_for_bmi(30.0), 15.0);
+        assert_eq!(p.force_for_bmi(45.0), 15.0);
+        let wide = ForcePolicy {
+            force_n: vec![1.0, 10.0, 12.0, 30.0],
+            ..ForcePolicy::default()
+        };
+        assert_eq!(wide.force_for_bmi(10.0), 3.0);
+        assert_eq!(wide.force_for_bmi(40.0), 20.0);
+    }
+
+    #[test]
+    fn a_policy_outside_the_clamp_or_misshapen_is_refused() {
+        for text in [
+            "[server.force_policy]\nmax_n = 25.0\n",
+            "[server.force_policy]\nforce_n = [7.0, 10.0]\n",
+            "[server.force_policy]\nbmi_below = [25.0, 18.5, 30.0]\n",
+        ] {
+            assert!(
+                ServerConfig::from_config_file_str(text, Path::new(".")).is_err(),
+                "{text}"
+            );
+        }
+    }
+}

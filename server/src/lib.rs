@@ -1,0 +1,112 @@
+//! The spinesweep scanning server: the HTTP API, the records and the live streams in front of the
+//! real-time control thread.
+//!
+//! [`app`] builds the whole router from an [`AppState`]; `spinesweep serve` binds it, and the tests
+//! call it with `oneshot` on a fresh database.
+pub mod api;
+pub mod audit;
+pub mod auth;
+pub mod config;
+pub mod db;
+pub mod error;
+pub mod live;
+pub mod openapi;
+pub mod robot;
+
+use axum::routing::get;
+use axum::Router;
+use config::ServerConfig;
+use robot::Robot;
+use sqlx::SqlitePool;
+use std::sync::{Arc, Mutex};
+
+/// What every handler shares.
+#[derive(Clone)]
+pub struct AppState {
+    pub db: SqlitePool,
+    pub cfg: Arc<ServerConfig>,
+    pub robot: Arc<dyn Robot>,
+    pub live: live::LiveHub,
+    /// SHA-256 of the one-time setup token, while no account exists.
+    setup_token_hash: Arc<Mutex<Option<String>>>,
+    /// Held while a scan is started or aborted and while an end reported by the control thread is
+    /// recorded, so that the two never interleave.
+    pub scan_control: Arc<tokio::sync::Mutex<()>>,
+}
+
+impl AppState {
+    pub fn new(db: SqlitePool, cfg: ServerConfig, robot: Arc<dyn Robot>) -> Self {
+        AppState {
+            db,
+            cfg: Arc::new(cfg),
+            robot,
+            live: live::LiveHub::new(256),
+            setup_token_hash: Arc::new(Mutex::new(None)),
+            scan_control: Arc::new(tokio::sync::Mutex::new(())),
+        }
+    }
+
+    /// When no account exists, makes a new one-time setup token and returns it (only its hash is
+    /// kept); `None` once an account exists.
+    pub async fn issue_setup_token(&self) -> Result<Option<String>, error::ApiError> {
+        let users: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM users")
+            .fetch_one(&self.db)
+            .await?;
+        if users > 0 {
+            return Ok(None);
+        }
+        let token = auth::random_token()?;
+        let mut slot = self
+            .setup_token_hash
+            .lock()
+            .map_err(|_| error::ApiError::internal("setup token lock poisoned"))?;
+        *slot = Some(auth::token_hash(&token));
+        Ok(Some(token))
+    }
+
+    /// Takes the setup token if `token` is it (it can be used once).
+    fn take_setup_token(&self, token: &str) -> Result<bool, error::ApiError> {
+        let mut slot = self
+            .setup_token_hash
+            .lock()
+            .map_err(|_| error::ApiError::internal("setup token lock poisoned"))?;
+        let matches = slot.as_deref() == Some(auth::token_hash(token).as_str());
+        if matches {
+            *slot = None;
+        }
+        Ok(matches)
+    }
+
+    fn setup_pending(&self) -> bool {
+        self.setup_token_hash
+            .lock()
+            .map(|s| s.is_some())
+            .unwrap_or(false)
+    }
+}
+
+/// The whole HTTP surface: `/healthz`, `/api/openapi.json`, `/api/v1/...` and the console's static
+/// files at `/`.
+pub fn app(state: AppState) -> Router {
+    let web = tower_http::services::ServeDir::new(&state.cfg.web_dir)
+        .append_index_html_on_directories(true);
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/api/openapi.json", get(openapi::openapi_json))
+        .nest("/api/v1", api::router())
+        .fallback_service(web)
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Liveness: the process answers and the database responds.
+#[utoipa::path(get, path = "/healthz", tag = "meta",
+    responses((status = 200, description = "alive", body = serde_json::Value)))]
+pub async fn healthz(
+    axum::extract::State(state): axum::extract::State<AppState>,
+) -> Result<axum::Json<serde_json::Value>, error::ApiError> {
+    let one: i64 = sqlx::query_scalar("SELECT 1").fetch_one(&state.db).await?;
+    Ok(axum::Json(
+        serde_json::json!({"status": "ok", "db": one == 1}),
+    ))
+}

@@ -1,0 +1,330 @@
+//! The live side: a pump that drains the control thread's telemetry and events, keeps the records
+//! (telemetry at the live rate, frames, scan ends), and fans messages out to WebSocket clients.
+//!
+//! The fan-out is a `tokio::sync::broadcast` channel: each message is serialised once and shared;
+//! a client that falls behind loses the oldest messages (it is told how many), and nothing a client
+//! does reaches the control thread, which only ever writes into its own ring.
+use crate::api::scans::{self, ScanState};
+use crate::api::Path;
+use crate::audit::{self, Actor};
+use crate::auth::Caller;
+use crate::error::ApiResult;
+use crate::robot::{LiveFrame, LiveSample, RobotEvent, ScanEnded};
+use crate::AppState;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::response::Response;
+use axum::routing::get;
+use axum::Router;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::broadcast;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/scans/{id}/live", get(scan_live))
+        .route("/robot/live", get(robot_live))
+}
+
+/// One message of the live streams.
+#[derive(Debug)]
+pub enum LiveMsg {
+    /// A JSON text message about a scan (`None`: the robot while idle).
+    Text { scan_id: Option<i64>, json: String },
+    /// An ultrasound frame as PNG (preceded by its `frame` text message).
+    Binary {
+        scan_id: i64,
+        bytes: axum::body::Bytes,
+    },
+}
+
+/// The broadcast side of the live streams.
+#[derive(Clone)]
+pub struct LiveHub {
+    tx: broadcast::Sender<Arc<LiveMsg>>,
+}
+
+impl LiveHub {
+    /// `capacity` messages are kept for slow clients (256 ≈ 5 s at 50 Hz).
+    pub fn new(capacity: usize) -> Self {
+        let (tx, _) = broadcast::channel(capacity);
+        LiveHub { tx }
+    }
+
+    pub fn send(&self, msg: LiveMsg) {
+        // No receiver is not an error: nobody is watching.
+        let _ = self.tx.send(Arc::new(msg));
+    }
+
+    pub fn subscribe(&self) -> broadcast::Receiver<Arc<LiveMsg>> {
+        self.tx.subscribe()
+    }
+
+    pub fn receivers(&self) -> usize {
+        self.tx.receiver_count()
+    }
+}
+
+/// Live telemetry (JSON at 50 Hz) and frames (binary PNG at 10 fps) of one scan.
+#[utoipa::path(get, path = "/api/v1/scans/{id}/live", tag = "live", params(("id" = i64, Path)),
+    responses((status = 101, description = "WebSocket: JSON text messages of type `sample`, `frame` (followed by a binary PNG), `ended`, `lagged`"),
+        (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)),
+    security(("session" = []), ("api_key" = [])))]
+pub async fn scan_live(
+    State(state): State<AppState>,
+    _: Caller,
+    Path(id): Path<i64>,
+    ws: WebSocketUpgrade,
+) -> ApiResult<Response> {
+    scans::load(&state.db, id).await?;
+    let rx = state.live.subscribe();
+    Ok(ws.on_upgrade(move |socket| forward(socket, rx, Some(id))))
+}
+
+/// Live telemetry of the robot whatever it does (idle included).
+#[utoipa::path(get, path = "/api/v1/robot/live", tag = "live",
+    responses((status = 101, description = "WebSocket: as the scan stream, for every sample"),
+        (status = 401, body = crate::error::ErrorBody)),
+    security(("session" = []), ("api_key" = [])))]
+pub async fn robot_live(
+    State(state): State<AppState>,
+    _: Caller,
+    ws: WebSocketUpgrade,
+) -> Response {
+    let rx = state.live.subscribe();
+    ws.on_upgrade(move |socket| forward(socket, rx, None))
+}
+
+async fn forward(
+    mut socket: WebSocket,
+    mut rx: broadcast::Receiver<Arc<LiveMsg>>,
+    scan: Option<i64>,
+) {
+    loop {
+        tokio::select! {
+            incoming = socket.recv() => match incoming {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(_)) => {}
+            },
+            msg = rx.recv() => {
+                let out = match msg {
+                    Ok(m) => match (&*m, scan) {
+                        (LiveMsg::Text { scan_id, json }, want) if want.is_none() || *scan_id == want => {
+                            Message::Text(json.clone().into())
+                        }
+                        (LiveMsg::Binary { scan_id, bytes }, want) if want.is_none() || Some(*scan_id) == want => {
+                            Message::Binary(bytes.clone())
+                        }
+                        _ => continue,
+                    },
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        Message::Text(format!(r#"{{"type":"lagged","lost":{n}}}"#).into())
+                    }
+                    Err(broadcast::error::RecvError::Closed) => return,
+                };
+                if socket.send(out).await.is_err() {
+                    return;
+                }
+            }
+        }
+    }
+}
+
+/// Starts the pump: every 5 ms it drains the telemetry cursor (downsampled to the live rate) and
+/// the events, writes telemetry rows every 200 ms, and records scan ends.
+pub fn spawn_pump(state: AppState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move { pump(state).await })
+}
+
+async fn pump(state: AppState) {
+    let mut cursor = state.robot.subscribe();
+    let period_s = 1.0 / state.cfg.live_rate_hz;
+    let frame_period_s = 1.0 / state.cfg.live_frames_per_s;
+    let mut last_emit_t = f64::NEG_INFINITY;
+    let mut last_frame_t = f64::NEG_INFINITY;
+    let mut rows: Vec<LiveSample> = Vec::with_capacity(64);
+    let mut last_flush = Instant::now();
+    let mut tick = tokio::time::interval(Duration::from_millis(5));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tick.tick().await;
+        while let Some(s) = cursor.next() {
+            if s.t < last_emit_t {
+                last_emit_t = f64::NEG_INFINITY; // a new clock (a restarted simulation)
+            }
+            if s.t - last_emit_t + 1e-9 < period_s {
+                continue;
+            }
+            last_emit_t = s.t;
+            if let Ok(json) = sample_json(&s) {
+                state.live.send(LiveMsg::Text {
+                    scan_id: s.scan_id,
+                    json,
+                });
+            }
+            if s.scan_id.is_some() {
+                rows.push(s);
+            }
+        }
+        let mut ends = Vec::new();
+        while let Some(ev) = state.robot.next_event() {
+            match ev {
+                RobotEvent::Frame(f) => {
+                    let broadcast =
+                        f.t - last_frame_t + 1e-9 >= frame_period_s || f.t < last_frame_t;
+                    if broadcast {
+                        last_frame_t = f.t;
+                    }
+                    if let Err(e) = store_frame(&state, f, broadcast).await {
+                        tracing::error!(error = %e, "storing a frame");
+                    }
+                }
+                RobotEvent::Ended(e) => ends.push(e),
+            }
+        }
+        if !rows.is_empty()
+            && (last_flush.elapsed() >= Duration::from_millis(200) || !ends.is_empty())
+        {
+            if let Err(e) = store_rows(&state, &rows).await {
+                tracing::error!(error = %e, "storing telemetry");
+            }
+            rows.clear();
+            last_flush = Instant::now();
+        }
+        for e in ends {
+            if let Err(err) = record_end(&state, e).await {
+                tracing::error!(error = %err, "recording a scan's end");
+            }
+        }
+    }
+}
+
+fn sample_json(s: &LiveSample) -> Result<String, serde_json::Error> {
+    let mut v = serde_json::to_value(s)?;
+    if let Some(o) = v.as_object_mut() {
+        o.insert("type".into(), "sample".into());
+    }
+    serde_json::to_string(&v)
+}
+
+async fn store_rows(state: &AppState, rows: &[LiveSample]) -> Result<(), sqlx::Error> {
+    let mut tx = state.db.begin().await?;
+    for s in rows {
+        let Some(scan_id) = s.scan_id else { continue };
+        sqlx::query(
+            "INSERT OR IGNORE INTO telemetry (scan_id, seq, t, activity, q, position, quaternion,
+             force_measured_n, force_ref_n, lateral_offset_m, progress)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(scan_id)
+        .bind(s.seq as i64)
+        .bind(s.t)
+        .bind(&s.activity)
+        .bind(json_array(&s.q))
+        .bind(json_array(&s.position))
+        .bind(json_array(&s.quaternion))
+        .bind(s.force_measured_n)
+        .bind(s.force_ref_n)
+        .bind(s.lateral_offset_m)
+        .bind(s.progress)
+        .execute(&mut *tx)
+        .await?;
+    }
+    tx.commit().await
+}
+
+fn json_array(v: &[f64]) -> String {
+    serde_json::to_string(v).unwrap_or_else(|_| "[]".into())
+}
+
+async fn store_frame(state: &AppState, f: LiveFrame, broadcast: bool) -> Result<(), String> {
+    let rel = format!("scans/{}/frames/{:06}.png", f.scan_id, f.index);
+    let path = state.cfg.data_dir.join(&rel);
+    if let Some(dir) = path.parent() {
+        tokio::fs::create_dir_all(dir)
+            .await
+            .map_err(|e| e.to_string())?;
+    }
+    tokio::fs::write(&path, &f.png)
+        .await
+        .map_err(|e| e.to_string())?;
+    sqlx::query(
+        "INSERT OR REPLACE INTO frames (scan_id, idx, t, position, quaternion, offset_m, confident, file)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(f.scan_id)
+    .bind(f.index as i64)
+    .bind(f.t)
+    .bind(json_array(&f.position))
+    .bind(json_array(&f.quaternion))
+    .bind(f.offset_m)
+    .bind(f.confident)
+    .bind(&rel)
+    .execute(&state.db)
+    .await
+    .map_err(|e| e.to_string())?;
+    if broadcast {
+        let meta = serde_json::json!({
+            "type": "frame", "scan_id": f.scan_id, "index": f.index, "t": f.t,
+            "position": f.position, "quaternion": f.quaternion, "offset_m": f.offset_m,
+            "confident": f.confident,
+        });
+        state.live.send(LiveMsg::Text {
+            scan_id: Some(f.scan_id),
+            json: meta.to_string(),
+        });
+        state.live.send(LiveMsg::Binary {
+            scan_id: f.scan_id,
+            bytes: f.png.into(),
+        });
+    }
+    Ok(())
+}
+
+/// Records a scan's end as the control thread reported it: the transition (unless an operator's
+/// abort already closed the scan) and the figures.
+pub async fn record_end(state: &AppState, e: ScanEnded) -> ApiResult<()> {
+    let _guard = state.scan_control.lock().await;
+    let scan = scans::load(&state.db, e.scan_id).await?;
+    let to = match e.outcome {
+        crate::robot::ScanOutcome::Completed => ScanState::Completed,
+        crate::robot::ScanOutcome::Aborted => ScanState::Aborted,
+        crate::robot::ScanOutcome::Faulted => ScanState::Faulted,
+    };
+    let mut tx = state.db.begin().await?;
+    if scan.state == ScanState::Running {
+        scans::transition(
+            &mut tx,
+            e.scan_id,
+            ScanState::Running,
+            to,
+            "system",
+            &e.reason,
+        )
+        .await?;
+    }
+    sqlx::query("UPDATE scans SET result = ? WHERE id = ?")
+        .bind(e.figures.to_string())
+        .bind(e.scan_id)
+        .execute(&mut *tx)
+        .await?;
+    audit::record(
+        &mut *tx,
+        &Actor::system(),
+        "finish",
+        "scan",
+        Some(e.scan_id),
+        Some(serde_json::json!({"outcome": e.outcome, "reason": e.reason})),
+    )
+    .await?;
+    tx.commit().await?;
+    let msg = serde_json::json!({
+        "type": "ended", "scan_id": e.scan_id, "outcome": e.outcome, "reason": e.reason,
+        "figures": e.figures,
+    });
+    state.live.send(LiveMsg::Text {
+        scan_id: Some(e.scan_id),
+        json: msg.to_string(),
+    });
+    Ok(())
+}

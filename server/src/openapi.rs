@@ -1,0 +1,47 @@
+//! The OpenAPI 3.1 description, generated from the handlers' annotations.
+use crate::api::{admin, patients, scans, session};
+use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "spinesweep", description = "Robotic ultrasound scanning of the spine: patients, force setpoints, scans, live streams."),
+    paths(
+        crate::healthz,
+        session::setup_status, session::setup, session::login, session::logout, session::me,
+        admin::create_user, admin::list_users, admin::create_key, admin::list_keys, admin::revoke_key,
+        admin::list_audit,
+        patients::create, patients::list, patients::fetch, patients::update, patients::force_preview,
+        patients::policy,
+        scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
+        scans::telemetry_csv, scans::frames, scans::frame_png,
+        crate::live::scan_live, crate::live::robot_live,
+    ),
+    components(schemas(crate::error::ErrorBody, crate::robot::LiveSample)),
+    modifiers(&Security),
+    security(("session" = [])),
+)]
+pub struct ApiDoc;
+
+struct Security;
+
+impl Modify for Security {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        let c = api.components.get_or_insert_with(Default::default);
+        c.add_security_scheme(
+            "session",
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(
+                crate::auth::SESSION_COOKIE,
+            ))),
+        );
+        c.add_security_scheme(
+            "api_key",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// `GET /api/openapi.json`.
+pub async fn openapi_json() -> axum::Json<utoipa::openapi::OpenApi> {
+    axum::Json(ApiDoc::openapi())
+}
