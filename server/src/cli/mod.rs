@@ -4,7 +4,10 @@ mod eval_cmd;
 mod learn_cmd;
 mod model_cmd;
 mod scan_cmd;
+mod serve_cmd;
+mod serve_robot;
 mod sim_cmd;
+mod user_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -35,6 +38,12 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Virtual devices that speak the real wire protocols (xArm, FT300), for driver tests.
     Emulate(emulate_cmd::EmulateArgs),
+    /// Run the scanning server: HTTP API, operator console, live streams, records.
+    Serve(serve_cmd::ServeArgs),
+    /// Manage accounts (`user add --role operator NAME`, password from stdin).
+    User(user_cmd::UserArgs),
+    /// Manage read-only API keys for tablets (`apikey create --name tablet-1`).
+    Apikey(user_cmd::ApiKeyArgs),
 }
 
 /// How a subcommand failed: bad input (exit 2) or a failure while running (exit 1).
@@ -59,6 +68,9 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Gmr(a) => learn_cmd::run_gmr(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Emulate(a) => emulate_cmd::run(a),
+        Command::Serve(a) => serve_cmd::run(a),
+        Command::User(a) => user_cmd::run_user(a),
+        Command::Apikey(a) => user_cmd::run_apikey(a),
     }
 }
 

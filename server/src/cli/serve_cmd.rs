@@ -1,0 +1,119 @@
+//! `spinesweep serve`: the scanning server (HTTP API, console, live streams, records) in front of
+//! the real-time control thread.
+use super::CliError;
+use anyhow::Context;
+use spinesweep_server::config::ServerConfig;
+use spinesweep_server::{app, db, live, AppState};
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Configuration file (its `[server]` table; other tables configure the controller).
+    #[arg(long, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Listen here instead of `server.bind` (`host:port`; port 0 picks a free one).
+    #[arg(long)]
+    bind: Option<String>,
+}
+
+pub fn run(a: ServeArgs) -> Result<(), CliError> {
+    let path = super::resolve_config_path(&a.config);
+    let mut cfg =
+        ServerConfig::load(&path).map_err(|e| CliError::Usage(format!("--config {e}")))?;
+    if let Some(b) = a.bind {
+        cfg.bind = b;
+        cfg.validate()
+            .map_err(|e| CliError::Usage(format!("--bind: {e}")))?;
+    }
+    init_logging();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(serve(cfg, path)).map_err(CliError::Failed)
+}
+
+pub(crate) fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn,sqlx=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+async fn serve(cfg: ServerConfig, config_path: PathBuf) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&cfg.data_dir)
+        .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
+    // The data directory holds patient records: never let it be committed by accident.
+    let ignore = cfg.data_dir.join(".gitignore");
+    if !ignore.exists() {
+        std::fs::write(&ignore, "*\n").with_context(|| format!("writing {}", ignore.display()))?;
+    }
+    let pool = db::open(&cfg.database)
+        .await
+        .with_context(|| format!("opening {}", cfg.database.display()))?;
+    let interrupted = db::interrupt_running_scans(&pool).await?;
+    for id in &interrupted {
+        tracing::warn!(
+            scan = id,
+            "scan was running when the server stopped: marked interrupted"
+        );
+    }
+    let robot = super::serve_robot::start(&cfg, &config_path).map_err(anyhow::Error::msg)?;
+    let state = AppState::new(pool, cfg.clone(), robot);
+    let listener = tokio::net::TcpListener::bind(&cfg.bind)
+        .await
+        .with_context(|| format!("binding {}", cfg.bind))?;
+    let addr = listener.local_addr()?;
+    if let Some(token) = state
+        .issue_setup_token()
+        .await
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+    {
+        eprintln!("spinesweep: no account exists; create the admin account at http://{addr}/setup?token={token}");
+        eprintln!("spinesweep: (or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)");
+    }
+    let pump = live::spawn_pump(state.clone());
+    tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
+    eprintln!("spinesweep: listening on http://{addr}");
+    axum::serve(listener, app(state))
+        .with_graceful_shutdown(shutdown_signal())
+        .await
+        .context("serving")?;
+    pump.abort();
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+/// Opens the configured database from a command-line tool (user, apikey).
+pub(crate) fn open_db(
+    config: &std::path::Path,
+) -> Result<(tokio::runtime::Runtime, sqlx::SqlitePool), CliError> {
+    let path = super::resolve_config_path(config);
+    let cfg = ServerConfig::load(&path).map_err(|e| CliError::Usage(format!("--config {e}")))?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let pool = rt
+        .block_on(db::open(&cfg.database))
+        .with_context(|| format!("opening {}", cfg.database.display()))?;
+    Ok((rt, pool))
+}
