@@ -576,6 +576,21 @@ impl Controller {
         self.q_d.copy_from_slice(&q_d[..self.n]);
     }
 
+    /// Leaves the safe state (an operator's reset once the probe is off the patient): the next
+    /// tick starts again from the measured state, as after [`new`](Self::new). The disturbance
+    /// observer's estimate (the model's error) is kept. Never allocates.
+    pub fn clear_safe_state(&mut self) {
+        self.safe = None;
+        self.started = false;
+        self.force_integral = 0.0;
+        self.admittance_integral = 0.0;
+    }
+
+    /// Whether the controller is in its safe state.
+    pub fn in_safe_state(&self) -> bool {
+        self.safe.is_some()
+    }
+
     /// Enters the safe state from outside (hardware fault, operator abort).
     pub fn enter_safe_state(&mut self, t: f64, fault: Fault) -> Fault {
         if self.safe.is_none() {

@@ -1,0 +1,1461 @@
+//! The robot service: one long-lived real-time thread that owns the hardware and the controller,
+//! and the non-real-time handle the server talks to.
+//!
+//! ```text
+//!  server threads                          spinesweep-rt (std::thread, fixed period)
+//!  ──────────────                          ─────────────────────────────────────────
+//!  RobotService::start_scan ── Command ──▶  [1-slot channel] applied at a cycle boundary
+//!                            ◀── Ack ─────  [1-slot channel] accepted / refused, with why
+//!  RobotService::subscribe   ◀── Sample ──  TelemetryRing: lock-free seqlock slots, every tick
+//!  RobotService::next_event  ◀── Event ───  [bounded channel] scan finished (its records), frames
+//!  (frame buffers go back)   ── Frame ───▶  [pool] the real-time side never allocates a frame
+//! ```
+//!
+//! Everything that allocates happens on the caller's thread: a scan (guidance, ultrasound renderer,
+//! detector, its record buffers with their capacity reserved) is built by
+//! [`RobotService::start_scan`] and moved into the loop; when it ends it is moved back out in a
+//! [`ServiceEvent::ScanFinished`] with what it recorded, so even its memory is freed off the
+//! real-time thread. The loop never waits on the server: every channel operation on its side is a
+//! `try_`; a full channel drops a telemetry sample or a frame (counted) — except at
+//! [`Speed::Max`], a simulated clock, where the loop waits for the recorder instead so that batch
+//! runs and tests lose nothing.
+//!
+//! Between scans the controller holds the probe where it is. A scan: transit from wherever the
+//! probe is to 8 cm above the start point (minimum jerk) and down to 5 mm above the skin, zero the
+//! sensor, approach until touch, ramp the force and settle, sweep up the spine under guidance, then
+//! ramp the force down and lift 3 cm off. An abort (or any fault) sends the controller to its safe
+//! state (force ramped to zero, probe backed off along its axis, hold) and ends the scan.
+
+use crate::controller::{
+    Controller, ControllerConfig, ControllerError, Fault, Mode, NormalReference, Reference,
+};
+use crate::detector::{Detection, DetectorConfig, SpinousDetector};
+use crate::experiments::board::ErrorFigures;
+use crate::experiments::scan::{FrameRecord, ScanRow};
+use crate::guidance::{Guidance, GuidanceConfig};
+use crate::hardware::{Actuation, Hardware};
+use crate::hw::slot::{f64_to_word, word_to_f64, SeqSlot, Words};
+use crate::lfd::schedule::{GainSchedule, ScheduleInput};
+use crate::model::RobotModel;
+use crate::phantom::{Phantom, ProbePlacement};
+use crate::rt::{self, Cycle, Flow, LoopStats, Speed};
+use crate::sim::{SimConfig, Simulator};
+use crate::ultrasound::{Frame, UltrasoundConfig, UltrasoundRenderer};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryRecvError};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Fault code of an operator's abort (`Fault::External { code }`).
+pub const ABORT_CODE: u16 = 0xAB;
+
+/// Everything the service needs to start.
+#[derive(Clone)]
+pub struct ServiceConfig {
+    pub model: RobotModel,
+    /// The back being scanned (the simulator's surface and ultrasound phantom).
+    pub phantom: Phantom,
+    pub actuation: Actuation,
+    pub speed: Speed,
+    pub rt_priority: Option<u8>,
+    pub seed: u64,
+    pub controller: ControllerConfig,
+    pub guidance: GuidanceConfig,
+    pub sim: SimConfig,
+    pub ultrasound: UltrasoundConfig,
+    pub detector: DetectorConfig,
+    /// Telemetry ring length, samples (one per tick).
+    pub telemetry_capacity: usize,
+    /// Frame buffers circulating between the loop and the server.
+    pub frame_pool: usize,
+}
+
+impl ServiceConfig {
+    /// Defaults for everything but the model, the phantom and the actuation.
+    pub fn new(model: RobotModel, phantom: Phantom, actuation: Actuation) -> Self {
+        Self {
+            model,
+            phantom,
+            actuation,
+            speed: Speed::Realtime,
+            rt_priority: None,
+            seed: 1,
+            controller: ControllerConfig::default(),
+            guidance: GuidanceConfig::default(),
+            sim: SimConfig::default(),
+            ultrasound: UltrasoundConfig::default(),
+            detector: DetectorConfig::default(),
+            telemetry_capacity: 8192,
+            frame_pool: 32,
+        }
+    }
+}
+
+/// What a scan should do.
+#[derive(Clone)]
+pub struct ScanRequest {
+    /// The caller's id, echoed in telemetry and events.
+    pub scan_id: i64,
+    pub force_n: f64,
+    pub speed_m_per_s: f64,
+    /// Start height above L5 along the spine, m.
+    pub start_s_m: f64,
+    /// Sweep length, m (`None`: to T1).
+    pub length_m: Option<f64>,
+    /// Lateral error of the start point, m (toward the patient's right).
+    pub start_lateral_m: f64,
+    /// A learned impedance schedule, read at the scan's progress.
+    pub profile: Option<GainSchedule>,
+}
+
+impl ScanRequest {
+    pub fn new(scan_id: i64, force_n: f64) -> Self {
+        Self {
+            scan_id,
+            force_n,
+            speed_m_per_s: GuidanceConfig::default().speed_m_per_s,
+            start_s_m: 0.0,
+            length_m: None,
+            start_lateral_m: 0.0,
+            profile: None,
+        }
+    }
+}
+
+/// Why a command was not carried out.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CommandError {
+    /// The request itself is wrong (nothing was sent to the loop).
+    #[error("{0}")]
+    Invalid(String),
+    /// The loop refused it in its current state (e.g. a scan is already running).
+    #[error("refused: {0}")]
+    Refused(&'static str),
+    /// The loop did not acknowledge within the timeout.
+    #[error("the control thread did not answer within {0:?}")]
+    Timeout(Duration),
+    /// The loop has stopped.
+    #[error("the control thread is not running")]
+    Stopped,
+}
+
+/// What the loop is doing, as telemetry reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activity {
+    Idle,
+    Transit,
+    Zeroing,
+    Approach,
+    Settle,
+    Sweep,
+    Lift,
+    /// The controller's safe state: force ramped down, probe backed off, holding.
+    Safe,
+}
+
+impl Activity {
+    fn code(self) -> u64 {
+        self as u64
+    }
+    fn from_code(c: u64) -> Self {
+        use Activity::*;
+        [Idle, Transit, Zeroing, Approach, Settle, Sweep, Lift, Safe]
+            .get(c as usize)
+            .copied()
+            .unwrap_or(Safe)
+    }
+}
+
+/// One tick's telemetry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Tick number since the service started.
+    pub seq: u64,
+    /// Loop time, s.
+    pub t: f64,
+    /// The running scan (`None` between scans).
+    pub scan_id: Option<i64>,
+    pub activity: Activity,
+    /// Code of the last fault (`Fault::External` codes, or one of `FAULT_*`), 0 for none.
+    pub fault_code: u16,
+    pub q: [f64; 6],
+    /// Probe pose from the controller's model: position (m) and quaternion `[w, x, y, z]`.
+    pub position: [f64; 3],
+    pub quaternion: [f64; 4],
+    pub force_measured_n: f64,
+    pub force_ref_n: f64,
+    /// The simulator's true contact force (NaN on hardware).
+    pub force_true_n: f64,
+    /// Guidance's filtered lateral offset of the spinous process in the image, m.
+    pub lateral_offset_m: f64,
+    /// Progress of the sweep, 0–1, and the time it still needs, s.
+    pub progress: f64,
+    pub eta_s: f64,
+    /// Compute time of the last update, µs.
+    pub update_us: f64,
+    /// Frames and telemetry samples dropped so far because the server was behind.
+    pub dropped: u64,
+}
+
+/// Fault codes in telemetry for the controller's own faults.
+pub const FAULT_NON_FINITE: u16 = 0xF1;
+pub const FAULT_QP: u16 = 0xF2;
+pub const FAULT_FORCE_LIMIT: u16 = 0xF3;
+
+fn fault_code(f: &Fault) -> u16 {
+    match f {
+        Fault::NonFiniteMeasurement => FAULT_NON_FINITE,
+        Fault::QpFailed { .. } | Fault::QpNonFiniteData => FAULT_QP,
+        Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
+        Fault::External { code } => *code,
+    }
+}
+
+const SAMPLE_WORDS: usize = 32;
+
+impl Words<SAMPLE_WORDS> for Sample {
+    fn to_words(&self, w: &mut [u64; SAMPLE_WORDS]) {
+        w[0] = self.seq;
+        w[1] = f64_to_word(self.t);
+        w[2] = self.scan_id.map_or(u64::MAX, |id| id as u64);
+        w[3] = self.activity.code();
+        w[4] = u64::from(self.fault_code);
+        for i in 0..6 {
+            w[5 + i] = f64_to_word(self.q[i]);
+        }
+        for i in 0..3 {
+            w[11 + i] = f64_to_word(self.position[i]);
+        }
+        for i in 0..4 {
+            w[14 + i] = f64_to_word(self.quaternion[i]);
+        }
+        w[18] = f64_to_word(self.force_measured_n);
+        w[19] = f64_to_word(self.force_ref_n);
+        w[20] = f64_to_word(self.force_true_n);
+        w[21] = f64_to_word(self.lateral_offset_m);
+        w[22] = f64_to_word(self.progress);
+        w[23] = f64_to_word(self.eta_s);
+        w[24] = f64_to_word(self.update_us);
+        w[25] = self.dropped;
+    }
+    fn from_words(w: &[u64; SAMPLE_WORDS]) -> Self {
+        Self {
+            seq: w[0],
+            t: word_to_f64(w[1]),
+            scan_id: (w[2] != u64::MAX).then_some(w[2] as i64),
+            activity: Activity::from_code(w[3]),
+            fault_code: w[4] as u16,
+            q: std::array::from_fn(|i| word_to_f64(w[5 + i])),
+            position: std::array::from_fn(|i| word_to_f64(w[11 + i])),
+            quaternion: std::array::from_fn(|i| word_to_f64(w[14 + i])),
+            force_measured_n: word_to_f64(w[18]),
+            force_ref_n: word_to_f64(w[19]),
+            force_true_n: word_to_f64(w[20]),
+            lateral_offset_m: word_to_f64(w[21]),
+            progress: word_to_f64(w[22]),
+            eta_s: word_to_f64(w[23]),
+            update_us: word_to_f64(w[24]),
+            dropped: w[25],
+        }
+    }
+}
+
+/// A ring of seqlock slots with one writer (the loop) and any number of independent readers.
+struct TelemetryRing {
+    slots: Vec<SeqSlot<SAMPLE_WORDS>>,
+    /// Samples written so far.
+    head: AtomicU64,
+}
+
+impl TelemetryRing {
+    fn new(capacity: usize) -> Self {
+        Self {
+            slots: (0..capacity.max(2)).map(|_| SeqSlot::new()).collect(),
+            head: AtomicU64::new(0),
+        }
+    }
+    fn push(&self, s: &Sample) {
+        let h = self.head.load(Ordering::Relaxed);
+        self.slots[(h % self.slots.len() as u64) as usize].write(s);
+        self.head.store(h + 1, Ordering::Release);
+    }
+}
+
+/// A reader's position in the telemetry. Never blocks the loop; a reader that falls more than the
+/// ring's length behind skips ahead and counts what it lost.
+pub struct TelemetryCursor {
+    ring: Arc<TelemetryRing>,
+    next: u64,
+    lost: u64,
+    /// Shared with the loop when this cursor gates a [`Speed::Max`] run (the recorder).
+    progress: Option<Arc<AtomicU64>>,
+}
+
+/// `next()` gives the next sample if one was written since, and never blocks. The iterator is not
+/// fused: after `None`, a later call may give a sample.
+impl Iterator for TelemetryCursor {
+    type Item = Sample;
+
+    fn next(&mut self) -> Option<Sample> {
+        let len = self.ring.slots.len() as u64;
+        loop {
+            let head = self.ring.head.load(Ordering::Acquire);
+            if self.next >= head {
+                return None;
+            }
+            // Keep a margin of one slot: the writer may be overwriting the oldest.
+            if head - self.next >= len {
+                let skip_to = head - len + 1;
+                self.lost += skip_to - self.next;
+                self.next = skip_to;
+            }
+            let slot = &self.ring.slots[(self.next % len) as usize];
+            match slot.try_read::<Sample>() {
+                Some((s, _)) if s.seq == self.next => {
+                    self.next += 1;
+                    if let Some(p) = &self.progress {
+                        p.store(self.next, Ordering::Release);
+                    }
+                    return Some(s);
+                }
+                // Overwritten meanwhile (or torn): skip it.
+                _ => {
+                    self.lost += 1;
+                    self.next += 1;
+                }
+            }
+        }
+    }
+}
+
+impl TelemetryCursor {
+    /// The newest sample, skipping everything older (for displays).
+    pub fn latest(&mut self) -> Option<Sample> {
+        let head = self.ring.head.load(Ordering::Acquire);
+        if head == 0 {
+            return None;
+        }
+        if head > self.next + 1 {
+            self.next = head - 1;
+        }
+        self.next()
+    }
+
+    /// Samples this cursor skipped because it fell behind.
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+}
+
+/// One ultrasound frame with its pose and detection. Its buffer belongs to the service's pool:
+/// give it back with [`RobotService::recycle`] once written out.
+pub struct FrameMsg {
+    pub scan_id: i64,
+    /// Frame number within the scan, from 0.
+    pub index: u32,
+    pub frame: Frame,
+    pub detection: Detection,
+    /// The detection's lateral offset and depth in metres, and whether it counts.
+    pub offset_m: f64,
+    pub depth_m: f64,
+    pub confident: bool,
+}
+
+/// How a scan ended.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ScanEnd {
+    Completed,
+    Aborted,
+    Faulted {
+        fault: Fault,
+    },
+    /// The probe found no skin within the approach distance.
+    NoContact,
+}
+
+/// What a scan recorded, handed back when it ends.
+pub struct ScanResult {
+    pub scan_id: i64,
+    pub end: ScanEnd,
+    pub force_setpoint_n: f64,
+    /// Sweep rows at 50 Hz (empty if the sweep never began).
+    pub rows: Vec<ScanRow>,
+    pub frames: Vec<FrameRecord>,
+    pub faults: Vec<Fault>,
+    /// True force against the setpoint and lateral error of the probe from the true line over the
+    /// sweep (simulator only; zeros on hardware).
+    pub force: ErrorFigures,
+    pub lateral_mm: ErrorFigures,
+    /// Sweep duration, s.
+    pub duration_s: f64,
+}
+
+/// What the loop reports besides telemetry.
+pub enum ServiceEvent {
+    Frame(FrameMsg),
+    ScanFinished(Box<ScanResult>),
+}
+
+/// What travels from the loop to the handle: a finished (or refused) scan goes back as the task
+/// itself, so that turning it into a [`ScanResult`] — and freeing it — happens on the caller's
+/// thread.
+enum Internal {
+    Frame(FrameMsg),
+    Finished(Box<ScanTask>),
+    Refused(Box<ScanTask>),
+}
+
+enum Command {
+    StartScan(Box<ScanTask>),
+    Abort,
+    Shutdown,
+}
+
+type Ack = Result<(), &'static str>;
+
+/// The handle: thread-safe, cheap to share behind an `Arc`.
+pub struct RobotService {
+    cfg: ServiceConfig,
+    commands: SyncSender<Command>,
+    acks: Mutex<Receiver<Ack>>,
+    events: Mutex<Receiver<Internal>>,
+    frames_free: SyncSender<Frame>,
+    ring: Arc<TelemetryRing>,
+    recorder_progress: Arc<AtomicU64>,
+    running: Arc<AtomicBool>,
+    thread: Mutex<Option<std::thread::JoinHandle<(LoopStats, Simulator, ServiceCycle)>>>,
+}
+
+impl RobotService {
+    /// Starts the loop on the embedded simulator, the probe parked 8 cm above L5.
+    pub fn start(cfg: ServiceConfig) -> Result<Self, String> {
+        cfg.guidance.validate()?;
+        cfg.ultrasound.validate()?;
+        let model = &cfg.model;
+        let probe = model
+            .frame_id(&cfg.controller.probe_frame)
+            .ok_or_else(|| format!("no frame '{}'", cfg.controller.probe_frame))?;
+        let reach = cfg.phantom.reach_report(model, probe)?;
+        let park = cfg.phantom.probe_pose(&ProbePlacement {
+            press_m: -PARK_HEIGHT_M,
+            ..Default::default()
+        });
+        let seed_q = reach
+            .q
+            .first()
+            .cloned()
+            .unwrap_or_else(|| vec![0.0; model.nv()]);
+        let q0 = crate::ik::solve(model, probe, &park, &seed_q)
+            .map_err(|e| format!("park pose unreachable: {e}"))?;
+        let sim = Simulator::new(
+            model,
+            &cfg.sim,
+            Box::new(cfg.phantom.surface().clone()),
+            &q0,
+            cfg.actuation,
+            cfg.seed,
+        )
+        .map_err(|e| e.to_string())?;
+        let mut controller_cfg = cfg.controller.clone();
+        if controller_cfg.admittance.stiffness_estimate_n_per_m <= 0.0 {
+            controller_cfg.admittance.stiffness_estimate_n_per_m =
+                cfg.phantom.material().stiffness_n_per_m;
+        }
+        let mut controller = Controller::new(model.clone(), controller_cfg, cfg.actuation, &q0)
+            .map_err(|e: ControllerError| e.to_string())?;
+        controller.set_posture(&q0);
+
+        let (cmd_tx, cmd_rx) = sync_channel(1);
+        let (ack_tx, ack_rx) = sync_channel(1);
+        let event_capacity = cfg.frame_pool + 8;
+        let (ev_tx, ev_rx) = sync_channel(event_capacity);
+        let (free_tx, free_rx) = sync_channel(cfg.frame_pool);
+        let geometry = *UltrasoundRenderer::new(&cfg.phantom, cfg.ultrasound)?.geometry();
+        for _ in 0..cfg.frame_pool {
+            free_tx
+                .try_send(Frame::new(&geometry))
+                .map_err(|_| "frame pool".to_string())?;
+        }
+        let ring = Arc::new(TelemetryRing::new(cfg.telemetry_capacity));
+        let recorder_progress = Arc::new(AtomicU64::new(u64::MAX));
+        let running = Arc::new(AtomicBool::new(true));
+        let cycle = ServiceCycle {
+            controller,
+            io: crate::experiments::HardwareIo::new(model.nv()),
+            hold: park,
+            task: None,
+            commands: cmd_rx,
+            acks: ack_tx,
+            events: ev_tx,
+            pending_result: None,
+            frames_free: free_rx,
+            spare: Vec::with_capacity(cfg.frame_pool),
+            ring: ring.clone(),
+            recorder_progress: recorder_progress.clone(),
+            speed: cfg.speed,
+            seq: 0,
+            dropped: 0,
+            last_fault: 0,
+            last_update_us: 0.0,
+            last_tick: None,
+        };
+        let period = cfg.actuation.period_s();
+        let handle = rt::spawn(period, cfg.speed, u64::MAX, cfg.rt_priority, sim, cycle)
+            .map_err(|e| format!("cannot start the real-time thread: {e}"))?;
+        Ok(Self {
+            cfg,
+            commands: cmd_tx,
+            acks: Mutex::new(ack_rx),
+            events: Mutex::new(ev_rx),
+            frames_free: free_tx,
+            ring,
+            recorder_progress,
+            running,
+            thread: Mutex::new(Some(handle)),
+        })
+    }
+
+    pub fn config(&self) -> &ServiceConfig {
+        &self.cfg
+    }
+
+    /// The force the controller may command at most, N.
+    pub fn force_max_n(&self) -> f64 {
+        self.cfg.controller.force_max_n
+    }
+
+    fn send(&self, cmd: Command, timeout: Duration) -> Result<(), CommandError> {
+        if !self.running.load(Ordering::Acquire) {
+            return Err(CommandError::Stopped);
+        }
+        // One command in flight at a time, so that an ack answers the command just sent.
+        let acks = self.acks.lock().map_err(|_| CommandError::Stopped)?;
+        while acks.try_recv().is_ok() {}
+        self.commands
+            .send_timeout_compat(cmd, timeout)
+            .map_err(|e| match e {
+                SendError::Timeout => CommandError::Timeout(timeout),
+                SendError::Disconnected => CommandError::Stopped,
+            })?;
+        match acks.recv_timeout(timeout) {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(why)) => Err(CommandError::Refused(why)),
+            Err(RecvTimeoutError::Timeout) => Err(CommandError::Timeout(timeout)),
+            Err(RecvTimeoutError::Disconnected) => Err(CommandError::Stopped),
+        }
+    }
+
+    /// Builds a scan (on the caller's thread) and hands it to the loop, which starts it at its next
+    /// cycle if no scan is running.
+    pub fn start_scan(&self, req: ScanRequest, timeout: Duration) -> Result<(), CommandError> {
+        let task = ScanTask::new(&self.cfg, req).map_err(CommandError::Invalid)?;
+        self.send(Command::StartScan(Box::new(task)), timeout)
+    }
+
+    /// Aborts the running scan: the controller enters its safe state (force ramped to zero, probe
+    /// backed off along its axis). Acknowledged once the loop has applied it. Without a scan it is
+    /// refused.
+    pub fn abort(&self, timeout: Duration) -> Result<(), CommandError> {
+        self.send(Command::Abort, timeout)
+    }
+
+    /// A new reader of the telemetry, starting at the newest sample.
+    pub fn subscribe(&self) -> TelemetryCursor {
+        let head = self.ring.head.load(Ordering::Acquire);
+        TelemetryCursor {
+            ring: self.ring.clone(),
+            next: head.saturating_sub(1),
+            lost: 0,
+            progress: None,
+        }
+    }
+
+    /// The reader that records: at [`Speed::Max`] the loop waits for it rather than overwrite what
+    /// it has not read. Only one should exist; it starts at the newest sample.
+    pub fn recorder(&self) -> TelemetryCursor {
+        let mut c = self.subscribe();
+        self.recorder_progress.store(c.next, Ordering::Release);
+        c.progress = Some(self.recorder_progress.clone());
+        c
+    }
+
+    /// The next event, if any; never blocks.
+    pub fn next_event(&self) -> Option<ServiceEvent> {
+        let rx = self.events.lock().ok()?;
+        loop {
+            match rx.try_recv().ok()? {
+                Internal::Frame(f) => return Some(ServiceEvent::Frame(f)),
+                Internal::Finished(task) => {
+                    return Some(ServiceEvent::ScanFinished(task.into_result()))
+                }
+                Internal::Refused(task) => drop(task),
+            }
+        }
+    }
+
+    /// Waits up to `timeout` for the next event.
+    pub fn wait_event(&self, timeout: Duration) -> Option<ServiceEvent> {
+        let rx = self.events.lock().ok()?;
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            match rx.recv_timeout(left).ok()? {
+                Internal::Frame(f) => return Some(ServiceEvent::Frame(f)),
+                Internal::Finished(task) => {
+                    return Some(ServiceEvent::ScanFinished(task.into_result()))
+                }
+                Internal::Refused(task) => drop(task),
+            }
+        }
+    }
+
+    /// Gives a frame's buffer back to the pool.
+    pub fn recycle(&self, frame: Frame) {
+        let _ = self.frames_free.try_send(frame);
+    }
+
+    /// Stops the loop (the arm holds where it is) and returns its statistics.
+    pub fn shutdown(&self) -> Option<LoopStats> {
+        if self.running.swap(false, Ordering::AcqRel) {
+            let _ = self.commands.send(Command::Shutdown);
+        }
+        let handle = self.thread.lock().ok()?.take()?;
+        handle.join().ok().map(|(stats, _, _)| stats)
+    }
+}
+
+impl Drop for RobotService {
+    fn drop(&mut self) {
+        let _ = self.shutdown();
+    }
+}
+
+enum SendError {
+    Timeout,
+    Disconnected,
+}
+
+/// `SyncSender::send` with a deadline (std has none): retries `try_send` until it fits.
+trait SendTimeout<T> {
+    fn send_timeout_compat(&self, value: T, timeout: Duration) -> Result<(), SendError>;
+}
+
+impl<T> SendTimeout<T> for SyncSender<T> {
+    fn send_timeout_compat(&self, mut value: T, timeout: Duration) -> Result<(), SendError> {
+        let start = std::time::Instant::now();
+        loop {
+            match self.try_send(value) {
+                Ok(()) => return Ok(()),
+                Err(std::sync::mpsc::TrySendError::Disconnected(_)) => {
+                    return Err(SendError::Disconnected)
+                }
+                Err(std::sync::mpsc::TrySendError::Full(v)) => {
+                    if start.elapsed() >= timeout {
+                        return Err(SendError::Timeout);
+                    }
+                    value = v;
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+            }
+        }
+    }
+}
+
+const PARK_HEIGHT_M: f64 = 0.08;
+const ZERO_S: f64 = 0.3;
+const APPROACH_SPEED: f64 = 0.005;
+const APPROACH_TIMEOUT_S: f64 = 6.0;
+const TOUCH_N: f64 = 1.0;
+const RAMP_S: f64 = 0.8;
+const SETTLE_S: f64 = 1.5;
+const ROW_EVERY_S: f64 = 0.02;
+const TRANSIT_SPEED: f64 = 0.08;
+const LIFT_RAMP_S: f64 = 1.0;
+const LIFT_SPEED: f64 = 0.01;
+const LIFT_S: f64 = 3.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    /// Minimum-jerk move from `from` to `to` starting at `t0`, lasting `duration`.
+    Transit {
+        from: Isometry3<f64>,
+        to: Isometry3<f64>,
+        t0: f64,
+        duration: f64,
+        last: bool,
+    },
+    Zero {
+        t0: f64,
+    },
+    Approach {
+        t0: f64,
+    },
+    Settle {
+        t0: f64,
+    },
+    Sweep {
+        t0: f64,
+        s0: f64,
+    },
+    Lift {
+        t0: f64,
+    },
+}
+
+/// A scan, built off the real-time thread and run by it.
+struct ScanTask {
+    scan_id: i64,
+    guidance: Guidance,
+    phantom: Phantom,
+    renderer: UltrasoundRenderer,
+    detector: SpinousDetector,
+    frame: Frame,
+    frame_period: f64,
+    next_frame_t: f64,
+    frame_index: u32,
+    pending: Option<(f64, Isometry3<f64>, f64, f64, f64)>,
+    force_n: f64,
+    length_m: f64,
+    speed_m_per_s: f64,
+    profile: Option<GainSchedule>,
+    start_pose: Isometry3<f64>,
+    above_pose: Isometry3<f64>,
+    phase: Option<Phase>,
+    rows: Vec<ScanRow>,
+    frames: Vec<FrameRecord>,
+    faults: Vec<Fault>,
+    end: Option<ScanEnd>,
+    fault_t: Option<f64>,
+    last_moment: Vector3<f64>,
+    next_row_t: f64,
+    force_ref_n: f64,
+    progress: f64,
+}
+
+impl ScanTask {
+    fn new(cfg: &ServiceConfig, req: ScanRequest) -> Result<Self, String> {
+        let phantom = &cfg.phantom;
+        if !(3.0..=20.0).contains(&req.force_n) || !req.force_n.is_finite() {
+            return Err(format!(
+                "force setpoint {} N is outside [3, 20] N",
+                req.force_n
+            ));
+        }
+        if !(req.speed_m_per_s > 0.0 && req.speed_m_per_s <= 0.02) {
+            return Err(format!(
+                "speed {} m/s is outside (0, 0.02] m/s",
+                req.speed_m_per_s
+            ));
+        }
+        let spine = phantom.spine_length_m();
+        if !(0.0..spine).contains(&req.start_s_m) {
+            return Err(format!(
+                "start {} m is outside the phantom's {spine} m spine",
+                req.start_s_m
+            ));
+        }
+        let length_m = req.length_m.unwrap_or(spine - req.start_s_m);
+        if !(length_m > 0.0 && req.start_s_m + length_m <= spine + 1e-9) {
+            return Err(format!(
+                "scan length {length_m} m from {} m does not fit the phantom's {spine} m spine",
+                req.start_s_m
+            ));
+        }
+        if req.start_lateral_m.abs() > 0.03 || !req.start_lateral_m.is_finite() {
+            return Err(format!(
+                "start lateral offset {} m is outside ±0.03 m",
+                req.start_lateral_m
+            ));
+        }
+        let place = |press_m| {
+            phantom.probe_pose(&ProbePlacement {
+                s_m: req.start_s_m,
+                lateral_m: req.start_lateral_m,
+                press_m,
+                ..Default::default()
+            })
+        };
+        let start_pose = place(-0.005);
+        let above_pose = place(-PARK_HEIGHT_M);
+        let mut us_cfg = cfg.ultrasound;
+        us_cfg.seed = us_cfg
+            .seed
+            .wrapping_add(cfg.seed)
+            .wrapping_add(req.scan_id as u64);
+        let renderer = UltrasoundRenderer::new(phantom, us_cfg)?;
+        let detector = SpinousDetector::new(renderer.geometry(), cfg.detector)?;
+        let mut gcfg = cfg.guidance;
+        gcfg.confidence_threshold = detector.threshold();
+        gcfg.speed_m_per_s = req.speed_m_per_s;
+        gcfg.validate()?;
+        let guidance = Guidance::new(
+            gcfg,
+            start_pose.translation.vector,
+            phantom.nominal_rotation(),
+        );
+        // Capacity for the sweep and its margins (the loop never grows these).
+        let total_s = 60.0 + length_m / req.speed_m_per_s * 1.5;
+        let frame = Frame::new(renderer.geometry());
+        Ok(Self {
+            scan_id: req.scan_id,
+            guidance,
+            phantom: phantom.clone(),
+            frame_period: 1.0 / us_cfg.frame_rate_hz,
+            next_frame_t: f64::INFINITY,
+            frame_index: 0,
+            renderer,
+            detector,
+            frame,
+            pending: None,
+            force_n: req.force_n,
+            length_m,
+            speed_m_per_s: req.speed_m_per_s,
+            profile: req.profile,
+            start_pose,
+            above_pose,
+            phase: None,
+            rows: Vec::with_capacity((total_s / ROW_EVERY_S) as usize + 16),
+            frames: Vec::with_capacity((total_s * us_cfg.frame_rate_hz) as usize + 16),
+            faults: Vec::with_capacity(64),
+            end: None,
+            fault_t: None,
+            last_moment: Vector3::zeros(),
+            next_row_t: 0.0,
+            force_ref_n: 0.0,
+            progress: 0.0,
+        })
+    }
+
+    fn activity(&self) -> Activity {
+        match self.phase {
+            None | Some(Phase::Transit { .. }) => Activity::Transit,
+            Some(Phase::Zero { .. }) => Activity::Zeroing,
+            Some(Phase::Approach { .. }) => Activity::Approach,
+            Some(Phase::Settle { .. }) => Activity::Settle,
+            Some(Phase::Sweep { .. }) => Activity::Sweep,
+            Some(Phase::Lift { .. }) => Activity::Lift,
+        }
+    }
+
+    fn local_s(&self, p: &Vector3<f64>) -> f64 {
+        self.phantom.frame().to_local(p).y
+    }
+
+    fn eta_s(&self) -> f64 {
+        let sweep_left = (1.0 - self.progress) * self.length_m / self.speed_m_per_s;
+        match self.phase {
+            Some(Phase::Sweep { .. }) => sweep_left,
+            Some(Phase::Lift { .. }) => 0.0,
+            _ => sweep_left + SETTLE_S,
+        }
+    }
+
+    /// The simulated ultrasound machine: a frame every 1/10 s from where the probe really is.
+    /// Returns the frame to publish (from `pool`), if one was taken.
+    fn acquire(
+        &mut self,
+        t: f64,
+        truth: Option<&crate::hardware::Truth>,
+        pool: FramePool<'_>,
+        dropped: &mut u64,
+    ) -> Option<FrameMsg> {
+        if t + 1e-9 < self.next_frame_t {
+            return None;
+        }
+        self.next_frame_t += self.frame_period;
+        let truth = truth?;
+        let ft = self.renderer.render(
+            t,
+            &truth.probe_pose,
+            truth.contact_normal_force,
+            &mut self.frame,
+        );
+        let det = self.detector.detect(&self.frame);
+        let offset = self.detector.offset_m(&det);
+        let depth = self.detector.depth_m(&det);
+        self.pending = Some((t, truth.probe_pose, offset, depth, det.confidence));
+        let sweeping = matches!(self.phase, Some(Phase::Sweep { .. }));
+        if sweeping && self.frames.len() < self.frames.capacity() {
+            self.frames.push(FrameRecord {
+                t,
+                pose: truth.probe_pose,
+                detection: det,
+                true_offset_m: ft
+                    .process
+                    .filter(|p| p.visibility > 0.5)
+                    .map(|p| p.offset_m),
+            });
+        }
+        let index = self.frame_index;
+        self.frame_index += 1;
+        match pool.take() {
+            Some(mut buf) if buf.pixels.len() == self.frame.pixels.len() => {
+                buf.t = t;
+                buf.pose = self.frame.pose;
+                buf.width = self.frame.width;
+                buf.height = self.frame.height;
+                buf.pixels.copy_from_slice(&self.frame.pixels);
+                Some(FrameMsg {
+                    scan_id: self.scan_id,
+                    index,
+                    frame: buf,
+                    detection: det,
+                    offset_m: offset,
+                    depth_m: depth,
+                    confident: det.is_confident(self.detector.threshold()),
+                })
+            }
+            _ => {
+                *dropped += 1;
+                None
+            }
+        }
+    }
+
+    /// This tick's reference; sets `end` when the scan is over.
+    fn reference(
+        &mut self,
+        t: f64,
+        pose: &Isometry3<f64>,
+        measured_force: f64,
+        controller: &Controller,
+    ) -> Reference {
+        if let Some((t_frame, fpose, offset, depth, confidence)) = self.pending.take() {
+            if matches!(self.phase, Some(Phase::Settle { .. } | Phase::Sweep { .. })) {
+                self.guidance
+                    .on_detection(t_frame, &fpose, offset, depth, confidence);
+            }
+        }
+        let here = pose.translation.vector;
+        let phase = match self.phase {
+            None => {
+                let d = transit_duration(pose, &self.above_pose);
+                Phase::Transit {
+                    from: *pose,
+                    to: self.above_pose,
+                    t0: t,
+                    duration: d,
+                    last: false,
+                }
+            }
+            Some(p) => p,
+        };
+        let next = match phase {
+            Phase::Transit {
+                to,
+                t0,
+                duration,
+                last,
+                ..
+            } if t - t0 >= duration => {
+                if last {
+                    Phase::Zero { t0: t }
+                } else {
+                    Phase::Transit {
+                        from: to,
+                        to: self.start_pose,
+                        t0: t,
+                        duration: transit_duration(&to, &self.start_pose),
+                        last: true,
+                    }
+                }
+            }
+            Phase::Zero { t0 } if t - t0 >= ZERO_S => Phase::Approach { t0: t },
+            Phase::Approach { t0 } => {
+                if measured_force > TOUCH_N {
+                    self.guidance.position = here;
+                    self.next_frame_t = t;
+                    Phase::Settle { t0: t }
+                } else if t - t0 > APPROACH_TIMEOUT_S {
+                    self.end = Some(ScanEnd::NoContact);
+                    Phase::Lift { t0: t }
+                } else {
+                    phase
+                }
+            }
+            Phase::Settle { t0 } if t - t0 >= SETTLE_S => Phase::Sweep {
+                t0: t,
+                s0: self.local_s(&here),
+            },
+            Phase::Sweep { s0, .. } if self.local_s(&here) - s0 >= self.length_m => {
+                self.progress = 1.0;
+                Phase::Lift { t0: t }
+            }
+            Phase::Lift { t0 } if t - t0 >= LIFT_RAMP_S + LIFT_S => {
+                if self.end.is_none() {
+                    self.end = Some(ScanEnd::Completed);
+                }
+                phase
+            }
+            p => p,
+        };
+        self.phase = Some(next);
+        let sweeping = matches!(next, Phase::Sweep { .. });
+        if let Phase::Sweep { s0, .. } = next {
+            self.progress = ((self.local_s(&here) - s0) / self.length_m).clamp(0.0, 1.0);
+        }
+        let in_contact = matches!(next, Phase::Settle { .. } | Phase::Sweep { .. });
+        if in_contact {
+            self.guidance
+                .step(controller.period_s(), &here, &self.last_moment, sweeping);
+        }
+        let mut r = Reference::hold(&self.start_pose);
+        self.force_ref_n = 0.0;
+        match next {
+            Phase::Transit {
+                from,
+                to,
+                t0,
+                duration,
+                ..
+            } => {
+                min_jerk(&from, &to, t - t0, duration, &mut r);
+                // The probe axis is velocity-controlled out of contact: feed the path's velocity
+                // along it, and correct the position error along it.
+                let z = pose.rotation * Vector3::z();
+                let speed = z.dot(&r.velocity) + 5.0 * z.dot(&(r.position - here));
+                r.normal = NormalReference::Velocity {
+                    speed_m_per_s: speed,
+                };
+            }
+            Phase::Zero { .. } => r.zero_sensor = true,
+            Phase::Approach { .. } => {
+                r.normal = NormalReference::Velocity {
+                    speed_m_per_s: APPROACH_SPEED,
+                }
+            }
+            Phase::Settle { t0 } => {
+                let s = ((t - t0) / RAMP_S).clamp(0.0, 1.0);
+                let blend = s * s * (3.0 - 2.0 * s);
+                let rate = if s < 1.0 {
+                    (self.force_n - TOUCH_N) * 6.0 * s * (1.0 - s) / RAMP_S
+                } else {
+                    0.0
+                };
+                self.force_ref_n = TOUCH_N + (self.force_n - TOUCH_N) * blend;
+                r.normal = NormalReference::Force {
+                    force_n: self.force_ref_n,
+                    rate_n_per_s: rate,
+                };
+            }
+            Phase::Sweep { .. } => {
+                self.force_ref_n = self.force_n;
+                r.normal = NormalReference::Force {
+                    force_n: self.force_n,
+                    rate_n_per_s: 0.0,
+                };
+            }
+            Phase::Lift { t0 } => {
+                let e = t - t0;
+                r.position = self.guidance.position;
+                r.rotation = self.guidance.rotation;
+                if e < LIFT_RAMP_S && self.end.is_none() {
+                    let s = e / LIFT_RAMP_S;
+                    self.force_ref_n = self.force_n + (TOUCH_N - self.force_n) * s;
+                    r.normal = NormalReference::Force {
+                        force_n: self.force_ref_n,
+                        rate_n_per_s: (TOUCH_N - self.force_n) / LIFT_RAMP_S,
+                    };
+                } else {
+                    r.normal = NormalReference::Velocity {
+                        speed_m_per_s: -LIFT_SPEED,
+                    };
+                }
+            }
+        }
+        if in_contact {
+            r.position = self.guidance.position;
+            r.velocity = self.guidance.velocity;
+            r.rotation = self.guidance.rotation;
+            r.angular_velocity = self.guidance.angular_velocity;
+        }
+        if let (Some(profile), true) = (&self.profile, sweeping) {
+            let r_e = pose.rotation.to_rotation_matrix().into_inner();
+            r.gains = Some(profile.reference_gains(ScheduleInput::Progress(self.progress), &r_e));
+        }
+        r
+    }
+
+    fn record_row(
+        &mut self,
+        t: f64,
+        truth: Option<&crate::hardware::Truth>,
+        measured: f64,
+        reference: &Reference,
+    ) {
+        let (Some(Phase::Sweep { t0, .. }), Some(truth)) = (self.phase, truth) else {
+            return;
+        };
+        if t < self.next_row_t || self.rows.len() >= self.rows.capacity() {
+            return;
+        }
+        self.next_row_t = t + ROW_EVERY_S;
+        let p = truth.probe_pose.translation.vector;
+        let l = self.phantom.frame().to_local(&p);
+        let line_r = self.phantom.lateral_offset_m(l.y);
+        self.rows.push(ScanRow {
+            t: t - t0,
+            force_true_n: truth.contact_normal_force,
+            force_measured_n: measured,
+            force_ref_n: self.force_n,
+            position: p,
+            position_ref: reference.position,
+            s_m: l.y,
+            lateral_error_m: l.x - line_r,
+            line_r_m: line_r,
+            probe_r_m: l.x,
+            offset_filtered_m: self.guidance.offset_m(),
+            locked: self.guidance.locked(),
+        });
+    }
+
+    fn into_result(self: Box<Self>) -> Box<ScanResult> {
+        let force = ErrorFigures::of(self.rows.iter().map(|r| r.force_true_n - r.force_ref_n));
+        let lateral_mm = ErrorFigures::of(self.rows.iter().map(|r| r.lateral_error_m * 1000.0));
+        let me = *self;
+        Box::new(ScanResult {
+            scan_id: me.scan_id,
+            end: me.end.unwrap_or(ScanEnd::Aborted),
+            force_setpoint_n: me.force_n,
+            duration_s: me.rows.last().map_or(0.0, |r| r.t),
+            rows: me.rows,
+            frames: me.frames,
+            faults: me.faults,
+            force,
+            lateral_mm,
+        })
+    }
+}
+
+/// Duration of a minimum-jerk move: peak speed `TRANSIT_SPEED` (1.875 × mean), at least 1 s, and
+/// at most 0.5 rad/s of peak rotation rate.
+fn transit_duration(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
+    let d = (b.translation.vector - a.translation.vector).norm();
+    let ang = (a.rotation.inverse() * b.rotation).angle();
+    (1.875 * d / TRANSIT_SPEED).max(1.875 * ang / 0.5).max(1.0)
+}
+
+/// Fills `r`'s pose, velocity and acceleration along a minimum-jerk move (straight line, slerp).
+fn min_jerk(a: &Isometry3<f64>, b: &Isometry3<f64>, t: f64, duration: f64, r: &mut Reference) {
+    let x = (t / duration).clamp(0.0, 1.0);
+    let s = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x);
+    let (sd, sdd) = if t < duration {
+        (
+            30.0 * x * x * (1.0 - x) * (1.0 - x) / duration,
+            60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (duration * duration),
+        )
+    } else {
+        (0.0, 0.0)
+    };
+    let dp = b.translation.vector - a.translation.vector;
+    r.position = a.translation.vector + dp * s;
+    r.velocity = dp * sd;
+    r.acceleration = dp * sdd;
+    let rel: UnitQuaternion<f64> = a.rotation.inverse() * b.rotation;
+    let axis_angle = rel.scaled_axis();
+    let q = a.rotation * UnitQuaternion::from_scaled_axis(axis_angle * s);
+    r.rotation = q.to_rotation_matrix().into_inner();
+    let w = a.rotation * axis_angle;
+    r.angular_velocity = w * sd;
+    r.angular_acceleration = w * sdd;
+}
+
+struct ServiceCycle {
+    controller: Controller,
+    io: crate::experiments::HardwareIo,
+    /// Where the probe is held between scans.
+    hold: Isometry3<f64>,
+    task: Option<Box<ScanTask>>,
+    commands: Receiver<Command>,
+    acks: SyncSender<Ack>,
+    events: SyncSender<Internal>,
+    /// A finished scan waiting for room in the event channel.
+    pending_result: Option<Box<ScanTask>>,
+    frames_free: Receiver<Frame>,
+    /// Frame buffers that could not be published (capacity reserved: pushing never allocates).
+    spare: Vec<Frame>,
+    ring: Arc<TelemetryRing>,
+    recorder_progress: Arc<AtomicU64>,
+    speed: Speed,
+    seq: u64,
+    dropped: u64,
+    last_fault: u16,
+    last_update_us: f64,
+    last_tick: Option<crate::controller::TickReport>,
+}
+
+impl ServiceCycle {
+    /// At a simulated clock, waits for the recorder instead of overwriting what it has not read
+    /// and for frame buffers instead of dropping frames. Never called in real time.
+    fn pace(&self) {
+        if self.speed != Speed::Max {
+            return;
+        }
+        let half = self.ring.slots.len() as u64 / 2;
+        for _ in 0..20_000 {
+            let read = self.recorder_progress.load(Ordering::Acquire);
+            if read == u64::MAX || self.seq.saturating_sub(read) < half {
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+
+    fn handle_command(&mut self, t: f64) -> Flow {
+        let cmd = match self.commands.try_recv() {
+            Ok(c) => c,
+            Err(TryRecvError::Empty) => return Flow::Continue,
+            Err(TryRecvError::Disconnected) => return Flow::Stop,
+        };
+        match cmd {
+            Command::StartScan(task) => {
+                if self.task.is_some() {
+                    let _ = self.acks.try_send(Err("a scan is running"));
+                    // Hand the refused task back to be freed off this thread.
+                    self.return_task(task);
+                } else if self.pending_result.is_some() {
+                    let _ = self
+                        .acks
+                        .try_send(Err("the last scan's records are not collected"));
+                    self.return_task(task);
+                } else {
+                    if self.controller.in_safe_state() {
+                        // The previous scan ended in the safe state with the probe backed off;
+                        // a new scan starts from there.
+                        self.controller.clear_safe_state();
+                    }
+                    self.task = Some(task);
+                    let _ = self.acks.try_send(Ok(()));
+                }
+            }
+            Command::Abort => match self.task.as_mut() {
+                Some(task) => {
+                    let f = self
+                        .controller
+                        .enter_safe_state(t, Fault::External { code: ABORT_CODE });
+                    if task.end.is_none() {
+                        task.end = Some(ScanEnd::Aborted);
+                    }
+                    if task.faults.len() < task.faults.capacity() {
+                        task.faults.push(f);
+                    }
+                    self.last_fault = ABORT_CODE;
+                    let _ = self.acks.try_send(Ok(()));
+                }
+                None => {
+                    let _ = self.acks.try_send(Err("no scan is running"));
+                }
+            },
+            Command::Shutdown => {
+                let _ = self.acks.try_send(Ok(()));
+                return Flow::Stop;
+            }
+        }
+        Flow::Continue
+    }
+
+    fn return_task(&mut self, task: Box<ScanTask>) {
+        // The event channel has room for this in practice (the caller waits for the ack before it
+        // can send another); if not, the task is freed here, which is the one case the loop frees.
+        let _ = self.events.try_send(Internal::Refused(task));
+    }
+
+    fn finish_scan(&mut self) {
+        if let Some(task) = self.task.take() {
+            self.hold = self.controller_pose();
+            self.pending_result = Some(task);
+        }
+    }
+
+    fn controller_pose(&self) -> Isometry3<f64> {
+        self.last_tick.map_or(self.hold, |r| r.probe_pose)
+    }
+
+    fn flush_events(&mut self) {
+        if let Some(task) = self.pending_result.take() {
+            match self.events.try_send(Internal::Finished(task)) {
+                Ok(()) => {}
+                Err(std::sync::mpsc::TrySendError::Full(Internal::Finished(task))) => {
+                    self.pending_result = Some(task)
+                }
+                Err(_) => {}
+            }
+        }
+    }
+}
+
+impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
+    fn read(&mut self, t: f64, hw: &mut H) {
+        self.pace();
+        self.io.read(t, hw);
+        let truth = self.io.truth;
+        if let Some(task) = self.task.as_mut() {
+            let wait = self.speed == Speed::Max;
+            let source = FramePool {
+                free: &self.frames_free,
+                spare: &mut self.spare,
+                wait,
+            };
+            if let Some(msg) = task.acquire(t, truth.as_ref(), source, &mut self.dropped) {
+                if let Err(e) = self.events.try_send(Internal::Frame(msg)) {
+                    // The server is behind: the frame is dropped but its buffer is kept.
+                    self.dropped += 1;
+                    let (std::sync::mpsc::TrySendError::Full(back)
+                    | std::sync::mpsc::TrySendError::Disconnected(back)) = e;
+                    if let Internal::Frame(m) = back {
+                        if self.spare.len() < self.spare.capacity() {
+                            self.spare.push(m.frame);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn update(&mut self, t: f64) -> Flow {
+        if self.handle_command(t) == Flow::Stop {
+            return Flow::Stop;
+        }
+        self.flush_events();
+        let mut faults_sink = Vec::new();
+        let faults: &mut Vec<Fault> = match self.task.as_mut() {
+            Some(task) => &mut task.faults,
+            None => &mut faults_sink,
+        };
+        self.io.apply_fault(&mut self.controller, t, faults);
+        let pose = self.controller_pose();
+        let measured = self.last_tick.map_or(0.0, |r| r.measured_force_n);
+        let reference = match self.task.as_mut() {
+            Some(task) => task.reference(t, &pose, measured, &self.controller),
+            None => Reference::hold(&self.hold),
+        };
+        let u0 = std::time::Instant::now();
+        let report = self.controller.tick(
+            t,
+            &self.io.arm,
+            &self.io.ft,
+            &reference,
+            &mut self.io.command,
+        );
+        self.last_update_us = u0.elapsed().as_secs_f64() * 1e6;
+        self.last_tick = Some(report);
+        if let Some(f) = report.fault {
+            self.last_fault = fault_code(&f);
+        }
+        let truth = self.io.truth;
+        let mut done = false;
+        if let Some(task) = self.task.as_mut() {
+            if let Some(f) = report.fault {
+                if task.faults.len() < task.faults.capacity() {
+                    task.faults.push(f);
+                }
+                if task.end.is_none() {
+                    task.end = Some(ScanEnd::Faulted { fault: f });
+                }
+            }
+            task.last_moment = self.controller.contact_moment();
+            task.record_row(t, truth.as_ref(), report.measured_force_n, &reference);
+            if report.mode == Mode::Safe {
+                if task.end.is_none() {
+                    task.end = Some(ScanEnd::Aborted);
+                }
+                done = crate::experiments::safe_state_done(&self.controller, t, &mut task.fault_t);
+            } else if task.end.is_some() && matches!(task.phase, Some(Phase::Lift { .. })) {
+                // Completed or no contact, and the lift has run its course.
+                done = match task.phase {
+                    Some(Phase::Lift { t0 }) => t - t0 >= LIFT_RAMP_S + LIFT_S,
+                    _ => false,
+                };
+            }
+        }
+        self.publish(t, &report);
+        if done {
+            self.finish_scan();
+        }
+        Flow::Continue
+    }
+
+    fn write(&mut self, t: f64, hw: &mut H) {
+        self.io.write(t, hw);
+    }
+}
+
+impl ServiceCycle {
+    fn publish(&mut self, t: f64, report: &crate::controller::TickReport) {
+        let pose = report.probe_pose;
+        let q = pose.rotation;
+        let mut qa = [0.0; 6];
+        for (i, v) in self.io.arm.q().iter().take(6).enumerate() {
+            qa[i] = *v;
+        }
+        let (scan_id, activity, progress, eta, offset) = match self.task.as_ref() {
+            Some(task) => (
+                Some(task.scan_id),
+                if report.mode == Mode::Safe {
+                    Activity::Safe
+                } else {
+                    task.activity()
+                },
+                task.progress,
+                task.eta_s(),
+                task.guidance.offset_m(),
+            ),
+            None => (
+                None,
+                if report.mode == Mode::Safe {
+                    Activity::Safe
+                } else {
+                    Activity::Idle
+                },
+                0.0,
+                0.0,
+                0.0,
+            ),
+        };
+        let force_ref = self.task.as_ref().map_or(0.0, |task| task.force_ref_n);
+        let sample = Sample {
+            seq: self.seq,
+            t,
+            scan_id,
+            activity,
+            fault_code: self.last_fault,
+            q: qa,
+            position: pose.translation.vector.into(),
+            quaternion: [q.w, q.i, q.j, q.k],
+            force_measured_n: report.measured_force_n,
+            force_ref_n: force_ref,
+            force_true_n: self.io.truth.map_or(f64::NAN, |tr| tr.contact_normal_force),
+            lateral_offset_m: offset,
+            progress,
+            eta_s: eta,
+            update_us: self.last_update_us,
+            dropped: self.dropped,
+        };
+        self.ring.push(&sample);
+        self.seq += 1;
+    }
+}
+
+/// Where a frame's buffer comes from: the pool, or a buffer kept back from an earlier drop. At a
+/// simulated clock the loop waits for the server to give one back rather than drop the frame.
+struct FramePool<'a> {
+    free: &'a Receiver<Frame>,
+    spare: &'a mut Vec<Frame>,
+    wait: bool,
+}
+
+impl FramePool<'_> {
+    fn take(self) -> Option<Frame> {
+        if let Some(f) = self.spare.pop() {
+            return Some(f);
+        }
+        if self.wait {
+            self.free.recv_timeout(Duration::from_secs(2)).ok()
+        } else {
+            self.free.try_recv().ok()
+        }
+    }
+}

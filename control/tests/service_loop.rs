@@ -1,0 +1,246 @@
+//! The robot service end to end on the embedded simulator at a simulated clock: a scan started
+//! through the handle transits, touches, sweeps and lifts; telemetry and frames come out; an abort
+//! is acknowledged and ends the scan in the safe state; bad requests and a second scan are refused.
+
+use control::controller::Fault;
+use control::hardware::Actuation;
+use control::model::RobotModel;
+use control::phantom::Phantom;
+use control::rt::Speed;
+use control::service::{
+    Activity, CommandError, RobotService, ScanEnd, ScanRequest, ScanResult, ServiceConfig,
+    ServiceEvent, ABORT_CODE,
+};
+use std::time::{Duration, Instant};
+
+const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+
+fn service(actuation: Actuation) -> RobotService {
+    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).unwrap();
+    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).unwrap();
+    let mut cfg = ServiceConfig::new(model, phantom, actuation);
+    cfg.speed = Speed::Max;
+    RobotService::start(cfg).unwrap()
+}
+
+const ACK: Duration = Duration::from_secs(5);
+
+/// Drains events and telemetry until the scan ends (or `deadline`), recycling frames. Calls
+/// `on_sample` for every telemetry sample read.
+fn run_until_finished(
+    svc: &RobotService,
+    rec: &mut control::service::TelemetryCursor,
+    deadline: Duration,
+    mut on_sample: impl FnMut(&control::service::Sample) -> bool,
+) -> (Box<ScanResult>, usize, Vec<control::service::Sample>) {
+    let start = Instant::now();
+    let mut frames = 0usize;
+    let mut samples = Vec::new();
+    let mut last = None;
+    loop {
+        assert!(
+            start.elapsed() < deadline,
+            "the scan did not finish in {deadline:?}; last sample {last:?}"
+        );
+        while let Some(s) = rec.next() {
+            last = Some(s);
+            if on_sample(&s) {
+                samples.push(s);
+            }
+        }
+        match svc.wait_event(Duration::from_millis(5)) {
+            Some(ServiceEvent::Frame(f)) => {
+                assert_eq!(f.frame.pixels.len(), f.frame.width * f.frame.height);
+                frames += 1;
+                svc.recycle(f.frame);
+            }
+            Some(ServiceEvent::ScanFinished(r)) => {
+                while let Some(s) = rec.next() {
+                    if on_sample(&s) {
+                        samples.push(s);
+                    }
+                }
+                assert_eq!(
+                    rec.lost(),
+                    0,
+                    "the recorder lost samples at a simulated clock"
+                );
+                return (r, frames, samples);
+            }
+            None => {}
+        }
+    }
+}
+
+#[test]
+fn a_scan_runs_through_the_service_and_reports() {
+    let svc = service(Actuation::Servo);
+    let mut req = ScanRequest::new(7, 10.0);
+    req.length_m = Some(0.06);
+    req.speed_m_per_s = 0.006;
+    let mut rec = svc.recorder();
+    svc.start_scan(req.clone(), ACK).unwrap();
+    // A second scan while one runs is refused, and nothing of it runs.
+    let mut other = req.clone();
+    other.scan_id = 8;
+    assert_eq!(
+        svc.start_scan(other, ACK),
+        Err(CommandError::Refused("a scan is running"))
+    );
+    let mut seen = Vec::new();
+    let (r, frames, samples) = run_until_finished(&svc, &mut rec, Duration::from_secs(40), |s| {
+        if seen.last() != Some(&s.activity) {
+            seen.push(s.activity);
+        }
+        true
+    });
+    assert_eq!(r.scan_id, 7);
+    assert_eq!(r.end, ScanEnd::Completed, "faults {:?}", r.faults);
+    // Idle before the scan is picked up and after it ends (when the event is read after an idle
+    // tick), never in between.
+    let first = seen.iter().position(|a| *a != Activity::Idle).unwrap();
+    let end = seen.iter().rposition(|a| *a != Activity::Idle).unwrap();
+    assert_eq!(
+        seen[first..=end],
+        [
+            Activity::Transit,
+            Activity::Zeroing,
+            Activity::Approach,
+            Activity::Settle,
+            Activity::Sweep,
+            Activity::Lift
+        ],
+        "activities in order"
+    );
+    // 6 cm at 6 mm/s: 10 s of sweep, rows at 50 Hz.
+    assert!(
+        (r.duration_s - 10.0).abs() < 0.5,
+        "sweep {} s",
+        r.duration_s
+    );
+    assert!(r.rows.len() > 450, "{} rows", r.rows.len());
+    assert!(
+        r.force.rms < 0.4 && r.force.max_abs < 1.5,
+        "force {:?}",
+        r.force
+    );
+    assert!(r.lateral_mm.max_abs < 6.0, "lateral {:?}", r.lateral_mm);
+    // Frames at 10 fps from touch to the end of the lift (≈ 1.5 + 10 + 4 s).
+    assert!(frames > 130, "{frames} frames");
+    assert!(r.frames.len() > 95, "{} sweep frames", r.frames.len());
+    // Telemetry: every tick, in order, tagged with the scan while it ran, progress reaching 1.
+    assert!(samples.windows(2).all(|w| w[1].seq == w[0].seq + 1));
+    let sweep: Vec<_> = samples
+        .iter()
+        .filter(|s| s.activity == Activity::Sweep)
+        .collect();
+    assert!(sweep.iter().all(|s| s.scan_id == Some(7)));
+    assert!(sweep.iter().any(|s| s.progress > 0.98));
+    let in_sweep_err = sweep
+        .iter()
+        .map(|s| (s.force_true_n - 10.0).abs())
+        .fold(0.0f64, f64::max);
+    assert!(
+        in_sweep_err < 1.5,
+        "true force off by {in_sweep_err} N in the sweep"
+    );
+    // Back to idle, holding, and ready for the next scan.
+    let mut cur = svc.subscribe();
+    std::thread::sleep(Duration::from_millis(50));
+    let last = cur.latest().expect("telemetry continues");
+    assert_eq!(last.activity, Activity::Idle);
+    assert_eq!(last.scan_id, None);
+    assert!(
+        last.force_true_n < 0.01,
+        "probe off the back: {} N",
+        last.force_true_n
+    );
+    let stats = svc.shutdown().unwrap();
+    assert!(stats.ticks > 5000);
+}
+
+#[test]
+fn an_abort_backs_off_and_ends_the_scan() {
+    let svc = service(Actuation::Torque);
+    let mut req = ScanRequest::new(3, 12.0);
+    req.length_m = Some(0.2);
+    let mut rec = svc.recorder();
+    svc.start_scan(req, ACK).unwrap();
+    let mut aborted_at: Option<f64> = None;
+    let mut peak_after = 0.0f64;
+    let mut max_force_after_2s = 0.0f64;
+    let (r, _, samples) = run_until_finished(&svc, &mut rec, Duration::from_secs(40), |s| {
+        if aborted_at.is_none() && s.activity == Activity::Sweep && s.progress > 0.05 {
+            svc.abort(ACK).unwrap();
+            aborted_at = Some(s.t);
+        }
+        if let Some(t0) = aborted_at {
+            peak_after = peak_after.max(s.force_true_n);
+            if s.t > t0 + 2.0 {
+                max_force_after_2s = max_force_after_2s.max(s.force_true_n);
+            }
+        }
+        true
+    });
+    assert!(aborted_at.is_some(), "the sweep was reached");
+    assert_eq!(r.end, ScanEnd::Aborted);
+    assert!(
+        r.faults.contains(&Fault::External { code: ABORT_CODE }),
+        "{:?}",
+        r.faults
+    );
+    assert!(samples
+        .iter()
+        .any(|s| s.activity == Activity::Safe && s.fault_code == ABORT_CODE));
+    assert!(
+        peak_after < 14.0,
+        "force after the abort peaked at {peak_after} N"
+    );
+    assert!(
+        max_force_after_2s < 0.05,
+        "still pressing {max_force_after_2s} N 2 s after the abort"
+    );
+    // Nothing to abort now.
+    assert_eq!(
+        svc.abort(ACK),
+        Err(CommandError::Refused("no scan is running"))
+    );
+    // And a new scan may start from the safe hold.
+    let mut again = ScanRequest::new(4, 10.0);
+    again.length_m = Some(0.02);
+    svc.start_scan(again, ACK).unwrap();
+    let (r2, _, _) = run_until_finished(&svc, &mut rec, Duration::from_secs(40), |_| false);
+    assert_eq!(r2.scan_id, 4);
+    assert_eq!(r2.end, ScanEnd::Completed, "faults {:?}", r2.faults);
+}
+
+#[test]
+fn bad_requests_are_refused_before_anything_moves() {
+    let svc = service(Actuation::Servo);
+    for (req, what) in [
+        (ScanRequest::new(1, 25.0), "force setpoint"),
+        (ScanRequest::new(1, f64::NAN), "force setpoint"),
+        (
+            ScanRequest {
+                speed_m_per_s: 0.5,
+                ..ScanRequest::new(1, 10.0)
+            },
+            "speed",
+        ),
+        (
+            ScanRequest {
+                length_m: Some(0.9),
+                ..ScanRequest::new(1, 10.0)
+            },
+            "scan length",
+        ),
+    ] {
+        match svc.start_scan(req, ACK) {
+            Err(CommandError::Invalid(msg)) => assert!(msg.contains(what), "{msg}"),
+            other => panic!("expected Invalid({what}), got {other:?}"),
+        }
+    }
+    let mut cur = svc.subscribe();
+    std::thread::sleep(Duration::from_millis(20));
+    assert_eq!(cur.latest().unwrap().activity, Activity::Idle);
+}
