@@ -1,0 +1,1124 @@
+//! The HTTP API, handler by handler, on a fresh database per test (`#[sqlx::test]`) through
+//! `app(state).oneshot(..)`. The robot here is `Offline` (every command refused): these tests cover
+//! authentication, roles, validation and the state machine's refusals, which never reach a robot;
+//! whole scans on the real control thread are in `server_scan.rs`.
+use axum::body::Body;
+use axum::http::{header, Method, Request, StatusCode};
+use http_body_util::BodyExt;
+use serde_json::{json, Value};
+use spinesweep_server::config::ServerConfig;
+use spinesweep_server::robot::Offline;
+use spinesweep_server::{app, AppState};
+use sqlx::SqlitePool;
+use std::sync::Arc;
+use tower::ServiceExt;
+
+fn state(pool: SqlitePool) -> AppState {
+    let cfg = ServerConfig {
+        data_dir: std::env::temp_dir().join("spinesweep-api-test"),
+        web_dir: std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web")),
+        ..ServerConfig::default()
+    };
+    AppState::new(pool, cfg, Arc::new(Offline))
+}
+
+enum Auth<'a> {
+    None,
+    Cookie(&'a str),
+    Bearer(&'a str),
+}
+
+struct Reply {
+    status: StatusCode,
+    body: Value,
+    set_cookie: Option<String>,
+    text: String,
+}
+
+async fn call(
+    s: &AppState,
+    method: Method,
+    uri: &str,
+    auth: Auth<'_>,
+    body: Option<Value>,
+) -> Reply {
+    let mut req = Request::builder().method(method).uri(uri);
+    match auth {
+        Auth::None => {}
+        Auth::Cookie(c) => req = req.header(header::COOKIE, c),
+        Auth::Bearer(k) => req = req.header(header::AUTHORIZATION, format!("Bearer {k}")),
+    }
+    let req = match body {
+        Some(b) => req
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(Body::from(b.to_string())),
+        None => req.body(Body::empty()),
+    }
+    .expect("request");
+    let resp = app(s.clone()).oneshot(req).await.expect("response");
+    let status = resp.status();
+    let set_cookie = resp
+        .headers()
+        .get(header::SET_COOKIE)
+        .map(|v| v.to_str().expect("ascii").to_string());
+    let bytes = resp.into_body().collect().await.expect("body").to_bytes();
+    let text = String::from_utf8_lossy(&bytes).to_string();
+    let body = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+    Reply {
+        status,
+        body,
+        set_cookie,
+        text,
+    }
+}
+
+fn cookie_of(r: &Reply) -> String {
+    let c = r.set_cookie.as_deref().expect("a Set-Cookie");
+    c.split(';').next().expect("name=value").to_string()
+}
+
+/// Runs the first-run setup; returns the admin's session cookie.
+async fn admin(s: &AppState) -> String {
+    let token = s
+        .issue_setup_token()
+        .await
+        .expect("token")
+        .expect("no users yet");
+    let r = call(
+        s,
+        Method::POST,
+        "/api/v1/setup",
+        Auth::None,
+        Some(json!({"token": token, "name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    cookie_of(&r)
+}
+
+/// Creates an operator through the API and logs in; returns the cookie.
+async fn operator(s: &AppState, admin: &str) -> String {
+    let r = call(
+        s,
+        Method::POST,
+        "/api/v1/users",
+        Auth::Cookie(admin),
+        Some(json!({"name": "olga", "role": "operator", "password": "operator password"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let r = call(
+        s,
+        Method::POST,
+        "/api/v1/session",
+        Auth::None,
+        Some(json!({"name": "olga", "password": "operator password"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    cookie_of(&r)
+}
+
+fn patient_body(pseudonym: &str, height_cm: f64, weight_kg: f64) -> Value {
+    json!({"pseudonym": pseudonym, "name": "Jo Test", "date_of_birth": "2008-02-29", "sex": "female",
+           "height_cm": height_cm, "weight_kg": weight_kg})
+}
+
+async fn new_patient(s: &AppState, cookie: &str, pseudonym: &str, h: f64, w: f64) -> i64 {
+    let r = call(
+        s,
+        Method::POST,
+        "/api/v1/patients",
+        Auth::Cookie(cookie),
+        Some(patient_body(pseudonym, h, w)),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    r.body["id"].as_i64().expect("id")
+}
+
+fn assert_error(r: &Reply, status: StatusCode, code: &str) {
+    assert_eq!(r.status, status, "{}", r.text);
+    assert_eq!(r.body["error"]["code"], code, "{}", r.text);
+    assert!(r.body["error"]["message"].is_string(), "{}", r.text);
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn the_setup_token_creates_the_admin_once(pool: SqlitePool) {
+    let s = state(pool);
+    let r = call(&s, Method::GET, "/api/v1/setup", Auth::None, None).await;
+    assert_eq!(r.body["pending"], false, "no token issued yet");
+    let token = s.issue_setup_token().await.expect("ok").expect("token");
+    assert_eq!(token.len(), 64);
+    let r = call(&s, Method::GET, "/api/v1/setup", Auth::None, None).await;
+    assert_eq!(r.body["pending"], true);
+
+    // Validation comes before the token is used up, naming each field.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/setup",
+        Auth::None,
+        Some(json!({"token": token, "name": "a b", "password": "short"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    assert!(r.body["error"]["fields"]["name"].is_string(), "{}", r.text);
+    assert!(
+        r.body["error"]["fields"]["password"].is_string(),
+        "{}",
+        r.text
+    );
+
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/setup",
+        Auth::None,
+        Some(json!({"token": "0".repeat(64), "name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::FORBIDDEN, "forbidden");
+
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/setup",
+        Auth::None,
+        Some(json!({"token": token, "name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.body["role"], "admin");
+    let set = r.set_cookie.clone().expect("cookie");
+    assert!(
+        set.contains("HttpOnly") && set.contains("SameSite=Strict"),
+        "{set}"
+    );
+    let cookie = cookie_of(&r);
+    let me = call(
+        &s,
+        Method::GET,
+        "/api/v1/session",
+        Auth::Cookie(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(me.body["name"], "ada");
+
+    // Used once: the same token again is a conflict, and no new token is issued.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/setup",
+        Auth::None,
+        Some(json!({"token": token, "name": "eve", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    assert!(s.issue_setup_token().await.expect("ok").is_none());
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM users")
+        .fetch_one(&s.db)
+        .await
+        .expect("count");
+    assert_eq!(n, 1);
+    let hash: String = sqlx::query_scalar("SELECT password_hash FROM users")
+        .fetch_one(&s.db)
+        .await
+        .expect("hash");
+    assert!(hash.starts_with("$argon2id$"), "{hash}");
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn login_and_logout(pool: SqlitePool) {
+    let s = state(pool);
+    let _ = admin(&s).await;
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/session",
+        Auth::None,
+        Some(json!({"name": "ada", "password": "wrong password!"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/session",
+        Auth::None,
+        Some(json!({"name": "nobody", "password": "wrong password!"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/session",
+        Auth::None,
+        Some(json!({"name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    let cookie = cookie_of(&r);
+    assert_eq!(
+        call(
+            &s,
+            Method::GET,
+            "/api/v1/session",
+            Auth::Cookie(&cookie),
+            None
+        )
+        .await
+        .status,
+        StatusCode::OK
+    );
+    let out = call(
+        &s,
+        Method::DELETE,
+        "/api/v1/session",
+        Auth::Cookie(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(out.status, StatusCode::NO_CONTENT);
+    assert!(out.set_cookie.expect("cleared").contains("Max-Age=0"));
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/session",
+        Auth::Cookie(&cookie),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    // A forged cookie is not a session.
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients",
+        Auth::Cookie("spinesweep_session=abc"),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    let actions: Vec<String> = sqlx::query_scalar("SELECT action FROM audit ORDER BY id")
+        .fetch_all(&s.db)
+        .await
+        .expect("audit");
+    assert_eq!(
+        actions,
+        ["setup", "login_failed", "login_failed", "login", "logout"]
+    );
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn everything_but_health_login_and_setup_needs_authentication(pool: SqlitePool) {
+    let s = state(pool);
+    assert_eq!(
+        call(&s, Method::GET, "/healthz", Auth::None, None)
+            .await
+            .status,
+        StatusCode::OK
+    );
+    assert_eq!(
+        call(&s, Method::GET, "/api/v1/setup", Auth::None, None)
+            .await
+            .status,
+        StatusCode::OK
+    );
+    for (m, uri) in [
+        (Method::GET, "/api/v1/session"),
+        (Method::DELETE, "/api/v1/session"),
+        (Method::GET, "/api/v1/users"),
+        (Method::POST, "/api/v1/users"),
+        (Method::GET, "/api/v1/api-keys"),
+        (Method::POST, "/api/v1/api-keys"),
+        (Method::DELETE, "/api/v1/api-keys/1"),
+        (Method::GET, "/api/v1/audit"),
+        (Method::GET, "/api/v1/patients"),
+        (Method::POST, "/api/v1/patients"),
+        (Method::GET, "/api/v1/patients/1"),
+        (Method::PUT, "/api/v1/patients/1"),
+        (Method::GET, "/api/v1/patients/1/force-preview"),
+        (Method::GET, "/api/v1/force-policy"),
+        (Method::GET, "/api/v1/scans"),
+        (Method::POST, "/api/v1/scans"),
+        (Method::GET, "/api/v1/scans/1"),
+        (Method::POST, "/api/v1/scans/1/start"),
+        (Method::POST, "/api/v1/scans/1/abort"),
+        (Method::GET, "/api/v1/scans/1/transitions"),
+        (Method::GET, "/api/v1/scans/1/telemetry.csv"),
+        (Method::GET, "/api/v1/scans/1/frames"),
+        (Method::GET, "/api/v1/scans/1/frames/0"),
+        (Method::GET, "/api/v1/scans/1/live"),
+        (Method::GET, "/api/v1/robot/live"),
+    ] {
+        let body = matches!(m, Method::POST | Method::PUT).then(|| json!({}));
+        let r = call(&s, m.clone(), uri, Auth::None, body).await;
+        assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+        let r = call(&s, m.clone(), uri, Auth::Bearer("ssk_not-a-key"), None).await;
+        assert_eq!(
+            r.status,
+            StatusCode::UNAUTHORIZED,
+            "{m} {uri} with a bad key: {}",
+            r.text
+        );
+    }
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn roles_are_enforced(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    let o = operator(&s, &a).await;
+    for (m, uri, body) in [
+        (Method::GET, "/api/v1/users", None),
+        (
+            Method::POST,
+            "/api/v1/users",
+            Some(json!({"name": "x1", "role": "admin", "password": "0123456789ab"})),
+        ),
+        (Method::GET, "/api/v1/api-keys", None),
+        (
+            Method::POST,
+            "/api/v1/api-keys",
+            Some(json!({"name": "tablet-9"})),
+        ),
+        (Method::DELETE, "/api/v1/api-keys/1", None),
+        (Method::GET, "/api/v1/audit", None),
+    ] {
+        let r = call(&s, m.clone(), uri, Auth::Cookie(&o), body).await;
+        assert_error(&r, StatusCode::FORBIDDEN, "forbidden");
+    }
+    // An operator works with patients; so does an admin.
+    new_patient(&s, &o, "P-1", 170.0, 60.0).await;
+    new_patient(&s, &a, "P-2", 170.0, 60.0).await;
+    // Duplicate names are a conflict, a bad role a 422 naming the field.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/users",
+        Auth::Cookie(&a),
+        Some(json!({"name": "olga", "role": "operator", "password": "0123456789ab"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/users",
+        Auth::Cookie(&a),
+        Some(json!({"name": "x2", "role": "boss", "password": "0123456789ab"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    assert!(r.body["error"]["fields"]["role"].is_string(), "{}", r.text);
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn an_api_key_reads_scans_only(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/api-keys",
+        Auth::Cookie(&a),
+        Some(json!({"name": "tablet-1"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let key = r.body["key"].as_str().expect("key").to_string();
+    let key_id = r.body["id"].as_i64().expect("id");
+    let stored: String = sqlx::query_scalar("SELECT key_hash FROM api_keys")
+        .fetch_one(&s.db)
+        .await
+        .expect("hash");
+    assert!(
+        !stored.contains(&key) && stored.len() == 64,
+        "stored hashed"
+    );
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/api-keys",
+        Auth::Cookie(&a),
+        Some(json!({"name": "tablet-1"})),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+
+    let pid = new_patient(&s, &a, "P-1", 170.0, 60.0).await;
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&a),
+        Some(json!({"patient_id": pid})),
+    )
+    .await;
+    let sid = r.body["id"].as_i64().expect("scan id");
+
+    for uri in [
+        "/api/v1/scans".to_string(),
+        format!("/api/v1/scans/{sid}"),
+        format!("/api/v1/scans/{sid}/transitions"),
+        format!("/api/v1/scans/{sid}/frames"),
+        format!("/api/v1/scans/{sid}/telemetry.csv"),
+        "/api/v1/session".to_string(),
+    ] {
+        let r = call(&s, Method::GET, &uri, Auth::Bearer(&key), None).await;
+        assert_eq!(r.status, StatusCode::OK, "{uri}: {}", r.text);
+    }
+    for (m, uri, body) in [
+        (Method::GET, "/api/v1/patients".to_string(), None),
+        (Method::GET, format!("/api/v1/patients/{pid}"), None),
+        (
+            Method::POST,
+            "/api/v1/patients".to_string(),
+            Some(patient_body("P-9", 170.0, 60.0)),
+        ),
+        (
+            Method::POST,
+            "/api/v1/scans".to_string(),
+            Some(json!({"patient_id": pid})),
+        ),
+        (Method::POST, format!("/api/v1/scans/{sid}/start"), None),
+        (Method::POST, format!("/api/v1/scans/{sid}/abort"), None),
+        (Method::GET, "/api/v1/audit".to_string(), None),
+    ] {
+        let r = call(&s, m.clone(), &uri, Auth::Bearer(&key), body).await;
+        assert_error(&r, StatusCode::FORBIDDEN, "forbidden");
+    }
+    // The export by the key is audited under its name.
+    let who: String = sqlx::query_scalar("SELECT actor_name FROM audit WHERE action = 'export'")
+        .fetch_one(&s.db)
+        .await
+        .expect("export row");
+    assert_eq!(who, "tablet-1");
+    // Revoked: 401, and a second revoke is a 404.
+    let r = call(
+        &s,
+        Method::DELETE,
+        &format!("/api/v1/api-keys/{key_id}"),
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::NO_CONTENT);
+    let r = call(&s, Method::GET, "/api/v1/scans", Auth::Bearer(&key), None).await;
+    assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    let r = call(
+        &s,
+        Method::DELETE,
+        &format!("/api/v1/api-keys/{key_id}"),
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn patients_create_validate_list_search_update(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    let o = operator(&s, &a).await;
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/patients",
+        Auth::Cookie(&o),
+        Some(patient_body("P-001", 160.0, 64.0)),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.body["bmi"], 25.0);
+    let id = r.body["id"].as_i64().expect("id");
+
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/patients",
+        Auth::Cookie(&o),
+        Some(patient_body("P-001", 160.0, 64.0)),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+
+    let mut bad = patient_body("P-002", 49.0, 301.0);
+    bad["date_of_birth"] = json!("2001-02-30");
+    bad["pseudonym"] = json!("");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/patients",
+        Auth::Cookie(&o),
+        Some(bad),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    let fields = r.body["error"]["fields"].as_object().expect("fields");
+    for f in ["height_cm", "weight_kg", "date_of_birth", "pseudonym"] {
+        assert!(fields.contains_key(f), "{f} named: {}", r.text);
+    }
+    // Edges are inside.
+    new_patient(&s, &o, "P-edge-lo", 50.0, 10.0).await;
+    new_patient(&s, &o, "P-edge-hi", 250.0, 300.0).await;
+
+    // A missing field and a field of the wrong type are 422s naming the field.
+    let r = call(&s, Method::POST, "/api/v1/patients", Auth::Cookie(&o),
+        Some(json!({"pseudonym": "x", "name": "y", "date_of_birth": "2000-01-01", "sex": "female", "height_cm": 170}))).await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    assert!(
+        r.body["error"]["fields"]["weight_kg"].is_string(),
+        "{}",
+        r.text
+    );
+    let mut wrong = patient_body("P-3", 170.0, 60.0);
+    wrong["height_cm"] = json!("tall");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/patients",
+        Auth::Cookie(&o),
+        Some(wrong),
+    )
+    .await;
+    assert!(
+        r.body["error"]["fields"]["height_cm"].is_string(),
+        "{}",
+        r.text
+    );
+    let mut sex = patient_body("P-3", 170.0, 60.0);
+    sex["sex"] = json!("x");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/patients",
+        Auth::Cookie(&o),
+        Some(sex),
+    )
+    .await;
+    assert!(r.body["error"]["fields"]["sex"].is_string(), "{}", r.text);
+    // Not JSON at all: 400 in the same shape.
+    let req = Request::post("/api/v1/patients")
+        .header(header::COOKIE, &o)
+        .header(header::CONTENT_TYPE, "application/json")
+        .body(Body::from("{not json"))
+        .expect("req");
+    let resp = app(s.clone()).oneshot(req).await.expect("resp");
+    assert_eq!(resp.status(), StatusCode::BAD_REQUEST);
+    let body: Value =
+        serde_json::from_slice(&resp.into_body().collect().await.expect("b").to_bytes())
+            .expect("json");
+    assert_eq!(body["error"]["code"], "bad_request");
+
+    for i in 0..30 {
+        new_patient(&s, &o, &format!("S-{i:02}"), 170.0, 70.0).await;
+    }
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients?per_page=10&page=2",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["total"], 33);
+    assert_eq!(r.body["items"].as_array().expect("items").len(), 10);
+    assert_eq!(r.body["items"][0]["pseudonym"], "S-19");
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients?q=S-1",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["total"], 10, "{}", r.text);
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients?q=%25",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["total"], 0, "'%' is literal: {}", r.text);
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients?per_page=0",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert!(
+        r.body["error"]["fields"]["per_page"].is_string(),
+        "{}",
+        r.text
+    );
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients?page=x",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    assert!(r.body["error"]["fields"]["page"].is_string(), "{}", r.text);
+
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/patients/{id}"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["pseudonym"], "P-001");
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients/9999",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients/abc",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::BAD_REQUEST, "bad_request");
+    let r = call(
+        &s,
+        Method::PUT,
+        &format!("/api/v1/patients/{id}"),
+        Auth::Cookie(&o),
+        Some(patient_body("P-001", 180.0, 97.2)),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    assert_eq!(r.body["bmi"], 30.0);
+    let r = call(
+        &s,
+        Method::PUT,
+        "/api/v1/patients/9999",
+        Auth::Cookie(&o),
+        Some(patient_body("P-x", 180.0, 90.0)),
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let r = call(
+        &s,
+        Method::PUT,
+        &format!("/api/v1/patients/{id}"),
+        Auth::Cookie(&o),
+        Some(patient_body("S-00", 180.0, 90.0)),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    let r = call(
+        &s,
+        Method::PUT,
+        &format!("/api/v1/patients/{id}"),
+        Auth::Cookie(&o),
+        Some(patient_body("P-001", 251.0, 90.0)),
+    )
+    .await;
+    assert!(
+        r.body["error"]["fields"]["height_cm"].is_string(),
+        "{}",
+        r.text
+    );
+
+    let rows: Vec<(String, String)> = sqlx::query_as(
+        "SELECT actor_name, action FROM audit WHERE target_kind = 'patient' AND target_id = ? ORDER BY id")
+        .bind(id).fetch_all(&s.db).await.expect("audit");
+    assert_eq!(
+        rows,
+        [
+            ("olga".to_string(), "create".to_string()),
+            ("olga".to_string(), "update".to_string())
+        ]
+    );
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn the_force_preview_follows_the_bmi_policy(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    // BMI 17.3, 20.8, 27.7, 34.6 → 7, 10, 12, 15 N.
+    for (w, expected) in [(50.0, 7.0), (60.0, 10.0), (80.0, 12.0), (100.0, 15.0)] {
+        let id = new_patient(&s, &a, &format!("W{w}"), 170.0, w).await;
+        let r = call(
+            &s,
+            Method::GET,
+            &format!("/api/v1/patients/{id}/force-preview"),
+            Auth::Cookie(&a),
+            None,
+        )
+        .await;
+        assert_eq!(r.body["policy_n"], expected, "{}", r.text);
+        assert_eq!(r.body["setpoint_n"], expected);
+        assert_eq!(r.body["min_n"], 3.0);
+        assert_eq!(r.body["max_n"], 20.0);
+        let r = call(
+            &s,
+            Method::GET,
+            &format!("/api/v1/patients/{id}/force-preview?override_n=20"),
+            Auth::Cookie(&a),
+            None,
+        )
+        .await;
+        assert_eq!(r.body["setpoint_n"], 20.0);
+        let r = call(
+            &s,
+            Method::GET,
+            &format!("/api/v1/patients/{id}/force-preview?override_n=20.5"),
+            Auth::Cookie(&a),
+            None,
+        )
+        .await;
+        assert!(
+            r.body["error"]["fields"]["override_n"].is_string(),
+            "{}",
+            r.text
+        );
+    }
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients/999/force-preview",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/force-policy",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["force_n"], json!([7.0, 10.0, 12.0, 15.0]));
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn scans_validate_and_refuse_illegal_transitions(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    let o = operator(&s, &a).await;
+    let pid = new_patient(&s, &o, "P-1", 170.0, 80.0).await; // BMI 27.7 → 12 N
+
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": 999, "speed_mm_s": 0, "start_mm": -1, "length_mm": 500})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    for f in ["patient_id", "speed_mm_s", "start_mm", "length_mm"] {
+        assert!(r.body["error"]["fields"][f].is_string(), "{f}: {}", r.text);
+    }
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid, "force_n": 14.0})),
+    )
+    .await;
+    assert!(
+        r.body["error"]["fields"]["override_reason"].is_string(),
+        "{}",
+        r.text
+    );
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid, "force_n": 2.5, "override_reason": "thin"})),
+    )
+    .await;
+    assert!(
+        r.body["error"]["fields"]["force_n"].is_string(),
+        "{}",
+        r.text
+    );
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid, "profile_id": 5})),
+    )
+    .await;
+    assert!(
+        r.body["error"]["fields"]["profile_id"].is_string(),
+        "{}",
+        r.text
+    );
+
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.body["state"], "created");
+    assert_eq!(r.body["force_setpoint_n"], 12.0);
+    assert_eq!(r.body["force_override"], false);
+    let plain = r.body["id"].as_i64().expect("id");
+    let r = call(&s, Method::POST, "/api/v1/scans", Auth::Cookie(&o),
+        Some(json!({"patient_id": pid, "force_n": 14.0, "override_reason": "guarding", "speed_mm_s": 5, "length_mm": 120}))).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.body["force_setpoint_n"], 14.0);
+    assert_eq!(r.body["force_policy_n"], 12.0);
+    assert_eq!(r.body["force_override"], true);
+    assert_eq!(r.body["override_reason"], "guarding");
+    let overridden = r.body["id"].as_i64().expect("id");
+
+    // No control thread: the start is refused (503) and nothing changes.
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{plain}/start"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::SERVICE_UNAVAILABLE, "unavailable");
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans/{plain}"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["state"], "created");
+
+    // Abort a created scan: it is closed with who and why; then it can neither start nor abort.
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{plain}/abort"),
+        Auth::Cookie(&o),
+        Some(json!({"reason": "patient left"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    assert_eq!(r.body["state"], "aborted");
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{plain}/abort"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{plain}/start"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans/{plain}/transitions"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    let t = r.body.as_array().expect("transitions");
+    assert_eq!(t.len(), 2);
+    assert_eq!(t[1]["from_state"], "created");
+    assert_eq!(t[1]["to_state"], "aborted");
+    assert_eq!(t[1]["actor"], "user:olga");
+    assert_eq!(t[1]["reason"], "patient left");
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{overridden}/abort"),
+        Auth::Cookie(&o),
+        Some(json!({"reason": 5})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+
+    // Only one scan runs at a time.
+    sqlx::query("UPDATE scans SET state = 'running' WHERE id = ?")
+        .bind(overridden)
+        .execute(&s.db)
+        .await
+        .expect("set");
+    let third = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid})),
+    )
+    .await
+    .body["id"]
+        .as_i64()
+        .expect("id");
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{third}/start"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    assert!(r.body["error"]["message"]
+        .as_str()
+        .expect("m")
+        .contains(&overridden.to_string()));
+
+    for uri in [
+        "/api/v1/scans/999",
+        "/api/v1/scans/999/transitions",
+        "/api/v1/scans/999/frames",
+        "/api/v1/scans/999/telemetry.csv",
+        "/api/v1/scans/999/frames/0",
+    ] {
+        let r = call(&s, Method::GET, uri, Auth::Cookie(&o), None).await;
+        assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    }
+    for uri in ["/api/v1/scans/999/start", "/api/v1/scans/999/abort"] {
+        let r = call(&s, Method::POST, uri, Auth::Cookie(&o), None).await;
+        assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    }
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans?patient_id={pid}&state=created"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["total"], 1, "{}", r.text);
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/scans?state=bogus",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+
+    // The audit trail has who created and aborted what.
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/audit?target_kind=scan&target_id={plain}"),
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    let actions: Vec<&str> = r.body["items"]
+        .as_array()
+        .expect("items")
+        .iter()
+        .map(|e| e["action"].as_str().expect("a"))
+        .collect();
+    assert_eq!(actions, ["abort", "start_refused", "create"], "{}", r.text);
+    assert!(r.body["items"]
+        .as_array()
+        .expect("i")
+        .iter()
+        .all(|e| e["actor_name"] == "olga"));
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn scans_left_running_become_interrupted(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    let pid = new_patient(&s, &a, "P-1", 170.0, 60.0).await;
+    let id = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&a),
+        Some(json!({"patient_id": pid})),
+    )
+    .await
+    .body["id"]
+        .as_i64()
+        .expect("id");
+    sqlx::query("UPDATE scans SET state = 'running' WHERE id = ?")
+        .bind(id)
+        .execute(&s.db)
+        .await
+        .expect("set");
+    let ids = spinesweep_server::db::interrupt_running_scans(&s.db)
+        .await
+        .expect("ok");
+    assert_eq!(ids, [id]);
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans/{id}/transitions"),
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    let last = r.body.as_array().expect("t").last().cloned().expect("one");
+    assert_eq!(last["to_state"], "interrupted");
+    assert_eq!(last["actor"], "system");
+    assert!(spinesweep_server::db::interrupt_running_scans(&s.db)
+        .await
+        .expect("ok")
+        .is_empty());
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn openapi_unknown_routes_and_static_files(pool: SqlitePool) {
+    let s = state(pool);
+    let r = call(&s, Method::GET, "/api/openapi.json", Auth::None, None).await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(r.body["openapi"], "3.1.0");
+    let paths = r.body["paths"].as_object().expect("paths");
+    for p in [
+        "/api/v1/patients",
+        "/api/v1/patients/{id}",
+        "/api/v1/scans/{id}/start",
+        "/api/v1/scans/{id}/abort",
+        "/api/v1/setup",
+        "/api/v1/session",
+        "/api/v1/scans/{id}/live",
+        "/healthz",
+    ] {
+        assert!(paths.contains_key(p), "{p} described");
+    }
+    assert!(r.body["components"]["securitySchemes"]["api_key"].is_object());
+    let r = call(&s, Method::GET, "/api/v1/nothing-here", Auth::None, None).await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let r = call(&s, Method::GET, "/README.md", Auth::None, None).await;
+    assert_eq!(r.status, StatusCode::OK, "web/ served at /");
+}
