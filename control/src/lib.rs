@@ -14,6 +14,7 @@ pub mod ik;
 pub mod lfd;
 pub mod model;
 pub mod phantom;
+pub mod recon;
 pub mod rng;
 pub mod rt;
 pub mod service;

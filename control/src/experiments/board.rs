@@ -317,7 +317,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
             }
         }
         self.last = Some(report);
-        if let (Phase::Stroke { t0, .. }, Some(truth)) = (self.phase, self.io.truth) {
+        if let Phase::Stroke { t0, .. } = self.phase {
             if self.rows.len() < self.rows.capacity() {
                 let mut cmd = [0.0; 6];
                 match self.io.command {
@@ -329,13 +329,19 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
                     NormalReference::Force { force_n, .. } => force_n,
                     NormalReference::Velocity { .. } => 0.0,
                 };
-                let r_true = truth.probe_pose.rotation.to_rotation_matrix().into_inner();
+                // The plant's truth where there is one (the simulator); on drivers the pose is the
+                // model's at the measured joints and there is no true force.
+                let (pose, force_true) = match self.io.truth {
+                    Some(truth) => (truth.probe_pose, truth.contact_normal_force),
+                    None => (report.probe_pose, f64::NAN),
+                };
+                let r_true = pose.rotation.to_rotation_matrix().into_inner();
                 self.rows.push(BoardRow {
                     t: t - t0,
-                    force_true_n: truth.contact_normal_force,
+                    force_true_n: force_true,
                     force_measured_n: report.measured_force_n,
                     force_ref_n: f_ref,
-                    position: truth.probe_pose.translation.vector,
+                    position: pose.translation.vector,
                     position_ref: reference.position,
                     rotation_error_deg: so3::angle_between(&r_true, &self.r_d).to_degrees(),
                     command: cmd,
@@ -365,17 +371,10 @@ pub enum BoardError {
 
 /// Runs the board experiment on the embedded simulator.
 pub fn run(model: &RobotModel, setup: BoardSetup) -> Result<BoardOutcome, BoardError> {
-    let r_d = paper_rotation();
     let probe = model
         .frame_id(&setup.controller.probe_frame)
         .ok_or_else(|| BoardError::Setup(format!("no frame '{}'", setup.controller.probe_frame)))?;
-    // Start 5 mm in front of the board, one pre-roll distance below the stroke start.
-    let (pre, _, _) = preroll(PREROLL_S, setup.stroke_speed_m_per_s);
-    let start = Vector3::new(setup.board_x_m - 0.005, 0.0, setup.start_z_m - pre);
-    let start_pose = Isometry3::from_parts(
-        Translation3::from(start),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r_d)),
-    );
+    let start_pose = start_pose(&setup);
     // A seed with the elbow up and the wrist pointing forward.
     let seed = [0.0, -0.3, -1.2, 0.0, 1.5, 0.0];
     let q0 = crate::ik::solve(model, probe, &start_pose, &seed[..model.nv()])
@@ -407,14 +406,71 @@ pub fn run(model: &RobotModel, setup: BoardSetup) -> Result<BoardOutcome, BoardE
         setup.seed,
     )
     .map_err(|e| BoardError::Setup(e.to_string()))?;
-    let mut controller = Controller::new(
-        model.clone(),
-        setup.controller.clone(),
-        setup.actuation,
-        &q0,
+    run_on(model, setup, sim, &q0, start_pose)
+}
+
+/// The start pose of the board run: 5 mm in front of the board, one pre-roll distance below the
+/// stroke start, probe perpendicular (the paper's `R_d`). An emulated or real arm must be there.
+pub fn start_pose(setup: &BoardSetup) -> Isometry3<f64> {
+    let (pre, _, _) = preroll(PREROLL_S, setup.stroke_speed_m_per_s);
+    let start = Vector3::new(setup.board_x_m - 0.005, 0.0, setup.start_z_m - pre);
+    Isometry3::from_parts(
+        Translation3::from(start),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(paper_rotation())),
     )
-    .map_err(|e| BoardError::Setup(e.to_string()))?;
-    controller.set_posture(&q0);
+}
+
+/// Runs the board experiment through any hardware: drivers to a real or emulated arm and sensor.
+/// The arm must already hold the probe at [`start_pose`]: the run checks the measured joints put
+/// it within 5 mm and 2° of it before anything moves. Without the simulator's truth the
+/// true-force figures are NaN and positions are the model's at the measured joints.
+pub fn run_with_hardware<H: Hardware + 'static>(
+    model: &RobotModel,
+    setup: BoardSetup,
+    mut hw: H,
+) -> Result<BoardOutcome, BoardError> {
+    let probe = model
+        .frame_id(&setup.controller.probe_frame)
+        .ok_or_else(|| BoardError::Setup(format!("no frame '{}'", setup.controller.probe_frame)))?;
+    hw.arm()
+        .activate(setup.actuation)
+        .map_err(|e| BoardError::Setup(format!("cannot activate the arm: {e}")))?;
+    let mut state = crate::hardware::ArmState::new(model.nv());
+    let status = hw.arm().read(0.0, &mut state);
+    if status.is_fault() {
+        return Err(BoardError::Setup(format!(
+            "the arm's first read failed: {status:?}"
+        )));
+    }
+    let q0 = state.q().to_vec();
+    let mut data = crate::model::ModelData::new(model);
+    model.compute_all(&mut data, &q0, &vec![0.0; q0.len()], probe);
+    let pose = *data.frame_pose();
+    let want = start_pose(&setup);
+    let dp = (pose.translation.vector - want.translation.vector).norm();
+    let da = (pose.rotation.inverse() * want.rotation).angle();
+    if dp > 0.005 || da > 2f64.to_radians() {
+        return Err(BoardError::Setup(format!(
+            "the arm is {:.1} mm and {:.1}° from the board start pose; move it there first",
+            dp * 1000.0,
+            da.to_degrees()
+        )));
+    }
+    run_on(model, setup, hw, &q0, want)
+}
+
+fn run_on<H: Hardware + 'static>(
+    model: &RobotModel,
+    setup: BoardSetup,
+    hw: H,
+    q0: &[f64],
+    start_pose: Isometry3<f64>,
+) -> Result<BoardOutcome, BoardError> {
+    let r_d = paper_rotation();
+    let mut controller =
+        Controller::new(model.clone(), setup.controller.clone(), setup.actuation, q0)
+            .map_err(|e| BoardError::Setup(e.to_string()))?;
+    controller.set_posture(q0);
     let period = setup.actuation.period_s();
     let stroke_ticks = (setup.duration_s / period).ceil() as usize + 2;
     let cycle = BoardCycle {
@@ -434,16 +490,9 @@ pub fn run(model: &RobotModel, setup: BoardSetup) -> Result<BoardOutcome, BoardE
     };
     let total_s = ZERO_S + APPROACH_TIMEOUT_S + SETTLE_S + setup.duration_s + 1.0;
     let max_ticks = (total_s / period).ceil() as u64;
-    let handle = rt::spawn(
-        period,
-        setup.speed,
-        max_ticks,
-        setup.rt_priority,
-        sim,
-        cycle,
-    )
-    .map_err(|e| BoardError::Setup(format!("cannot start the real-time thread: {e}")))?;
-    let (stats, _sim, cycle) = handle
+    let handle = rt::spawn(period, setup.speed, max_ticks, setup.rt_priority, hw, cycle)
+        .map_err(|e| BoardError::Setup(format!("cannot start the real-time thread: {e}")))?;
+    let (stats, _hw, cycle) = handle
         .join()
         .map_err(|_| BoardError::Setup("the real-time thread panicked".into()))?;
     let rows = cycle.rows;

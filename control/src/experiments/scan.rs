@@ -88,7 +88,8 @@ pub struct ScanRow {
     pub locked: bool,
 }
 
-/// One frame's record: when, where, and what the detector said (the pixels are not kept).
+/// One frame's record: when, where, and what the detector said (its pixels are in
+/// [`ScanOutcome::pixels`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameRecord {
     pub t: f64,
@@ -102,6 +103,10 @@ pub struct FrameRecord {
 pub struct ScanOutcome {
     pub rows: Vec<ScanRow>,
     pub frames: Vec<FrameRecord>,
+    /// The sweep frames' pixels, frame-major: frame `k` of `frames` is
+    /// `pixels[k·w·h .. (k+1)·w·h]` with `(w, h) = frame_size` (row-major, as [`Frame::pixels`]).
+    pub pixels: Vec<u8>,
+    pub frame_size: (usize, usize),
     pub force_setpoint_n: f64,
     /// Sweep duration (simulated), s.
     pub duration_s: f64,
@@ -155,6 +160,8 @@ struct ScanCycle {
     phase: Phase,
     rows: Vec<ScanRow>,
     frames: Vec<FrameRecord>,
+    /// Pixels of the kept frames, reserved for as many frames as `frames` holds.
+    pixels: Vec<u8>,
     faults: Vec<Fault>,
     completed: bool,
     last_force: f64,
@@ -191,7 +198,10 @@ impl<H: Hardware + ?Sized> Cycle<H> for ScanCycle {
                 self.pending = Some((t, truth.probe_pose, offset, depth, det.confidence));
                 if self.frames.len() < self.frames.capacity()
                     && matches!(self.phase, Phase::Sweep { .. })
+                    && self.pixels.capacity() - self.pixels.len() >= self.frame.pixels.len()
                 {
+                    // Within the reserved capacity: no allocation.
+                    self.pixels.extend_from_slice(&self.frame.pixels);
                     self.frames.push(FrameRecord {
                         t,
                         pose: truth.probe_pose,
@@ -429,6 +439,8 @@ pub fn run(
     let sweep_s = length_m / guidance_cfg.speed_m_per_s;
     let total_s = ZERO_S + APPROACH_TIMEOUT_S + SETTLE_S + sweep_s * 1.5 + 5.0;
     let frame = Frame::new(renderer.geometry());
+    let frame_capacity = (total_s * us_cfg.frame_rate_hz) as usize + 16;
+    let frame_size = (frame.width, frame.height);
     let cycle = ScanCycle {
         controller,
         guidance,
@@ -446,7 +458,8 @@ pub fn run(
         io: super::HardwareIo::new(model.nv()),
         phase: Phase::Zero,
         rows: Vec::with_capacity((total_s / ROW_EVERY_S) as usize + 16),
-        frames: Vec::with_capacity((total_s * us_cfg.frame_rate_hz) as usize + 16),
+        frames: Vec::with_capacity(frame_capacity),
+        pixels: Vec::with_capacity(frame_capacity * frame_size.0 * frame_size.1),
         faults: Vec::with_capacity(64),
         completed: false,
         last_force: 0.0,
@@ -522,5 +535,7 @@ pub fn run(
         stats,
         rows: cycle.rows,
         frames: cycle.frames,
+        pixels: cycle.pixels,
+        frame_size,
     })
 }

@@ -3,6 +3,7 @@ mod emulate_cmd;
 mod eval_cmd;
 mod learn_cmd;
 mod model_cmd;
+mod reconstruct_cmd;
 mod scan_cmd;
 mod serve_cmd;
 mod serve_robot;
@@ -34,6 +35,8 @@ enum Command {
     Learn(learn_cmd::LearnArgs),
     /// Gaussian mixture regression of a learned profile at given times.
     Gmr(learn_cmd::GmrArgs),
+    /// 3D reconstruction, coronal image and curve angles from recorded frames (scan --out).
+    Reconstruct(reconstruct_cmd::ReconstructArgs),
     /// Evaluate a component on simulated data with known truth (the spinous-process detector).
     Eval(eval_cmd::EvalArgs),
     /// Virtual devices that speak the real wire protocols (xArm, FT300), for driver tests.
@@ -66,6 +69,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Scan(a) => scan_cmd::run(a),
         Command::Learn(a) => learn_cmd::run_learn(a),
         Command::Gmr(a) => learn_cmd::run_gmr(a),
+        Command::Reconstruct(a) => reconstruct_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Emulate(a) => emulate_cmd::run(a),
         Command::Serve(a) => serve_cmd::run(a),

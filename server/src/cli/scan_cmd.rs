@@ -5,6 +5,7 @@ use control::experiments::scan::{self, ScanOutcome, ScanSetup};
 use control::hardware::Actuation;
 use control::model::RobotModel;
 use control::phantom::Phantom;
+use control::recon::{self, frames::FrameMeta, ProbeCalibration, ReconConfig};
 use control::rt::Speed;
 use serde_json::json;
 use std::fmt::Write as _;
@@ -43,9 +44,14 @@ pub struct ScanArgs {
     /// A learned impedance profile (from `spinesweep learn`).
     #[arg(long)]
     profile: Option<PathBuf>,
-    /// Directory for telemetry.csv, frames.csv and path.svg.
+    /// Directory for telemetry.csv, frames.csv, path.svg, the recorded frames (frames/), the
+    /// reconstruction (volume.mha) and the coronal images (coronal.png, coronal_annotated.png).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// TOML file with `[reconstruction]` and `[probe_calibration]` tables (unknown fields are
+    /// refused).
+    #[arg(long = "recon-config")]
+    recon_config: Option<PathBuf>,
     /// Robot description.
     #[arg(long, default_value = "config/robots/xarm6.urdf")]
     urdf: PathBuf,
@@ -104,9 +110,49 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
                 .map_err(|e| CliError::Usage(format!("{}: {e}", p.display())))?,
         );
     }
+    let recon_file = super::reconstruct_cmd::read_config(a.recon_config.as_deref())?;
+    let (recon_cfg, calib) = match recon_file {
+        Some(f) => (f.reconstruction, f.probe_calibration),
+        None => (
+            ReconConfig {
+                detection_threshold: setup.detector.threshold,
+                ..ReconConfig::default()
+            },
+            ProbeCalibration::from_geometry(&setup.ultrasound.geometry),
+        ),
+    };
     let out = scan::run(&model, &phantom, setup).map_err(|e| CliError::Usage(e.to_string()))?;
+    let frames: Vec<_> = out.frames.iter().map(|f| (f.pose, f.detection)).collect();
+    let recon = recon::reconstruct(&frames, &out.pixels, out.frame_size, &calib, &recon_cfg)
+        .map_err(|e| CliError::Failed(e.into()))?;
+    eprintln!(
+        "reconstructed {} frames into {:?} voxels in {:.2} s",
+        frames.len(),
+        recon.volume.grid.dims,
+        recon.total_s
+    );
     if let Some(dir) = &a.out {
         write_outputs(dir, &out).map_err(CliError::Failed)?;
+        let metas: Vec<FrameMeta> = out
+            .frames
+            .iter()
+            .map(|f| FrameMeta {
+                t: f.t,
+                pose: f.pose,
+                detection: f.detection,
+            })
+            .collect();
+        recon::write_frames(
+            dir,
+            out.frame_size.0,
+            out.frame_size.1,
+            &calib,
+            recon_cfg.detection_threshold,
+            &metas,
+            &out.pixels,
+        )
+        .map_err(|e| CliError::Failed(e.into()))?;
+        super::reconstruct_cmd::write_recon_outputs(dir, &recon).map_err(CliError::Failed)?;
     }
     let s = &out.stats;
     let faults: Vec<serde_json::Value> = out
@@ -135,6 +181,9 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             "realtime_policy": s.realtime_policy,
         },
         "faults": faults,
+        "curves": super::reconstruct_cmd::curves_json(&recon),
+        "truth": super::reconstruct_cmd::truth_json(&phantom),
+        "reconstruction": super::reconstruct_cmd::recon_json(&recon),
         "completed": out.completed,
         "wall_s": s.wall_s,
     }))

@@ -1,0 +1,280 @@
+//! Freehand 3D reconstruction of a tracked scan, the coronal image, and the automatic curvature
+//! measurement.
+//!
+//! # Reconstruction ([`Reconstructor`])
+//! Each frame's pixels are placed in a voxel grid (0.5 mm by default) by pixel-nearest-neighbour
+//! compounding, as PLUS toolkit's volume reconstructor does: every pixel centre goes through the
+//! probe calibration ([`ProbeCalibration`], image pixel → probe frame) and the frame's probe pose to
+//! a world point, and lands in the voxel whose centre is nearest; a voxel keeps the mean or the
+//! maximum of what landed in it ([`Compounding`]). Frames are added one at a time as they arrive
+//! ([`Reconstructor::add_frame`]); [`Reconstructor::finish`] then fills holes (an empty voxel whose
+//! `k × k × k` neighbourhood holds at least a given share of filled voxels takes their mean, PLUS's
+//! hole filling with one averaging kernel) and returns the [`Volume`].
+//!
+//! The grid ([`Grid`]) is aligned with the probe: its axes are the mean probe orientation's
+//! `x` (across the image, toward the patient's left when the probe is held as the scan holds it),
+//! `y` (the sweep, up the spine) and `z` (depth into the body). [`Grid::enclosing`] sizes it to hold
+//! every frame of a set of poses. The volume is written as MetaImage (`.mha`, 8-bit, world
+//! coordinates in mm, the grid's axes as its direction matrix) for 3D Slicer.
+//!
+//! # Coronal image ([`coronal`])
+//! A volume projection image: for each lateral × height column of the grid, the mean or maximum
+//! of the voxels in a depth slab that follows the spinous-process tips' depth, as the detections
+//! found it along the spine (from `slab_above_m` above the tips to `slab_below_m` below them, the
+//! laminae included with the defaults). Shown as seen from behind: head up, the patient's right on
+//! the right.
+//!
+//! # Curvature ([`curvature`])
+//! The spinous-process line is found from the detections (each confident detection's echo top,
+//! through the calibration and pose, into the grid) and the reconstruction: the detections fall in
+//! runs, one per spinous process, separated by the intervertebral gaps; each run gives one point
+//! per vertebra (its height, and its lateral position refined on the coronal image by the centroid
+//! of the tip's echo), labelled from the bottom up (the scan starts at L5). The line is the
+//! not-a-knot cubic spline through those points; its tilt `φ(s) = atan(dc/ds)` is sampled every
+//! 0.5 mm. As in the phantom's ground truth (`crate::phantom`, a spinous-process angle), the end
+//! vertebrae are the most tilted points, the inflection points of the line: the local extrema of
+//! `φ` (found with a 1° hysteresis against noise; the line's own ends do not count). Each pair of
+//! consecutive extrema bounds a curve whose angle is the difference of the two tilts; under
+//! `min_curve_deg` (5°) it is no curve. Its apex is the point farthest from the chord between the
+//! end points, its side the convex one (`φ_lower > φ_upper`: right), its kind from the apex level
+//! (T2..T11 thoracic, T12..L1 thoracolumbar, L2..L4 lumbar).
+
+pub mod coronal;
+pub mod curvature;
+pub mod frames;
+pub mod image;
+mod volume;
+
+pub use curvature::{measure, MeasuredCurveReport, Measurement, VertebraPoint};
+pub use frames::{read_frames, write_frames, FrameSet, FramesError, FRAMES_FORMAT_VERSION};
+pub use volume::{Grid, ReconError, Reconstructor, Volume};
+
+use crate::ultrasound::ProbeGeometry;
+
+/// How values meeting in one voxel (or one projection ray) are combined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compounding {
+    Mean,
+    Max,
+}
+
+/// Reconstruction and measurement settings (the `[reconstruction]` table).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReconConfig {
+    /// Voxel edge, m.
+    pub voxel_m: f64,
+    /// Pixel-nearest-neighbour compounding: mean or max of the pixels landing in a voxel.
+    pub compounding: Compounding,
+    /// Whether holes (empty voxels among filled ones) are filled.
+    pub hole_fill: bool,
+    /// Edge of the hole-filling kernel, voxels (odd, 3..=7).
+    pub hole_kernel_voxels: usize,
+    /// Share of the kernel's other voxels that must be filled for a hole to be filled, (0, 1].
+    pub hole_min_ratio: f64,
+    /// Coronal projection in the slab: mean or max.
+    pub projection: Compounding,
+    /// The slab reaches this far above (toward the skin) the spinous-process tips' depth, m.
+    pub slab_above_m: f64,
+    /// ... and this far below it, m.
+    pub slab_below_m: f64,
+    /// Room left around the frames when the grid is sized from poses, m.
+    pub margin_m: f64,
+    /// Detections at or above this confidence make the spinous-process line.
+    pub detection_threshold: f64,
+    /// Curves under this angle are no curve, degrees.
+    pub min_curve_deg: f64,
+}
+
+impl Default for ReconConfig {
+    fn default() -> Self {
+        Self {
+            voxel_m: 0.0005,
+            compounding: Compounding::Mean,
+            hole_fill: true,
+            hole_kernel_voxels: 3,
+            hole_min_ratio: 0.25,
+            projection: Compounding::Max,
+            slab_above_m: 0.002,
+            slab_below_m: 0.004,
+            margin_m: 0.002,
+            detection_threshold: 0.5,
+            min_curve_deg: 5.0,
+        }
+    }
+}
+
+impl ReconConfig {
+    /// Checks every value; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let range = |f: &str, x: f64, lo: f64, hi: f64| {
+            if x.is_finite() && (lo..=hi).contains(&x) {
+                Ok(())
+            } else {
+                Err(format!("reconstruction.{f}: {x} is outside [{lo}, {hi}]"))
+            }
+        };
+        range("voxel_m", self.voxel_m, 0.0001, 0.01)?;
+        if !(3..=7).contains(&self.hole_kernel_voxels) || self.hole_kernel_voxels % 2 == 0 {
+            return Err(format!(
+                "reconstruction.hole_kernel_voxels: {} must be 3, 5 or 7",
+                self.hole_kernel_voxels
+            ));
+        }
+        if !(self.hole_min_ratio > 0.0 && self.hole_min_ratio <= 1.0) {
+            return Err(format!(
+                "reconstruction.hole_min_ratio: {} is outside (0, 1]",
+                self.hole_min_ratio
+            ));
+        }
+        range("slab_above_m", self.slab_above_m, 0.0, 0.05)?;
+        range("slab_below_m", self.slab_below_m, 0.0, 0.05)?;
+        range("margin_m", self.margin_m, 0.0, 0.05)?;
+        range("detection_threshold", self.detection_threshold, 0.01, 0.99)?;
+        range("min_curve_deg", self.min_curve_deg, 0.0, 45.0)?;
+        Ok(())
+    }
+}
+
+/// The probe calibration (the `[probe_calibration]` table): image pixel → probe frame, an affine
+/// map of continuous pixel coordinates `(u, v)` (pixel `(i, j)` covers `[i, i+1) × [j, j+1)`):
+/// `p = origin_m + u · u_axis_m_per_px + v · v_axis_m_per_px`. The default is the simulated
+/// probe's ([`ProbeGeometry::pixel_to_probe`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProbeCalibration {
+    /// Probe-frame point at `(u, v) = (0, 0)`, the outer corner of the first pixel, m.
+    pub origin_m: [f64; 3],
+    /// Probe-frame step of one pixel along the image's columns (`u`), m.
+    pub u_axis_m_per_px: [f64; 3],
+    /// Probe-frame step of one pixel down the image's rows (`v`), m.
+    pub v_axis_m_per_px: [f64; 3],
+}
+
+impl Default for ProbeCalibration {
+    fn default() -> Self {
+        Self::from_geometry(&ProbeGeometry::default())
+    }
+}
+
+impl ProbeCalibration {
+    /// The calibration of an ideal probe of a given image geometry.
+    pub fn from_geometry(g: &ProbeGeometry) -> Self {
+        let o = g.pixel_to_probe(0.0, 0.0);
+        let u = g.pixel_to_probe(1.0, 0.0) - o;
+        let v = g.pixel_to_probe(0.0, 1.0) - o;
+        Self {
+            origin_m: [o.x, o.y, o.z],
+            u_axis_m_per_px: [u.x, u.y, u.z],
+            v_axis_m_per_px: [v.x, v.y, v.z],
+        }
+    }
+
+    /// The probe-frame point at continuous pixel coordinates `(u, v)`.
+    pub fn pixel_to_probe(&self, u: f64, v: f64) -> nalgebra::Vector3<f64> {
+        nalgebra::Vector3::from(self.origin_m)
+            + nalgebra::Vector3::from(self.u_axis_m_per_px) * u
+            + nalgebra::Vector3::from(self.v_axis_m_per_px) * v
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let all = self
+            .origin_m
+            .iter()
+            .chain(&self.u_axis_m_per_px)
+            .chain(&self.v_axis_m_per_px);
+        if all.clone().any(|x| !x.is_finite()) {
+            return Err("probe_calibration: every value must be finite".into());
+        }
+        let u = nalgebra::Vector3::from(self.u_axis_m_per_px);
+        let v = nalgebra::Vector3::from(self.v_axis_m_per_px);
+        if !(u.norm() > 1e-6 && u.norm() < 0.01) {
+            return Err("probe_calibration.u_axis_m_per_px: a pixel must be 1 µm to 10 mm".into());
+        }
+        if !(v.norm() > 1e-6 && v.norm() < 0.01) {
+            return Err("probe_calibration.v_axis_m_per_px: a pixel must be 1 µm to 10 mm".into());
+        }
+        if u.cross(&v).norm() < 0.5 * u.norm() * v.norm() {
+            return Err("probe_calibration: u and v axes must not be (nearly) parallel".into());
+        }
+        Ok(())
+    }
+}
+
+/// A reconstruction configuration file: `[reconstruction]` and `[probe_calibration]` (both
+/// optional; unknown tables and fields are refused, naming them).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReconFile {
+    pub reconstruction: ReconConfig,
+    pub probe_calibration: ProbeCalibration,
+}
+
+impl ReconFile {
+    /// Parses and checks a TOML document.
+    pub fn from_toml_str(text: &str) -> Result<Self, String> {
+        let f: ReconFile = toml::from_str(text).map_err(|e| e.message().to_string())?;
+        f.reconstruction.validate()?;
+        f.probe_calibration.validate()?;
+        Ok(f)
+    }
+}
+
+/// What a reconstruction gives: the volume, the coronal image, the measurement, and timings.
+pub struct Reconstruction {
+    pub volume: Volume,
+    pub coronal: coronal::Coronal,
+    pub measurement: Measurement,
+    /// Wall time of the compounding (all frames), of hole filling, and of the whole, s.
+    pub compound_s: f64,
+    pub finish_s: f64,
+    pub total_s: f64,
+}
+
+/// Reconstructs and measures a set of frames (`frames[k]`'s pixels at `pixels[k·w·h ..]`) on the
+/// grid that encloses them.
+pub fn reconstruct(
+    frames: &[(nalgebra::Isometry3<f64>, crate::detector::Detection)],
+    pixels: &[u8],
+    frame_size: (usize, usize),
+    calib: &ProbeCalibration,
+    cfg: &ReconConfig,
+) -> Result<Reconstruction, ReconError> {
+    let t0 = std::time::Instant::now();
+    cfg.validate().map_err(ReconError::Config)?;
+    let n = frame_size.0 * frame_size.1;
+    if pixels.len() != n * frames.len() {
+        return Err(ReconError::FrameSize {
+            got: pixels.len(),
+            expected: n * frames.len(),
+        });
+    }
+    let poses: Vec<_> = frames.iter().map(|f| f.0).collect();
+    let grid = Grid::enclosing(&poses, calib, frame_size, cfg.voxel_m, cfg.margin_m)?;
+    let mut rec = Reconstructor::new(grid, *cfg, *calib, frame_size)?;
+    for (k, (pose, _)) in frames.iter().enumerate() {
+        rec.add_frame(pose, &pixels[k * n..(k + 1) * n])?;
+    }
+    let t1 = std::time::Instant::now();
+    let volume = rec.finish();
+    let t2 = std::time::Instant::now();
+    let tips = curvature::detected_tips(
+        &volume.grid,
+        calib,
+        frame_size.0,
+        frames,
+        cfg.detection_threshold,
+    );
+    let coronal = coronal::project(&volume, &tips, cfg);
+    let measurement = measure(&tips, Some(&coronal), cfg);
+    let t3 = std::time::Instant::now();
+    Ok(Reconstruction {
+        volume,
+        coronal,
+        measurement,
+        compound_s: (t1 - t0).as_secs_f64(),
+        finish_s: (t2 - t1).as_secs_f64(),
+        total_s: (t3 - t0).as_secs_f64(),
+    })
+}

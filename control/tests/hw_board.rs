@@ -1,0 +1,139 @@
+//! The paper's board experiment through the real drivers: the xArm driver on loopback TCP to the
+//! virtual xArm, the FT300 driver on a pty to the virtual FT300 streaming that arm's sensor, the
+//! loop on the wall clock at 250 Hz (servo, the only mode the arm has). The figures are taken
+//! against the emulated plant's truth, read without ever blocking the loop (`try_lock`, keeping
+//! the last value).
+//!
+//! Measured here (2 cores shared with builds): step, true force rms 0.58 N / max 2.6 N, position
+//! rms 0.46 mm, orientation 0.06°, against 0.19 / 0.49 N on the embedded simulator; the servo
+//! targets of the controller issue (0.25 / 0.8 N) are NOT met through the drivers yet, so this test
+//! guards completion, the pose targets and a looser force bound, and prints the figures. The
+//! freshness bounds are relaxed (100 ms, 200 ms) as in `hw_loop.rs`: on a loaded machine the
+//! 30 ms defaults fault the run (correctly); `hw_xarm.rs` and `hw_ft300.rs` check them.
+use control::experiments::board::{self, BoardSetup, ForceProfile};
+use control::hardware::{Actuation, Arm, ForceSensor, Hardware, Truth};
+use control::hw::config::{DriverHardware, HardwareConfig};
+use control::hw::ft300_emulator::{Ft300Emulator, Ft300EmulatorConfig, SimulatedWrench};
+use control::hw::xarm_emulator::{board_start, ArmCore, XArmEmulator, XArmEmulatorConfig};
+use control::model::RobotModel;
+use control::rt::Speed;
+use control::sim::{SimConfig, Simulator};
+use std::cell::Cell;
+use std::net::IpAddr;
+use std::sync::{Arc, Mutex};
+
+/// The drivers, plus the emulator's ground truth for evaluation.
+struct Evaluated {
+    hw: DriverHardware,
+    core: Arc<Mutex<ArmCore>>,
+    last: Cell<Option<Truth>>,
+}
+
+impl Hardware for Evaluated {
+    fn arm(&mut self) -> &mut dyn Arm {
+        &mut self.hw.arm
+    }
+    fn sensor(&mut self) -> &mut dyn ForceSensor {
+        &mut self.hw.sensor
+    }
+    fn truth(&self) -> Option<Truth> {
+        if let Ok(mut core) = self.core.try_lock() {
+            self.last.set(core.simulator_mut().truth());
+        }
+        self.last.get()
+    }
+}
+
+fn run(profile: ForceProfile) -> board::BoardOutcome {
+    let model = RobotModel::from_urdf_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/robots/xarm6.urdf"
+    ))
+    .expect("urdf");
+    let (q0, surface) = board_start(&model).expect("start");
+    let sim = Simulator::new(
+        &model,
+        &SimConfig::default(),
+        Box::new(surface),
+        &q0,
+        Actuation::Servo,
+        5,
+    )
+    .expect("sim");
+    let arm = XArmEmulator::start(
+        sim,
+        &model,
+        XArmEmulatorConfig {
+            bind: Some(IpAddr::from([127, 0, 0, 1])),
+            command_port: 0,
+            report_port: 0,
+            rich_port: 0,
+            ..XArmEmulatorConfig::default()
+        },
+    )
+    .expect("virtual arm");
+    let dir = std::env::temp_dir().join(format!(
+        "spinesweep-hwboard-{}-{profile:?}",
+        std::process::id()
+    ));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let pty = dir.join("ft300");
+    let sensor = Ft300Emulator::start(
+        Ft300EmulatorConfig {
+            pty: pty.clone(),
+            ..Ft300EmulatorConfig::default()
+        },
+        Box::new(SimulatedWrench(arm.core())),
+    )
+    .expect("virtual sensor");
+    let e = arm.endpoints();
+    let text = format!(
+        "arm = \"xarm\"\narm_address = \"127.0.0.1:{}\"\nforce_sensor = \"ft300\"\nserial_port = \"{}\"\n[xarm]\nreport_port = {}\nstale_periods = 10.0\n[ft300]\nstale_s = 0.2\n",
+        e.command.expect("tcp").port(),
+        pty.display(),
+        e.report.expect("tcp").port()
+    );
+    let hw = HardwareConfig::from_toml_str(&text)
+        .expect("config")
+        .open()
+        .expect("drivers configure")
+        .expect("real drivers");
+    let mut setup = BoardSetup::new(profile, Actuation::Servo);
+    setup.speed = Speed::Realtime;
+    let hw = Evaluated {
+        hw,
+        core: arm.core(),
+        last: Cell::new(None),
+    };
+    let out = board::run_with_hardware(&model, setup, hw).expect("board run");
+    sensor.shutdown();
+    arm.shutdown();
+    let _ = std::fs::remove_dir_all(&dir);
+    out
+}
+
+fn check(profile: ForceProfile) {
+    let out = run(profile);
+    let ft = out.force_true;
+    let fm = out.force_measured;
+    eprintln!(
+        "{profile:?} through the drivers: true force rms {:.3} max {:.3} N; measured rms {:.3} max {:.3} N; position rms {:.3} mm; orientation max {:.3}°; overruns {}; faults {:?}",
+        ft.rms, ft.max_abs, fm.rms, fm.max_abs, out.position_mm.rms, out.orientation_max_deg, out.stats.overruns, out.faults
+    );
+    assert!(
+        out.completed,
+        "the stroke did not complete: {:?}",
+        out.faults
+    );
+    assert_eq!(out.qp_failures, 0);
+    assert!(ft.rms <= 1.0 && ft.max_abs <= 4.0, "true force {ft:?}");
+    assert!(out.position_mm.rms <= 1.0, "position {:?}", out.position_mm);
+    assert!(out.orientation_max_deg <= 1.0);
+}
+
+/// One test, both references in turn: each run is two emulator threads and a wall-clock loop.
+#[test]
+fn board_runs_through_the_drivers() {
+    check(ForceProfile::Step);
+    check(ForceProfile::Sine);
+}
