@@ -1,0 +1,1 @@
+../../config/robots/xarm6.urdf
