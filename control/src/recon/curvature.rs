@@ -134,7 +134,8 @@ pub fn vertebra_points(tips: &[DetectedTip], coronal: Option<&Coronal>) -> Vec<V
             .iter()
             .filter(|t| (t.lateral_m - lat_det).abs() <= 0.002)
             .collect();
-        let s = kept.iter().map(|t| t.s_m).sum::<f64>() / kept.len().max(1) as f64;
+        let s_mean = kept.iter().map(|t| t.s_m).sum::<f64>() / kept.len().max(1) as f64;
+        let s = tip_height(&kept, s_mean).unwrap_or(s_mean);
         let lat_mean = kept.iter().map(|t| t.lateral_m).sum::<f64>() / kept.len().max(1) as f64;
         let image = coronal.and_then(|c| image_centroid(c, run, lat_mean));
         let lateral = match image {
@@ -152,6 +153,31 @@ pub fn vertebra_points(tips: &[DetectedTip], coronal: Option<&Coronal>) -> Vec<V
         });
     }
     out
+}
+
+/// The tip's height: the vertex of a parabola fitted to the echo's depth along the run (the
+/// process's posterior edge is shallowest at its tip and deepens toward both ends), if the fit
+/// curves the right way and its vertex lies within the run; a run cut short by the scan's start or
+/// end keeps its tip this way where its centroid would not.
+fn tip_height(run: &[&&DetectedTip], s_mean: f64) -> Option<f64> {
+    if run.len() < 8 {
+        return None;
+    }
+    let (lo, hi) = (run.first()?.s_m, run.last()?.s_m);
+    let mut ata = nalgebra::Matrix3::<f64>::zeros();
+    let mut atb = nalgebra::Vector3::<f64>::zeros();
+    for t in run {
+        let x = (t.s_m - s_mean) * 100.0;
+        let row = nalgebra::Vector3::new(1.0, x, x * x);
+        ata += row * row.transpose();
+        atb += row * t.k;
+    }
+    let c = ata.lu().solve(&atb)?;
+    if c[2] <= 1e-9 {
+        return None;
+    }
+    let vertex = s_mean - c[1] / (2.0 * c[2]) / 100.0;
+    (vertex >= lo - 0.001 && vertex <= hi + 0.001).then_some(vertex)
 }
 
 /// The intensity-weighted centroid of the tip echo on the coronal image, over the run's middle
