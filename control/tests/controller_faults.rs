@@ -552,3 +552,91 @@ fn a_force_step_settles_within_five_percent_in_under_a_second() {
         "settled only after {settle:.3} s (peak {peak:.2} N)"
     );
 }
+
+/// The force cap: one sensor sample above `f_cap` is noise and passes; two in a row fault, and the
+/// probe backs off at once (no force ramp) along its axis.
+fn force_cap(actuation: Actuation) {
+    let mut rig = Rig::on_board(actuation);
+    let reference = rig.press(15.0, 0.3);
+    let cap = rig.ctrl.config().safe.force_cap_n;
+    // Doubling the raw reading makes the measured pressing force ≈ 30 N, above the cap.
+    let first_seq = rig.ft.seq + 1;
+    let mut k_seen = 0;
+    // One sample (all ticks that see it) above the cap: no fault.
+    while k_seen < 3 {
+        let seq_before = rig.ft.seq;
+        let r = rig.step_with(&reference, |_, ft| {
+            if ft.seq == first_seq {
+                ft.wrench *= 2.0;
+            }
+        });
+        assert_eq!(
+            r.mode,
+            Mode::Running,
+            "{actuation:?}: one sample faulted: {:?}",
+            r.fault
+        );
+        if rig.ft.seq != seq_before {
+            k_seen += 1;
+        }
+    }
+    // Two samples: fault on the second, force over the cap.
+    let start_seq = rig.ft.seq + 1;
+    let fault = loop {
+        let r = rig.step_with(&reference, |_, ft| {
+            if ft.seq >= start_seq {
+                ft.wrench *= 2.0;
+            }
+        });
+        if let Some(f) = r.fault {
+            assert!(rig.ft.seq >= start_seq + 1, "faulted on the first sample");
+            break f;
+        }
+        assert!(
+            rig.ft.seq <= start_seq + 2,
+            "{actuation:?}: no fault after two samples"
+        );
+    };
+    match fault {
+        Fault::ForceLimit { force_n } => assert!(force_n > cap, "{force_n} N"),
+        other => panic!("{actuation:?}: expected a force-limit fault, got {other:?}"),
+    }
+    // Backing off at once: no 0.5 s ramp while pressing; the probe is off the board within 0.3 s
+    // and 20 mm back (±3 mm) after 2 s, never faster than 50 mm/s.
+    let t_fault = rig.t();
+    let x0 = rig.truth().probe_pose.translation.x;
+    let mut off_at = None;
+    let mut last_x = x0;
+    let mut max_speed: f64 = 0.0;
+    while rig.t() < t_fault + 2.0 {
+        rig.step(&reference);
+        let tr = rig.truth();
+        let x = tr.probe_pose.translation.x;
+        max_speed = max_speed.max((last_x - x).abs() / rig.period);
+        last_x = x;
+        if off_at.is_none() && tr.contact_normal_force < 0.05 {
+            off_at = Some(rig.t() - t_fault);
+        }
+    }
+    let off = off_at.expect("the probe left the board");
+    assert!(off < 0.3, "{actuation:?}: off the board after {off:.3} s");
+    let backed = (x0 - last_x) * 1000.0;
+    assert!(
+        (backed - 20.0).abs() < 3.0,
+        "{actuation:?}: backed off {backed:.1} mm"
+    );
+    assert!(
+        max_speed <= 0.05,
+        "{actuation:?}: backed off at {max_speed:.3} m/s"
+    );
+}
+
+#[test]
+fn the_force_cap_faults_on_two_samples_and_backs_off_servo() {
+    force_cap(Actuation::Servo);
+}
+
+#[test]
+fn the_force_cap_faults_on_two_samples_and_backs_off_torque() {
+    force_cap(Actuation::Torque);
+}

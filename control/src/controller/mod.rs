@@ -42,7 +42,7 @@ pub struct ControllerConfig {
     pub friction_mu: f64,
     /// Task weights for `[q̈, p̈_u, ω̇_E, f_c]` (METHOD.md: 0.1, 1, 1, 1).
     pub weights: [f64; 4],
-    /// Upper bound of the pressing force, N.
+    /// Upper bound of the pressing force the QP may command (`f_max`), N; at most `safe.force_cap_n`.
     pub force_max_n: f64,
     pub gains: Gains,
     /// Damping of the normal velocity in the contact constraint (torque actuation), 1/s.
@@ -67,7 +67,7 @@ impl Default for ControllerConfig {
             contact: ContactKind::Normal,
             friction_mu: 0.15,
             weights: [0.1, 1.0, 1.0, 1.0],
-            force_max_n: 40.0,
+            force_max_n: 20.0,
             gains: Gains::default(),
             contact_damping_per_s: 400.0,
             normal_velocity_gain_per_s: 60.0,
@@ -168,6 +168,9 @@ impl Default for FrictionCompensation {
 #[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafeConfig {
+    /// The force cap `f_cap`, N (at most 25): a measured pressing force above it on two
+    /// consecutive sensor samples faults, and the probe backs off at once, with no force ramp.
+    pub force_cap_n: f64,
     /// Time over which the pressing force is ramped to zero while the pose is held, s.
     pub force_ramp_s: f64,
     /// Speed and distance of the retraction along the probe axis, m/s and m.
@@ -184,9 +187,10 @@ pub struct SafeConfig {
 impl Default for SafeConfig {
     fn default() -> Self {
         Self {
+            force_cap_n: 20.0,
             force_ramp_s: 0.5,
-            retract_speed_m_per_s: 0.01,
-            retract_distance_m: 0.03,
+            retract_speed_m_per_s: 0.02,
+            retract_distance_m: 0.02,
             stiffness_n_per_m: 4000.0,
             damping_n_s_per_m: 150.0,
             rot_stiffness_nm_per_rad: 150.0,
@@ -305,6 +309,8 @@ struct SafeState {
     t_start: f64,
     hold_pose: Isometry3<f64>,
     force_at_fault_n: f64,
+    /// Back off at once, without ramping the force down first (the force cap).
+    immediate: bool,
     /// The disturbance observer's estimate at the fault, kept as a feed-forward: without it the
     /// plant's model error (heavier payload, link masses) pushes the probe back into the patient.
     tau_dist: [f64; MAX_JOINTS],
@@ -342,6 +348,9 @@ pub struct Controller {
     y6: DVector<f64>,
     force_integral: f64,
     admittance_integral: f64,
+    /// Force cap: consecutive sensor samples above it, and the last sample counted.
+    cap_count: u32,
+    cap_seq: u64,
     /// Servo actuation: the commanded state.
     q_cmd: [f64; MAX_JOINTS],
     qd_cmd: [f64; MAX_JOINTS],
@@ -423,6 +432,33 @@ impl Controller {
         if cfg.force_max_n.is_nan() || cfg.force_max_n <= 0.0 {
             return Err(ControllerError::Config(
                 "force_max_n must be positive".into(),
+            ));
+        }
+        let sc = &cfg.safe;
+        if !(sc.force_cap_n > 0.0 && sc.force_cap_n <= 25.0) {
+            return Err(ControllerError::Config(format!(
+                "safe.force_cap_n: {} N is outside (0, 25] N",
+                sc.force_cap_n
+            )));
+        }
+        if cfg.force_max_n > sc.force_cap_n {
+            return Err(ControllerError::Config(format!(
+                "force_max_n ({} N) must not exceed safe.force_cap_n ({} N)",
+                cfg.force_max_n, sc.force_cap_n
+            )));
+        }
+        if !(sc.retract_speed_m_per_s > 0.0 && sc.retract_speed_m_per_s <= 0.05) {
+            return Err(ControllerError::Config(format!(
+                "safe.retract_speed_m_per_s: {} is outside (0, 0.05] m/s",
+                sc.retract_speed_m_per_s
+            )));
+        }
+        if !(sc.retract_distance_m >= 0.0 && sc.retract_distance_m <= 0.1)
+            || !(sc.force_ramp_s >= 0.0 && sc.force_ramp_s <= 5.0)
+        {
+            return Err(ControllerError::Config(
+                "safe.retract_distance_m must be in [0, 0.1] m and safe.force_ramp_s in [0, 5] s"
+                    .into(),
             ));
         }
         let nc = cfg.contact.nc();
@@ -525,6 +561,8 @@ impl Controller {
             y6: DVector::zeros(6),
             force_integral: 0.0,
             admittance_integral: 0.0,
+            cap_count: 0,
+            cap_seq: u64::MAX,
             q_cmd,
             qd_cmd: [0.0; MAX_JOINTS],
             started: false,
@@ -584,6 +622,7 @@ impl Controller {
         self.started = false;
         self.force_integral = 0.0;
         self.admittance_integral = 0.0;
+        self.cap_count = 0;
     }
 
     /// Whether the controller is in its safe state.
@@ -603,6 +642,7 @@ impl Controller {
                 t_start: t,
                 hold_pose: self.last_pose,
                 force_at_fault_n: self.last_measured_force.max(0.0),
+                immediate: matches!(fault, Fault::ForceLimit { .. }),
                 tau_dist,
             });
         }
@@ -697,7 +737,16 @@ impl Controller {
         self.fc_meas[..nc].copy_from_slice(&fc_meas[..nc]);
         // The free-direction forces enter Γ as forces on the robot.
         self.fu[..nu].copy_from_slice(&fu[..nu]);
-        if f_meas > self.cfg.force_max_n {
+        // The force cap, on distinct sensor samples.
+        if ft.seq != self.cap_seq {
+            self.cap_seq = ft.seq;
+            if f_meas > self.cfg.safe.force_cap_n {
+                self.cap_count += 1;
+            } else {
+                self.cap_count = 0;
+            }
+        }
+        if self.cap_count >= 2 {
             return Err(Fault::ForceLimit { force_n: f_meas });
         }
 
@@ -996,13 +1045,14 @@ impl Controller {
         }
         let sc = &self.cfg.safe;
         let elapsed = (t - safe.t_start).max(0.0);
-        let ramp = if sc.force_ramp_s > 0.0 {
-            (1.0 - elapsed / sc.force_ramp_s).max(0.0)
+        let ramp_s = if safe.immediate { 0.0 } else { sc.force_ramp_s };
+        let ramp = if ramp_s > 0.0 {
+            (1.0 - elapsed / ramp_s).max(0.0)
         } else {
             0.0
         };
-        let retract = ((elapsed - sc.force_ramp_s).max(0.0) * sc.retract_speed_m_per_s)
-            .min(sc.retract_distance_m);
+        let retract =
+            ((elapsed - ramp_s).max(0.0) * sc.retract_speed_m_per_s).min(sc.retract_distance_m);
         let r_hold = safe.hold_pose.rotation.to_rotation_matrix().into_inner();
         let axis = r_hold.column(2).into_owned();
         // The hold point, backed off along −z (out of the back).
