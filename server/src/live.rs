@@ -167,7 +167,21 @@ async fn pump(state: AppState) {
             }
         }
         let mut ends = Vec::new();
-        while let Some(ev) = state.robot.next_event() {
+        // Frames are PNG-encoded as they are taken: off the async workers.
+        let robot = state.robot.clone();
+        let events = tokio::task::spawn_blocking(move || {
+            let mut v = Vec::new();
+            while v.len() < 64 {
+                match robot.next_event() {
+                    Some(e) => v.push(e),
+                    None => break,
+                }
+            }
+            v
+        })
+        .await
+        .unwrap_or_default();
+        for ev in events {
             match ev {
                 RobotEvent::Frame(f) => {
                     let broadcast =

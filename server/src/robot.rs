@@ -51,7 +51,7 @@ pub struct LiveSample {
     pub q: [f64; 6],
     /// Probe position in the base frame, m.
     pub position: [f64; 3],
-    /// Probe orientation, `[x, y, z, w]`.
+    /// Probe orientation, `[w, x, y, z]`.
     pub quaternion: [f64; 4],
     pub force_measured_n: f64,
     pub force_ref_n: f64,
@@ -92,6 +92,7 @@ pub struct LiveFrame {
     pub index: u32,
     pub t: f64,
     pub position: [f64; 3],
+    /// `[w, x, y, z]`.
     pub quaternion: [f64; 4],
     pub offset_m: Option<f64>,
     pub confident: bool,
@@ -147,5 +148,224 @@ impl Robot for Offline {
     }
     fn next_event(&self) -> Option<RobotEvent> {
         None
+    }
+}
+
+/// The real control thread: `control::service::RobotService` on the embedded simulator.
+pub mod service {
+    use super::*;
+    use control::service::{
+        Activity, CommandError, RobotService, ScanEnd, ScanRequest, ServiceConfig, ServiceEvent,
+        TelemetryCursor,
+    };
+
+    /// The `[controller]` and `[sim]` tables of the configuration file, each read strictly by its
+    /// own type; other tables are left to their owners.
+    #[derive(Debug, Default, serde::Deserialize)]
+    struct ControlTables {
+        #[serde(default)]
+        controller: Option<toml::Value>,
+        #[serde(default)]
+        sim: Option<toml::Value>,
+    }
+
+    fn table<T: serde::de::DeserializeOwned + Default>(
+        v: Option<toml::Value>,
+        name: &str,
+    ) -> Result<T, String> {
+        match v {
+            None => Ok(T::default()),
+            Some(v) => {
+                let text = toml::to_string(&v).map_err(|e| e.to_string())?;
+                toml::from_str(&text).map_err(|e| format!("[{name}]: {}", e.message()))
+            }
+        }
+    }
+
+    /// Builds the service configuration from the `[server]` table (URDF, phantom, actuation,
+    /// speed, priority) and the file's `[controller]` and `[sim]` tables.
+    pub fn service_config(
+        cfg: &crate::config::ServerConfig,
+        config_text: &str,
+    ) -> Result<ServiceConfig, String> {
+        let model = control::model::RobotModel::from_urdf_file(&cfg.urdf)
+            .map_err(|e| format!("{}: {e}", cfg.urdf.display()))?;
+        let phantom = control::phantom::Phantom::from_file(&cfg.phantom)
+            .map_err(|e| format!("{}: {e}", cfg.phantom.display()))?;
+        let actuation = match cfg.actuation.as_str() {
+            "torque" => control::hardware::Actuation::Torque,
+            _ => control::hardware::Actuation::Servo,
+        };
+        let tables: ControlTables = toml::from_str(config_text).map_err(|e| e.to_string())?;
+        let mut sc = ServiceConfig::new(model, phantom, actuation);
+        sc.controller = table(tables.controller, "controller")?;
+        sc.sim = table::<control::sim::SimConfig>(tables.sim, "sim")?;
+        sc.sim.validate().map_err(|e| e.to_string())?;
+        sc.speed = match cfg.speed.as_str() {
+            "max" => control::rt::Speed::Max,
+            _ => control::rt::Speed::Realtime,
+        };
+        sc.rt_priority = (cfg.rt_priority > 0).then_some(cfg.rt_priority);
+        Ok(sc)
+    }
+
+    /// Starts the control thread described by a configuration file's text.
+    pub fn start(
+        cfg: &crate::config::ServerConfig,
+        config_text: &str,
+    ) -> Result<RobotService, String> {
+        RobotService::start(service_config(cfg, config_text)?)
+    }
+
+    struct Cursor(TelemetryCursor);
+
+    impl SampleCursor for Cursor {
+        fn next(&mut self) -> Option<LiveSample> {
+            let s = self.0.next()?;
+            Some(LiveSample {
+                seq: s.seq,
+                t: s.t,
+                scan_id: s.scan_id,
+                activity: activity_name(s.activity).into(),
+                fault_code: s.fault_code,
+                q: s.q,
+                position: s.position,
+                quaternion: s.quaternion,
+                force_measured_n: s.force_measured_n,
+                force_ref_n: s.force_ref_n,
+                lateral_offset_m: s.lateral_offset_m,
+                progress: s.progress,
+                eta_s: s.eta_s,
+                update_us: s.update_us,
+                dropped: s.dropped,
+            })
+        }
+    }
+
+    fn activity_name(a: Activity) -> &'static str {
+        match a {
+            Activity::Idle => "idle",
+            Activity::Transit => "transit",
+            Activity::Zeroing => "zeroing",
+            Activity::Approach => "approach",
+            Activity::Settle => "settle",
+            Activity::Sweep => "sweep",
+            Activity::Lift => "lift",
+            Activity::Safe => "safe",
+        }
+    }
+
+    fn command_error(e: CommandError) -> RobotError {
+        match e {
+            CommandError::Invalid(why) => RobotError::Refused(why),
+            CommandError::Refused(why) => RobotError::Refused(why.to_string()),
+            CommandError::Timeout(d) => RobotError::Timeout(d.as_millis() as u64),
+            CommandError::Stopped => RobotError::Stopped,
+        }
+    }
+
+    fn encode_png(width: usize, height: usize, pixels: &[u8]) -> Vec<u8> {
+        let mut out = Vec::with_capacity(pixels.len() / 2);
+        let mut enc = png::Encoder::new(&mut out, width as u32, height as u32);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_compression(png::Compression::Fast);
+        let ok = enc
+            .write_header()
+            .and_then(|mut w| w.write_image_data(pixels));
+        if let Err(e) = ok {
+            tracing::error!(error = %e, "encoding a frame");
+            return Vec::new();
+        }
+        out
+    }
+
+    impl Robot for RobotService {
+        fn start_scan(&self, cmd: &ScanCommand, timeout: Duration) -> Result<(), RobotError> {
+            let profile = match &cmd.profile_json {
+                None => None,
+                Some(text) => {
+                    let p: control::lfd::Profile = serde_json::from_str(text)
+                        .map_err(|e| RobotError::Refused(format!("impedance profile: {e}")))?;
+                    p.validate()
+                        .map_err(|e| RobotError::Refused(format!("impedance profile: {e}")))?;
+                    Some(
+                        p.schedule()
+                            .map_err(|e| RobotError::Refused(format!("impedance profile: {e}")))?,
+                    )
+                }
+            };
+            let mut req = ScanRequest::new(cmd.scan_id, cmd.force_n);
+            req.speed_m_per_s = cmd.speed_m_per_s;
+            req.start_s_m = cmd.start_s_m;
+            req.length_m = cmd.length_m;
+            req.profile = profile;
+            RobotService::start_scan(self, req, timeout).map_err(command_error)
+        }
+
+        fn abort(&self, _reason: &str, timeout: Duration) -> Result<(), RobotError> {
+            RobotService::abort(self, timeout).map_err(command_error)
+        }
+
+        fn subscribe(&self) -> Box<dyn SampleCursor> {
+            // The recording reader: at a simulated clock the loop waits for it, so nothing is lost.
+            Box::new(Cursor(self.recorder()))
+        }
+
+        fn next_event(&self) -> Option<RobotEvent> {
+            match RobotService::next_event(self)? {
+                ServiceEvent::Frame(f) => {
+                    let png = encode_png(f.frame.width, f.frame.height, &f.frame.pixels);
+                    let p = f.frame.pose.translation.vector;
+                    let r = f.frame.pose.rotation;
+                    let ev = LiveFrame {
+                        scan_id: f.scan_id,
+                        index: f.index,
+                        t: f.frame.t,
+                        position: [p.x, p.y, p.z],
+                        quaternion: [r.w, r.i, r.j, r.k],
+                        offset_m: f.offset_m.is_finite().then_some(f.offset_m),
+                        confident: f.confident,
+                        png,
+                    };
+                    self.recycle(f.frame);
+                    Some(RobotEvent::Frame(ev))
+                }
+                ServiceEvent::ScanFinished(r) => {
+                    let (outcome, reason) = match r.end {
+                        ScanEnd::Completed => {
+                            (ScanOutcome::Completed, "the sweep completed".to_string())
+                        }
+                        ScanEnd::Aborted => (
+                            ScanOutcome::Aborted,
+                            "aborted on the control thread".to_string(),
+                        ),
+                        ScanEnd::Faulted { fault } => {
+                            (ScanOutcome::Faulted, format!("fault: {fault:?}"))
+                        }
+                        ScanEnd::NoContact => (
+                            ScanOutcome::Faulted,
+                            "no skin within the approach distance".to_string(),
+                        ),
+                    };
+                    let figures = serde_json::json!({
+                        "end": r.end,
+                        "force_setpoint_n": r.force_setpoint_n,
+                        "force_true_error_n": r.force,
+                        "lateral_error_mm": r.lateral_mm,
+                        "duration_s": r.duration_s,
+                        "faults": r.faults,
+                        "rows": r.rows.len(),
+                        "frames": r.frames.len(),
+                    });
+                    Some(RobotEvent::Ended(ScanEnded {
+                        scan_id: r.scan_id,
+                        outcome,
+                        reason,
+                        figures,
+                    }))
+                }
+            }
+        }
     }
 }

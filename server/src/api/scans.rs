@@ -236,7 +236,7 @@ pub struct FrameInfo {
     pub t: f64,
     /// JSON `[x, y, z]`, m.
     pub position: String,
-    /// JSON `[x, y, z, w]`.
+    /// JSON `[w, x, y, z]`.
     pub quaternion: String,
     pub offset_m: Option<f64>,
     pub confident: bool,

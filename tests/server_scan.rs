@@ -1,0 +1,549 @@
+//! `spinesweep serve` as a process, end to end on the real control thread (embedded simulator):
+//! a whole scan driven over HTTP and watched over WebSocket at `--speed max`; and a server killed
+//! mid-scan, restarted, finding the scan interrupted with the telemetry it had recorded.
+use serde_json::{json, Value};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+
+struct Server {
+    child: Child,
+    addr: String,
+    setup_token: Option<String>,
+    _log: mpsc::Receiver<String>,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn write_config(dir: &Path, speed: &str) -> PathBuf {
+    let path = dir.join("spinesweep.toml");
+    let text = format!(
+        "[server]\nbind = \"127.0.0.1:0\"\ndata_dir = \"{d}/data\"\nweb_dir = \"{ROOT}/web\"\n\
+         phantom = \"{ROOT}/config/phantoms/straight.toml\"\nurdf = \"{ROOT}/config/robots/xarm6.urdf\"\n\
+         speed = \"{speed}\"\nrt_priority = 0\n",
+        d = dir.display()
+    );
+    std::fs::write(&path, text).expect("config");
+    path
+}
+
+fn start(config: &Path) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
+        .args(["serve", "--config"])
+        .arg(config)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    let stderr = child.stderr.take().expect("stderr");
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            eprintln!("[serve] {line}");
+            if tx.send(line).is_err() {
+                // Keep draining so the server never blocks on a full pipe.
+            }
+        }
+    });
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut setup_token = None;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let Ok(line) = rx.recv_timeout(left) else {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("the server did not say where it listens");
+        };
+        if let Some(t) = line.split("setup?token=").nth(1) {
+            setup_token = Some(t.trim().to_string());
+        }
+        if let Some(a) = line.strip_prefix("spinesweep: listening on http://") {
+            return Server {
+                child,
+                addr: a.trim().to_string(),
+                setup_token,
+                _log: rx,
+            };
+        }
+    }
+}
+
+/// A minimal HTTP/1.1 client (one request per connection).
+async fn http(
+    addr: &str,
+    method: &str,
+    path: &str,
+    cookie: Option<&str>,
+    body: Option<Value>,
+) -> (u16, Vec<(String, String)>, Vec<u8>) {
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let body = body.map(|b| b.to_string()).unwrap_or_default();
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    if !body.is_empty() {
+        req.push_str("Content-Type: application/json\r\n");
+    }
+    if let Some(c) = cookie {
+        if c.starts_with("ssk_") {
+            req.push_str(&format!("Authorization: Bearer {c}\r\n"));
+        } else {
+            req.push_str(&format!("Cookie: {c}\r\n"));
+        }
+    }
+    req.push_str("\r\n");
+    req.push_str(&body);
+    s.write_all(req.as_bytes()).await.expect("write");
+    let mut buf = Vec::new();
+    s.read_to_end(&mut buf).await.expect("read");
+    let split = buf
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("headers");
+    let head = String::from_utf8_lossy(&buf[..split]).to_string();
+    let mut lines = head.lines();
+    let status: u16 = lines
+        .next()
+        .and_then(|l| l.split(' ').nth(1))
+        .and_then(|c| c.parse().ok())
+        .expect("status");
+    let headers: Vec<(String, String)> = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
+        .collect();
+    let mut body = buf[split + 4..].to_vec();
+    if headers
+        .iter()
+        .any(|(k, v)| k == "transfer-encoding" && v == "chunked")
+    {
+        body = dechunk(&body);
+    }
+    (status, headers, body)
+}
+
+fn dechunk(mut b: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let Some(nl) = b.windows(2).position(|w| w == b"\r\n") else {
+            return out;
+        };
+        let n = usize::from_str_radix(String::from_utf8_lossy(&b[..nl]).trim(), 16).unwrap_or(0);
+        if n == 0 {
+            return out;
+        }
+        out.extend_from_slice(&b[nl + 2..nl + 2 + n]);
+        b = &b[nl + 2 + n + 2..];
+    }
+}
+
+async fn json_call(
+    addr: &str,
+    method: &str,
+    path: &str,
+    cookie: Option<&str>,
+    body: Option<Value>,
+) -> (u16, Value) {
+    let (status, _, body) = http(addr, method, path, cookie, body).await;
+    (status, serde_json::from_slice(&body).unwrap_or(Value::Null))
+}
+
+async fn setup_admin(server: &Server) -> String {
+    let token = server
+        .setup_token
+        .clone()
+        .expect("a setup link on first start");
+    let (status, headers, _) = http(
+        &server.addr,
+        "POST",
+        "/api/v1/setup",
+        None,
+        Some(json!({"token": token, "name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(status, 201);
+    let set = headers
+        .iter()
+        .find(|(k, _)| k == "set-cookie")
+        .expect("cookie")
+        .1
+        .clone();
+    set.split(';').next().expect("cookie").to_string()
+}
+
+async fn new_scan(addr: &str, cookie: &str, length_mm: f64) -> i64 {
+    let (s, p) = json_call(
+        addr,
+        "POST",
+        "/api/v1/patients",
+        Some(cookie),
+        Some(json!({
+        "pseudonym": "E2E-1", "name": "Sim Phantom", "date_of_birth": "1990-05-01", "sex": "other",
+        "height_cm": 170.0, "weight_kg": 65.0})),
+    )
+    .await;
+    assert_eq!(s, 201, "{p}");
+    let (s, scan) = json_call(
+        addr,
+        "POST",
+        "/api/v1/scans",
+        Some(cookie),
+        Some(json!({
+        "patient_id": p["id"], "speed_mm_s": 10.0, "length_mm": length_mm})),
+    )
+    .await;
+    assert_eq!(s, 201, "{scan}");
+    assert_eq!(scan["force_setpoint_n"], 10.0, "BMI 22.5 → 10 N");
+    scan["id"].as_i64().expect("id")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_whole_scan_over_http_and_websocket_at_max_speed() {
+    use futures_util_lite::next_message;
+    let dir = tempdir("e2e-scan");
+    let config = write_config(&dir, "max");
+    let server = start(&config);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+    let id = new_scan(&addr, &cookie, 80.0).await;
+
+    // Watch the scan's live stream, then start it.
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{addr}/api/v1/scans/{id}/live"),
+    )
+    .expect("request");
+    req.headers_mut()
+        .insert("cookie", cookie.parse().expect("header"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req)
+        .await
+        .expect("websocket");
+    let (s, started) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{started}");
+    assert_eq!(started["state"], "running");
+    let (s, again) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "{again}");
+
+    let (mut samples, mut frames, mut pngs, mut max_progress, mut sweep_forces) =
+        (0, 0, 0, 0.0f64, Vec::new());
+    let mut ended = None;
+    let deadline = Instant::now() + Duration::from_secs(240);
+    while ended.is_none() {
+        assert!(Instant::now() < deadline, "no end after {samples} samples");
+        match next_message(&mut ws, Duration::from_secs(60)).await {
+            Some(tokio_tungstenite::tungstenite::Message::Text(t)) => {
+                let v: Value = serde_json::from_str(&t).expect("json");
+                match v["type"].as_str() {
+                    Some("sample") => {
+                        samples += 1;
+                        assert_eq!(v["scan_id"], id);
+                        max_progress = max_progress.max(v["progress"].as_f64().unwrap_or(0.0));
+                        if v["activity"] == "sweep" {
+                            sweep_forces.push(v["force_measured_n"].as_f64().expect("force"));
+                        }
+                        assert_eq!(v["q"].as_array().expect("q").len(), 6);
+                    }
+                    Some("frame") => frames += 1,
+                    Some("ended") => ended = Some(v),
+                    _ => {}
+                }
+            }
+            Some(tokio_tungstenite::tungstenite::Message::Binary(b)) => {
+                assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n");
+                pngs += 1;
+            }
+            Some(_) => {}
+            None => panic!("the live stream closed before the scan ended"),
+        }
+    }
+    let ended = ended.expect("ended");
+    assert_eq!(ended["outcome"], "completed", "{ended}");
+    assert!(samples > 100, "{samples} samples");
+    assert!(max_progress > 0.95, "progress reached {max_progress}");
+    assert!(
+        frames > 0 && frames == pngs,
+        "{frames} frame messages, {pngs} PNGs"
+    );
+    let mean = sweep_forces.iter().sum::<f64>() / sweep_forces.len() as f64;
+    assert!(
+        (mean - 10.0).abs() < 1.5,
+        "mean measured force over the sweep {mean} N"
+    );
+
+    let (_, scan) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(scan["state"], "completed", "{scan}");
+    assert!(
+        scan["result"]["duration_s"].as_f64().expect("duration") > 5.0,
+        "{scan}"
+    );
+    let (_, t) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/transitions"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    let states: Vec<&str> = t
+        .as_array()
+        .expect("t")
+        .iter()
+        .map(|x| x["to_state"].as_str().expect("s"))
+        .collect();
+    assert_eq!(states, ["created", "running", "completed"]);
+    assert_eq!(t[1]["actor"], "user:ada");
+    assert_eq!(t[2]["actor"], "system");
+
+    // The tablet's view, with a key made by the command line while the server runs.
+    let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
+        .args([
+            "apikey", "create", "--name", "tablet-1", "--json", "--config",
+        ])
+        .arg(&config)
+        .output()
+        .expect("apikey");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let key: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    let key = key["key"].as_str().expect("key").to_string();
+    let (s, f) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/frames?per_page=5"),
+        Some(&key),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    assert!(f["total"].as_i64().expect("total") >= frames as i64, "{f}");
+    let index = f["items"][0]["index"].as_i64().expect("index");
+    let (s, headers, png) = http(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/frames/{index}"),
+        Some(&key),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    assert!(headers
+        .iter()
+        .any(|(k, v)| k == "content-type" && v == "image/png"));
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let (s, _, csv) = http(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/telemetry.csv"),
+        Some(&key),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    let rows = String::from_utf8_lossy(&csv).lines().count() - 1;
+    assert!(
+        rows >= samples * 9 / 10,
+        "{rows} telemetry rows for {samples} live samples"
+    );
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/abort"),
+        Some(&key),
+        None,
+    )
+    .await;
+    assert_eq!(s, 403, "a key cannot abort");
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/abort"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "a completed scan cannot be aborted");
+    let (_, audit) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/audit?target_kind=scan&target_id={id}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    let actions: Vec<&str> = audit["items"]
+        .as_array()
+        .expect("items")
+        .iter()
+        .map(|x| x["action"].as_str().expect("a"))
+        .collect();
+    assert_eq!(actions, ["export", "finish", "start", "create"], "{audit}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_running_when_the_server_is_killed_is_interrupted_at_restart_with_its_telemetry() {
+    use futures_util_lite::next_message;
+    let dir = tempdir("e2e-kill");
+    let config = write_config(&dir, "realtime");
+    let mut server = start(&config);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+    let id = new_scan(&addr, &cookie, 200.0).await;
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    // Let it record for a while (it needs 20 s of sweep alone), then kill -9.
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{addr}/api/v1/robot/live"),
+    )
+    .expect("request");
+    req.headers_mut()
+        .insert("cookie", cookie.parse().expect("header"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req)
+        .await
+        .expect("websocket");
+    let mut n = 0;
+    while n < 100 {
+        if let Some(tokio_tungstenite::tungstenite::Message::Text(_)) =
+            next_message(&mut ws, Duration::from_secs(30)).await
+        {
+            n += 1;
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    server.child.kill().expect("kill");
+    server.child.wait().expect("wait");
+    drop(server);
+
+    let server = start(&config);
+    assert!(
+        server.setup_token.is_none(),
+        "no second setup link once an account exists"
+    );
+    let addr = server.addr.clone();
+    let (s, headers, _) = http(
+        &addr,
+        "POST",
+        "/api/v1/session",
+        None,
+        Some(json!({"name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(s, 200);
+    let cookie = headers
+        .iter()
+        .find(|(k, _)| k == "set-cookie")
+        .expect("cookie")
+        .1
+        .split(';')
+        .next()
+        .expect("c")
+        .to_string();
+    let (_, scan) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(scan["state"], "interrupted", "{scan}");
+    let (_, t) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/transitions"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    let last = t.as_array().expect("t").last().cloned().expect("one");
+    assert_eq!(last["from_state"], "running");
+    assert_eq!(last["actor"], "system");
+    let (_, _, csv) = http(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/telemetry.csv"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    let rows = String::from_utf8_lossy(&csv).lines().count() - 1;
+    assert!(rows >= 50, "{rows} telemetry rows kept through the kill");
+    // The robot is free again: a new scan can start.
+    let (s, again) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "an interrupted scan stays interrupted: {again}");
+}
+
+fn tempdir(name: &str) -> PathBuf {
+    let d = PathBuf::from(ROOT)
+        .join("target")
+        .join("test-tmp")
+        .join(format!("{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("dir");
+    d
+}
+
+/// One WebSocket message, or `None` on close, error or timeout.
+mod futures_util_lite {
+    use futures_util::StreamExt;
+    use std::time::Duration;
+    use tokio_tungstenite::tungstenite::Message;
+
+    pub async fn next_message<S>(ws: &mut S, timeout: Duration) -> Option<Message>
+    where
+        S: futures_util::Stream<Item = Result<Message, tokio_tungstenite::tungstenite::Error>>
+            + Unpin,
+    {
+        match tokio::time::timeout(timeout, ws.next()).await {
+            Ok(Some(Ok(m))) => Some(m),
+            _ => None,
+        }
+    }
+}
