@@ -64,6 +64,14 @@ struct SimFile {
     /// `spinesweep serve`'s table, read (strictly) by `spinesweep_server::config`.
     #[serde(rename = "server")]
     _server: Option<toml::Value>,
+    /// Read (strictly) by `control::hw::config::HardwareConfig`.
+    #[serde(rename = "hardware")]
+    _hardware: Option<toml::Value>,
+    /// Read (strictly) by `control::recon`'s configuration.
+    #[serde(rename = "reconstruction")]
+    _reconstruction: Option<toml::Value>,
+    #[serde(rename = "probe_calibration")]
+    _probe_calibration: Option<toml::Value>,
 }
 
 pub(crate) fn parse_actuation(s: &str) -> Result<Actuation, String> {
