@@ -1,0 +1,165 @@
+// A scan's results: its status and figures, the coronal view, downloads and the event log. What the
+// server does not offer yet is said plainly instead of being left out.
+import { api, serverPaths, urls } from '../api.js';
+import { endText } from '../faults.js';
+import { el, errorBanner, fmt, setTitle, stateBadge } from '../ui.js';
+
+/** Result routes of issue 8 the console would show, and what each is. */
+const WANTED = [
+  ['/api/v1/scans/{id}/coronal.png', 'coronal PNG'],
+  ['/api/v1/scans/{id}/annotated.png', 'annotated coronal PNG (curves and angles drawn)'],
+  ['/api/v1/scans/{id}/curves', 'measured curves and angles (JSON)'],
+  ['/api/v1/scans/{id}/volume', 'volume download'],
+];
+
+export async function render(view, { id }, ctx) {
+  setTitle(`Results of scan #${id}`);
+  const [scan, paths] = await Promise.all([api.scan(id), serverPaths()]);
+  const patient = await api.patient(scan.patient_id).catch(() => null);
+  view.append(el('div.row.spread',
+    el('h1', `Results of scan #${id} `, stateBadge(scan.state)),
+    el('div.row',
+      patient ? el('a', { href: `#/patients/${patient.id}` }, `Patient ${patient.pseudonym}`) : null,
+      el('a.button', { href: `#/scans/${id}` }, scan.state === 'created' || scan.state === 'running' ? 'Live view' : 'Scan page'))));
+
+  const transitions = await api.transitions(id).catch(() => []);
+  const last = transitions[transitions.length - 1];
+  const e = endText(scan.state, last && `${last.reason} (${last.actor}).`, scan.result?.fault_code);
+  if (e) view.append(el(`div.banner.${e.kind}`, el('strong', e.title), el('div', e.text)));
+  else if (scan.state === 'created' || scan.state === 'running') {
+    view.append(el('div.banner.info', el('strong', `The scan is ${scan.state}`), el('div', 'Results appear when it has ended.')));
+  }
+
+  const summary = el('section.panel', el('h2', 'Scan'),
+    el('dl.kv',
+      el('dt', 'Setpoint'), el('dd', `${fmt.n(scan.force_setpoint_n)} N` + (scan.force_override ? ` (override of ${fmt.n(scan.force_policy_n)} N: ${scan.override_reason || ''})` : ' (BMI policy)')),
+      el('dt', 'BMI'), el('dd', fmt.n(scan.bmi)),
+      el('dt', 'Speed'), el('dd', `${fmt.n(scan.speed_mm_s)} mm/s`),
+      el('dt', 'Range'), el('dd', `from ${fmt.n(scan.start_mm, 0)} mm above L5, ${scan.length_mm ? fmt.n(scan.length_mm, 0) + ' mm' : 'to T1'}`),
+      el('dt', 'Created'), el('dd', `${fmt.when(scan.created_at)} by ${scan.created_by}`),
+      el('dt', 'Started'), el('dd', fmt.when(scan.started_at)),
+      el('dt', 'Ended'), el('dd', fmt.when(scan.ended_at))));
+
+  const figs = el('section.panel', el('h2', 'Figures reported by the control thread'));
+  if (scan.result && typeof scan.result === 'object') {
+    figs.append(el('dl.kv', flatten(scan.result).map(([k, v]) => [el('dt.mono', k), el('dd', formatValue(v))])));
+  } else {
+    figs.append(el('p.not-available', scan.state === 'created' || scan.state === 'running'
+      ? 'Not available yet: the figures come when the scan ends.'
+      : 'None: the control thread reported no figures for this scan.'));
+  }
+
+  const downloads = el('section.panel', el('h2', 'Downloads'),
+    el('ul',
+      el('li', el('a', { href: urls.telemetryCsv(id), download: `scan-${id}-telemetry.csv` }, 'Telemetry (CSV, 50 Hz)'), ' — recorded in the audit trail as an export.'),
+      el('li', el('a', { id: 'coronal-download', href: '#', hidden: true, download: `scan-${id}-coronal.png` }, 'Coronal view of the frame records (PNG, drawn here)'))),
+    el('h3', 'Not offered by the server yet'),
+    el('ul.small.muted', WANTED.map(([p, what]) => el('li', paths.has(p)
+      ? el('a', { href: p.replace('{id}', id) }, what)
+      : `${what}: not available (no ${p.replace('/api/v1', '')} route yet)`))));
+
+  const coronal = el('section.panel', el('h2', 'Coronal view'), el('p.muted', 'Loading the frame records…'));
+  const log = el('section.panel', el('h2', 'Event log'));
+  log.append(el('table', el('thead', el('tr', ['When', 'From', 'To', 'Who', 'Why'].map((h) => el('th', { scope: 'col' }, h)))),
+    el('tbody', transitions.map((t) => el('tr', el('td', fmt.when(t.at)), el('td', t.from_state || '—'), el('td', t.to_state), el('td', t.actor), el('td', t.reason))))));
+  const audit = el('div');
+  log.append(el('h3', 'Audit trail'), audit);
+
+  view.append(el('div.grid2', el('div.stack', summary, figs, downloads), el('div.stack', coronal, log)));
+
+  api.audit({ target_kind: 'scan', target_id: id, per_page: 100 }).then((res) => {
+    const items = res.items || [];
+    if (!items.length) { audit.append(el('p.muted', 'No entry.')); return; }
+    audit.append(el('table', el('thead', el('tr', ['When', 'Who', 'Action', 'Details'].map((h) => el('th', { scope: 'col' }, h)))),
+      el('tbody', items.map((a) => el('tr', el('td', fmt.when(a.at)), el('td', `${a.actor_kind}:${a.actor_name}`), el('td', a.action),
+        el('td.small.mono', a.detail || ''))))));
+  }).catch((err) => {
+    audit.append(el('p.small.muted', err.status === 403 ? 'The audit trail is for administrators; the state changes above are the scan\u2019s own record.' : 'The audit trail could not be read: ' + err.message));
+  });
+
+  loadCoronal(id, coronal);
+}
+
+async function loadCoronal(id, box) {
+  const frames = [];
+  try {
+    for (let page = 1; page <= 50; page++) {
+      const res = await api.frames(id, { page, per_page: 200 });
+      frames.push(...res.items);
+      if (frames.length >= res.total || !res.items.length) break;
+    }
+  } catch (err) {
+    box.replaceChildren(el('h2', 'Coronal view'), errorBanner('The frame records could not be read', err));
+    return;
+  }
+  box.replaceChildren(el('h2', 'Coronal view'));
+  if (!frames.length) {
+    box.append(el('p.not-available', 'Not available: this scan stored no ultrasound frame.'));
+    return;
+  }
+  box.append(el('p.small.muted', 'The reconstructed coronal image, curves and angles are not served yet. ' +
+    'Drawn here instead, from the frame records: the probe path (grey) and the detected spinous processes (gold: confident, hollow: not), ' +
+    'each placed across the back from the probe position and the detection\u2019s lateral offset.'));
+  const pts = frames.map((f) => {
+    const p = JSON.parse(f.position), q = JSON.parse(f.quaternion);
+    // Probe x axis (across the back) in the base frame, from the quaternion [w, x, y, z].
+    const [w, x, y, z] = q;
+    const ax = [1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)];
+    const sp = Number.isFinite(f.offset_m) ? [p[0] + ax[0] * f.offset_m, p[1] + ax[1] * f.offset_m, p[2] + ax[2] * f.offset_m] : null;
+    return { p, sp, confident: f.confident };
+  });
+  const W = 520, H = 640, m = 40;
+  const c = el('canvas.coronal', { width: W, height: H, role: 'img', 'aria-label': 'Coronal view: probe path and detected spinous processes' });
+  const g = c.getContext('2d');
+  const ys = pts.flatMap((o) => [o.p[1], o.sp ? o.sp[1] : o.p[1]]), zs = pts.map((o) => o.p[2]);
+  const zMin = Math.min(...zs) - 0.01, zMax = Math.max(...zs) + 0.01;
+  const half = Math.max(0.04, ...ys.map(Math.abs)) * 1.2;
+  const scale = Math.min((W - 2 * m) / (2 * half), (H - 2 * m) / (zMax - zMin));
+  const X = (y) => W / 2 - y * scale; // seen from behind the patient: base −y to the right
+  const Y = (z) => H - m - (z - zMin) * scale;
+  g.fillStyle = '#fff'; g.fillRect(0, 0, W, H);
+  g.strokeStyle = '#e3e8ee'; g.fillStyle = '#5b6676'; g.font = '12px system-ui, sans-serif';
+  for (let mm = Math.ceil(zMin * 100) * 10; mm <= zMax * 1000; mm += 20) {
+    g.beginPath(); g.moveTo(m, Y(mm / 1000)); g.lineTo(W - m, Y(mm / 1000)); g.stroke();
+    g.fillText(`z ${mm} mm`, 4, Y(mm / 1000) - 2);
+  }
+  g.strokeStyle = '#b8c2ce'; g.beginPath(); g.moveTo(X(0), m / 2); g.lineTo(X(0), H - m / 2); g.stroke();
+  g.strokeStyle = '#9aa6b5'; g.lineWidth = 2; g.beginPath();
+  pts.forEach((o, i) => (i ? g.lineTo(X(o.p[1]), Y(o.p[2])) : g.moveTo(X(o.p[1]), Y(o.p[2]))));
+  g.stroke();
+  for (const o of pts) {
+    if (!o.sp) continue;
+    g.beginPath(); g.arc(X(o.sp[1]), Y(o.sp[2]), 3, 0, 2 * Math.PI);
+    if (o.confident) { g.fillStyle = '#c99700'; g.fill(); } else { g.strokeStyle = '#c99700'; g.lineWidth = 1; g.stroke(); }
+  }
+  g.fillStyle = '#1b2330'; g.fillText(`${frames.length} frames · width ±${(half * 1000).toFixed(0)} mm`, m, 16);
+  box.append(c);
+  const dl = document.getElementById('coronal-download');
+  if (dl) { dl.href = c.toDataURL('image/png'); dl.hidden = false; }
+  const conf = pts.filter((o) => o.sp && o.confident).length;
+  box.append(el('p.small', `${conf} of ${frames.length} frames with a confident detection.`));
+  const strip = el('div.frames-strip', { 'aria-label': 'Some frames' });
+  const step = Math.max(1, Math.floor(frames.length / 8));
+  for (let i = 0; i < frames.length; i += step) {
+    const f = frames[i];
+    strip.append(el('a', { href: urls.framePng(id, f.index), target: '_blank', rel: 'noopener' },
+      el('img', { src: urls.framePng(id, f.index), alt: `Frame ${f.index} at ${fmt.n(f.t, 1)} s`, loading: 'lazy' })));
+  }
+  box.append(el('h3', 'Frames'), strip);
+}
+
+function flatten(o, prefix = '') {
+  const out = [];
+  for (const [k, v] of Object.entries(o)) {
+    const key = prefix ? `${prefix}.${k}` : k;
+    if (v && typeof v === 'object' && !Array.isArray(v)) out.push(...flatten(v, key));
+    else out.push([key, v]);
+  }
+  return out;
+}
+
+function formatValue(v) {
+  if (typeof v === 'number') return Number.isInteger(v) ? String(v) : v.toPrecision(4);
+  if (Array.isArray(v)) return v.length > 8 ? `[${v.length} values]` : JSON.stringify(v);
+  return String(v);
+}

@@ -1,0 +1,260 @@
+// End-to-end test of the operator console in headless Chromium (Debian's /usr/bin/chromium driven
+// by playwright-core):
+//   node web/tests/e2e.mjs            (SPINESWEEP_BIN: the spinesweep binary, default target/debug/spinesweep)
+// Starts `spinesweep serve` on a free port with a temporary data directory and the simulator at
+// max speed, completes the first-run setup from the printed link, logs out and in, registers a
+// patient, creates and starts a scan after the checklist, sees the force plot update and the 3D view
+// render (its pixels sampled), aborts with Esc, sees the scan marked aborted (page and API), opens
+// the results; fails on any console error. Screenshots go to target/console-e2e/ (SPINESWEEP_E2E_OUT).
+import { spawn } from 'node:child_process';
+import { mkdirSync, mkdtempSync, readFileSync, rmSync, writeFileSync, existsSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { dirname, join, resolve } from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from 'playwright-core';
+
+const repo = resolve(dirname(fileURLToPath(import.meta.url)), '../..');
+const bin = process.env.SPINESWEEP_BIN || join(repo, 'target/debug/spinesweep');
+const out = process.env.SPINESWEEP_E2E_OUT || join(repo, 'target/console-e2e');
+const chromiumPath = process.env.CHROMIUM || '/usr/bin/chromium';
+const t0 = Date.now();
+const log = (...a) => console.log(`[e2e ${((Date.now() - t0) / 1000).toFixed(1)} s]`, ...a);
+
+function fail(msg) {
+  throw new Error(msg);
+}
+
+/** config/default.toml with its [server] tables replaced by the test's. */
+function testConfig(dataDir) {
+  const text = readFileSync(join(repo, 'config/default.toml'), 'utf8');
+  const kept = [];
+  let inServer = false;
+  for (const line of text.split('\n')) {
+    const m = line.match(/^\s*\[\s*([A-Za-z0-9_.]+)\s*\]/);
+    if (m) inServer = m[1] === 'server' || m[1].startsWith('server.');
+    if (!inServer) kept.push(line);
+  }
+  const q = (p) => JSON.stringify(p);
+  kept.push('', '[server]',
+    'bind = "127.0.0.1:0"',
+    `data_dir = ${q(dataDir)}`,
+    `web_dir = ${q(join(repo, 'web'))}`,
+    `phantom = ${q(join(repo, 'config/phantoms/straight.toml'))}`,
+    `urdf = ${q(join(repo, 'config/robots/xarm6.urdf'))}`,
+    'speed = "max"',
+    'rt_priority = 0',
+    '');
+  return kept.join('\n');
+}
+
+function startServer(dir) {
+  const cfg = join(dir, 'config.toml');
+  writeFileSync(cfg, testConfig(join(dir, 'data')));
+  if (!existsSync(bin)) fail(`no spinesweep binary at ${bin} (cargo build -p spinesweep-server, or set SPINESWEEP_BIN)`);
+  const child = spawn(bin, ['serve', '--config', cfg], { stdio: ['ignore', 'pipe', 'pipe'], env: { ...process.env, RUST_LOG: 'warn' } });
+  let stderr = '';
+  const ready = new Promise((res, rej) => {
+    const timer = setTimeout(() => rej(new Error('the server printed no setup link within 60 s:\n' + stderr)), 60000);
+    child.stderr.on('data', (d) => {
+      stderr += d.toString();
+      const link = stderr.match(/create the admin account at (http:\/\/\S+\/setup\?token=[0-9a-f]+)/);
+      const listening = stderr.match(/listening on (http:\/\/\S+)/);
+      if (link && listening) { clearTimeout(timer); res({ link: link[1], base: listening[1] }); }
+    });
+    child.on('exit', (code) => { clearTimeout(timer); rej(new Error(`the server exited (${code}) before it was ready:\n${stderr}`)); });
+  });
+  child.stdout.on('data', () => {});
+  return { child, ready, stderr: () => stderr };
+}
+
+async function main() {
+  mkdirSync(out, { recursive: true });
+  const dir = mkdtempSync(join(tmpdir(), 'spinesweep-console-e2e-'));
+  const server = startServer(dir);
+  let browser, page;
+  const problems = [];
+  try {
+    const { link, base } = await server.ready;
+    log('server at', base);
+    browser = await chromium.launch({
+      executablePath: chromiumPath,
+      headless: true,
+      args: ['--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist'],
+    });
+    page = await browser.newPage({ viewport: { width: 1280, height: 800 } });
+    let expect401 = false; // the wrong-password step answers 401, which Chromium logs
+    page.on('console', (m) => {
+      if (m.type() !== 'error') return;
+      if (expect401 && /status of 401/.test(m.text())) return;
+      problems.push(`console error: ${m.text()}`);
+    });
+    page.on('pageerror', (e) => problems.push(`page error: ${e.message}`));
+    page.on('requestfailed', (r) => {
+      const f = r.failure();
+      // A WebSocket or fetch cut by a navigation is not an error of the page.
+      if (f && !/ERR_ABORTED/.test(f.errorText)) problems.push(`request failed: ${r.url()} ${f.errorText}`);
+    });
+    const shot = async (name) => { await page.screenshot({ path: join(out, name + '.png') }); log('screenshot', name); };
+
+    // First-run setup from the printed link.
+    await page.goto(link);
+    await page.waitForURL(/#\/setup$/);
+    await page.getByLabel('Administrator name').fill('admin');
+    await page.getByLabel('Password', { exact: true }).fill('correct horse battery');
+    await page.getByLabel('Password again').fill('correct horse battery');
+    await shot('01-setup');
+    await page.getByRole('button', { name: 'Create the admin account' }).click();
+    await page.waitForURL(/#\/patients$/);
+    await page.getByRole('heading', { name: 'Patients' }).waitFor();
+    log('setup done');
+
+    // Log out and in again.
+    await page.getByRole('button', { name: 'Log out' }).click();
+    await page.waitForURL(/#\/login/);
+    await page.getByLabel('Name').fill('admin');
+    await page.getByLabel('Password').fill('wrong password!');
+    expect401 = true;
+    await page.getByRole('button', { name: 'Log in' }).click();
+    await page.getByText('Wrong name or password').waitFor();
+    expect401 = false;
+    await page.getByLabel('Password').fill('correct horse battery');
+    await shot('02-login');
+    await page.getByRole('button', { name: 'Log in' }).click();
+    await page.waitForURL(/#\/patients$/);
+    log('logged in');
+
+    // Register a patient (keyboard: the form is filled by focus and typing).
+    await page.getByRole('link', { name: 'New patient' }).click();
+    await page.waitForURL(/#\/patients\/new$/);
+    await page.getByLabel('Pseudonym').fill('E2E-001');
+    await page.getByLabel('Name', { exact: true }).fill('Test Patient');
+    await page.getByLabel('Date of birth').fill('2008-04-12');
+    await page.getByLabel('Sex').selectOption('female');
+    await page.getByLabel('Height (cm)').fill('165');
+    await page.getByLabel('Weight (kg)').fill('55');
+    const bmi = await page.locator('#bmi').textContent();
+    if (bmi !== '20.2') fail(`BMI shown ${bmi}, expected 20.2`);
+    const force = await page.locator('#policy-force').textContent();
+    if (force !== '10.0 N') fail(`proposed setpoint ${force}, expected 10.0 N`);
+    await page.getByLabel('Weight (kg)').press('Enter');
+    await page.waitForURL(/#\/patients\/\d+$/);
+    await page.getByRole('heading', { name: 'Patient E2E-001' }).waitFor();
+    await page.locator('#policy-force').filter({ hasText: '10.0 N' }).waitFor();
+    await shot('03-patient');
+    // The list finds it.
+    log('patient registered');
+
+    // Create a scan with the policy's setpoint.
+    await page.locator('#new-scan').getByRole('button', { name: 'Create scan' }).click();
+    await page.waitForURL(/#\/scans\/\d+$/);
+    const scanId = Number(page.url().match(/#\/scans\/(\d+)$/)[1]);
+    await page.locator('#robot-view canvas[data-ready="1"]').waitFor({ timeout: 60000 });
+    const start = page.locator('#start');
+    if (!(await start.isDisabled())) fail('Start is enabled before the checklist');
+    for (const name of ['check-gel', 'check-positioned']) await page.locator(`input[name="${name}"]`).check();
+    if (!(await start.isDisabled())) fail('Start is enabled with the checklist incomplete');
+    await page.locator('input[name="check-setpoint"]').check();
+    if (await start.isDisabled()) fail('Start is still disabled after the checklist');
+    await shot('04-checklist');
+    await start.click();
+    await page.locator('[data-state="running"]').first().waitFor({ timeout: 20000 });
+    log(`scan ${scanId} running`);
+
+    // The force plot updates.
+    const samples = async () => Number((await page.locator('#force-plot').getAttribute('data-samples')) || 0);
+    await page.waitForFunction(() => Number(document.querySelector('#force-plot')?.dataset.samples || 0) > 25, null, { timeout: 60000 });
+    const s1 = await samples();
+    await page.waitForFunction((n) => Number(document.querySelector('#force-plot')?.dataset.samples || 0) > n + 25, s1, { timeout: 60000 });
+    const s2 = await samples();
+    log(`force plot: ${s1} → ${s2} samples`);
+    const plotInk = await page.evaluate(() => {
+      const c = document.querySelector('#force-plot');
+      const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+      let blue = 0;
+      for (let i = 0; i < d.length; i += 4) if (d[i + 2] > 150 && d[i] < 90 && d[i + 3] > 0) blue++;
+      return blue;
+    });
+    if (plotInk < 20) fail(`the force plot has no measured-force line (${plotInk} blue pixels)`);
+
+    // Wait for the probe to be on the back (sweep) if it gets there soon, for a telling screenshot.
+    await page.waitForFunction(() => /sweep/.test(document.querySelector('#fig-activity')?.textContent || ''), null, { timeout: 45000 })
+      .then(() => log('sweeping'), () => log('not sweeping yet; going on'));
+    await page.waitForTimeout(1500);
+
+    // The 3D canvas renders: sample its pixels.
+    const px = await page.evaluate(() => {
+      const c = document.querySelector('#robot-view canvas');
+      const w = 160, h = Math.round((160 * c.height) / c.width);
+      const t = document.createElement('canvas');
+      t.width = w; t.height = h;
+      const g = t.getContext('2d');
+      g.drawImage(c, 0, 0, w, h);
+      const d = g.getImageData(0, 0, w, h).data;
+      const colours = new Set();
+      let off = 0;
+      for (let i = 0; i < d.length; i += 4) {
+        colours.add((d[i] >> 3) << 10 | (d[i + 1] >> 3) << 5 | (d[i + 2] >> 3));
+        // Background 0xe9eef4.
+        if (Math.abs(d[i] - 0xe9) + Math.abs(d[i + 1] - 0xee) + Math.abs(d[i + 2] - 0xf4) > 24) off++;
+      }
+      return { colours: colours.size, fraction: off / (w * h), frames: Number(c.dataset.frames || 0) };
+    });
+    log('3D canvas:', JSON.stringify(px));
+    if (px.fraction < 0.05 || px.colours < 20) fail(`the 3D canvas looks blank: ${JSON.stringify(px)}`);
+    const usFrames = Number((await page.locator('#us').getAttribute('data-frames')) || 0);
+    log(`ultrasound frames shown: ${usFrames}`);
+    await shot('05-scan-running');
+
+    // Abort with Esc.
+    const state = await page.evaluate(async (id) => (await (await fetch(`/api/v1/scans/${id}`)).json()).state, scanId);
+    if (state !== 'running') fail(`the scan is ${state} before the abort (it should still be running)`);
+    await page.keyboard.press('Escape');
+    await page.locator('#end-banner').filter({ hasText: 'Scan aborted' }).waitFor({ timeout: 20000 });
+    await page.locator('h1 [data-state="aborted"]').waitFor();
+    const after = await page.evaluate(async (id) => (await (await fetch(`/api/v1/scans/${id}`)).json()).state, scanId);
+    if (after !== 'aborted') fail(`the server has the scan ${after} after the abort`);
+    log('aborted');
+    await page.waitForTimeout(1000);
+    await shot('06-scan-aborted');
+
+    // Tablet width.
+    await page.setViewportSize({ width: 800, height: 1180 });
+    await page.waitForTimeout(500);
+    await shot('07-scan-tablet');
+    await page.setViewportSize({ width: 1280, height: 800 });
+
+    // Results.
+    await page.locator('#end-banner').getByRole('link', { name: /results/ }).click();
+    await page.waitForURL(/#\/scans\/\d+\/results$/);
+    await page.getByRole('heading', { name: `Results of scan #${scanId}` }).waitFor();
+    await page.getByRole('cell', { name: 'aborted', exact: true }).first().waitFor();
+    await page.waitForTimeout(1500);
+    await shot('08-results');
+
+    // The patient list and search.
+    await page.getByRole('link', { name: 'Patients' }).click();
+    await page.getByLabel('Search patients').fill('E2E');
+    await page.getByRole('link', { name: 'E2E-001' }).waitFor();
+    await page.getByRole('link', { name: 'Demonstrations' }).click();
+    await page.getByRole('heading', { name: 'Demonstrations' }).waitFor();
+    await shot('09-demonstrations');
+
+    if (problems.length) fail('the page reported problems:\n  ' + problems.join('\n  '));
+    log('passed');
+  } catch (e) {
+    if (page) await page.screenshot({ path: join(out, 'failure.png') }).catch(() => {});
+    if (problems.length) e.message += '\nthe page reported:\n  ' + problems.join('\n  ');
+    throw e;
+  } finally {
+    if (browser) await browser.close().catch(() => {});
+    server.child.kill('SIGTERM');
+    await new Promise((r) => { server.child.once('exit', r); setTimeout(r, 5000); });
+    writeFileSync(join(out, 'server.log'), server.stderr());
+    rmSync(dir, { recursive: true, force: true });
+  }
+}
+
+main().then(() => process.exit(0), (e) => {
+  console.error('[e2e] FAILED:', e.message);
+  process.exit(1);
+});
