@@ -391,6 +391,9 @@ pub struct ScanResult {
     pub lateral_mm: ErrorFigures,
     /// Sweep duration, s.
     pub duration_s: f64,
+    /// For an abort: wall time from the caller's `abort` to the control thread's first safe-state
+    /// command (the back-off begins in that same update), s.
+    pub abort_reaction_s: Option<f64>,
 }
 
 /// What the loop reports besides telemetry.
@@ -410,7 +413,8 @@ enum Internal {
 
 enum Command {
     StartScan(Box<ScanTask>),
-    Abort,
+    /// When the caller sent it, for the reaction time.
+    Abort(std::time::Instant),
     Shutdown,
 }
 
@@ -559,7 +563,7 @@ impl RobotService {
     /// backed off along its axis). Acknowledged once the loop has applied it. Without a scan it is
     /// refused.
     pub fn abort(&self, timeout: Duration) -> Result<(), CommandError> {
-        self.send(Command::Abort, timeout)
+        self.send(Command::Abort(std::time::Instant::now()), timeout)
     }
 
     /// A new reader of the telemetry, starting at the newest sample.
@@ -733,6 +737,7 @@ struct ScanTask {
     next_row_t: f64,
     force_ref_n: f64,
     progress: f64,
+    abort_reaction_s: Option<f64>,
 }
 
 impl ScanTask {
@@ -826,6 +831,7 @@ impl ScanTask {
             next_row_t: 0.0,
             force_ref_n: 0.0,
             progress: 0.0,
+            abort_reaction_s: None,
         })
     }
 
@@ -1126,6 +1132,7 @@ impl ScanTask {
             faults: me.faults,
             force,
             lateral_mm,
+            abort_reaction_s: me.abort_reaction_s,
         })
     }
 }
@@ -1231,8 +1238,11 @@ impl ServiceCycle {
                     let _ = self.acks.try_send(Ok(()));
                 }
             }
-            Command::Abort => match self.task.as_mut() {
+            Command::Abort(sent) => match self.task.as_mut() {
                 Some(task) => {
+                    // The safe state's first command is computed in this very update: the
+                    // reaction time is from the caller's send to here.
+                    task.abort_reaction_s = Some(sent.elapsed().as_secs_f64());
                     let f = self
                         .controller
                         .enter_safe_state(t, Fault::External { code: ABORT_CODE });

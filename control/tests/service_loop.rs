@@ -184,6 +184,10 @@ fn an_abort_backs_off_and_ends_the_scan() {
     });
     assert!(aborted_at.is_some(), "the sweep was reached");
     assert_eq!(r.end, ScanEnd::Aborted);
+    // Measured (at a simulated clock the loop may be waiting for this very thread's recorder or
+    // frame recycling while it sends the abort, so only its presence is checked here; the
+    // real-time figure is `abort_reaction_on_the_wall_clock`).
+    assert!(r.abort_reaction_s.is_some());
     assert!(
         r.faults.contains(&Fault::External { code: ABORT_CODE }),
         "{:?}",
@@ -243,4 +247,34 @@ fn bad_requests_are_refused_before_anything_moves() {
     let mut cur = svc.subscribe();
     std::thread::sleep(Duration::from_millis(20));
     assert_eq!(cur.latest().unwrap().activity, Activity::Idle);
+}
+
+/// On the wall clock, as `serve` runs: the abort is applied at the next cycle boundary (≤ one 4 ms
+/// servo period after it is sent), and the first back-off command is computed in that update. The
+/// figure is printed; the bound is loose (a loaded CI machine may delay a wake-up), the requirement
+/// (≤ 10 ms) is quoted from the printed figures, not asserted by timing.
+#[test]
+fn abort_reaction_on_the_wall_clock() {
+    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).unwrap();
+    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).unwrap();
+    let cfg = ServiceConfig::new(model, phantom, Actuation::Servo);
+    let svc = RobotService::start(cfg).unwrap();
+    let mut reactions = Vec::new();
+    for id in 0..5 {
+        svc.start_scan(ScanRequest::new(id, 10.0), ACK).unwrap();
+        std::thread::sleep(Duration::from_millis(150 + 37 * id as u64));
+        svc.abort(ACK).unwrap();
+        let r = loop {
+            match svc.wait_event(Duration::from_secs(10)) {
+                Some(ServiceEvent::ScanFinished(r)) => break r,
+                Some(ServiceEvent::Frame(f)) => svc.recycle(f.frame),
+                None => panic!("the aborted scan did not end"),
+            }
+        };
+        assert_eq!(r.end, ScanEnd::Aborted);
+        reactions.push(r.abort_reaction_s.unwrap() * 1000.0);
+    }
+    reactions.sort_by(f64::total_cmp);
+    eprintln!("abort reaction on the wall clock, ms (5 aborts, sorted): {reactions:.2?}");
+    assert!(reactions[4] < 100.0, "{reactions:?}");
 }
