@@ -453,8 +453,7 @@ impl Controller {
                 sc.retract_speed_m_per_s
             )));
         }
-        if !(sc.retract_distance_m >= 0.0 && sc.retract_distance_m <= 0.1)
-            || !(sc.force_ramp_s >= 0.0 && sc.force_ramp_s <= 5.0)
+        if !((0.0..=0.1).contains(&sc.retract_distance_m) && (0.0..=5.0).contains(&sc.force_ramp_s))
         {
             return Err(ControllerError::Config(
                 "safe.retract_distance_m must be in [0, 0.1] m and safe.force_ramp_s in [0, 5] s"
