@@ -40,13 +40,27 @@ export async function render(view, { id }, ctx) {
       el('dt', 'Started'), el('dd', fmt.when(scan.started_at)),
       el('dt', 'Ended'), el('dd', fmt.when(scan.ended_at))));
 
-  const figs = el('section.panel', el('h2', 'Figures reported by the control thread'));
-  if (scan.result && typeof scan.result === 'object') {
-    figs.append(el('dl.kv', flatten(scan.result).map(([k, v]) => [el('dt.mono', k), el('dd', formatValue(v))])));
-  } else {
-    figs.append(el('p.not-available', scan.state === 'created' || scan.state === 'running'
+  const figs = el('section.panel', el('h2', 'Figures reported by the control thread'), el('div#figures'));
+  const showFigures = (result) => {
+    const box = figs.querySelector('#figures');
+    if (result && typeof result === 'object') {
+      box.replaceChildren(el('dl.kv', flatten(result).map(([k, v]) => [el('dt.mono', k), el('dd', formatValue(v))])));
+      return true;
+    }
+    box.replaceChildren(el('p.not-available', scan.state === 'created' || scan.state === 'running'
       ? 'Not available yet: the figures come when the scan ends.'
-      : 'None: the control thread reported no figures for this scan.'));
+      : 'Not reported yet: the control thread sends them once the arm has stopped (this page looks again for a few seconds).'));
+    return false;
+  };
+  if (!showFigures(scan.result) && !['created', 'running'].includes(scan.state)) {
+    let tries = 0;
+    const again = async () => {
+      if (!figs.isConnected || tries++ > 8) return;
+      const s = await api.scan(id).catch(() => null);
+      if (s && showFigures(s.result)) return;
+      setTimeout(again, 1500);
+    };
+    setTimeout(again, 1500);
   }
 
   const downloads = el('section.panel', el('h2', 'Downloads'),
@@ -108,13 +122,14 @@ async function loadCoronal(id, box) {
     const sp = Number.isFinite(f.offset_m) ? [p[0] + ax[0] * f.offset_m, p[1] + ax[1] * f.offset_m, p[2] + ax[2] * f.offset_m] : null;
     return { p, sp, confident: f.confident };
   });
-  const W = 520, H = 640, m = 40;
-  const c = el('canvas.coronal', { width: W, height: H, role: 'img', 'aria-label': 'Coronal view: probe path and detected spinous processes' });
-  const g = c.getContext('2d');
+  const W = 520, m = 40;
   const ys = pts.flatMap((o) => [o.p[1], o.sp ? o.sp[1] : o.p[1]]), zs = pts.map((o) => o.p[2]);
   const zMin = Math.min(...zs) - 0.01, zMax = Math.max(...zs) + 0.01;
   const half = Math.max(0.04, ...ys.map(Math.abs)) * 1.2;
-  const scale = Math.min((W - 2 * m) / (2 * half), (H - 2 * m) / (zMax - zMin));
+  const scale = Math.min((W - 2 * m) / (2 * half), (640 - 2 * m) / (zMax - zMin));
+  const H = Math.round(Math.max(220, (zMax - zMin) * scale + 2 * m)); // equal scales, cropped to the data
+  const c = el('canvas.coronal', { width: W, height: H, role: 'img', 'aria-label': 'Coronal view: probe path and detected spinous processes' });
+  const g = c.getContext('2d');
   const X = (y) => W / 2 - y * scale; // seen from behind the patient: base −y to the right
   const Y = (z) => H - m - (z - zMin) * scale;
   g.fillStyle = '#fff'; g.fillRect(0, 0, W, H);
