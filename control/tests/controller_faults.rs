@@ -589,7 +589,7 @@ fn force_cap(actuation: Actuation) {
             }
         });
         if let Some(f) = r.fault {
-            assert!(rig.ft.seq >= start_seq + 1, "faulted on the first sample");
+            assert!(rig.ft.seq > start_seq, "faulted on the first sample");
             break f;
         }
         assert!(
