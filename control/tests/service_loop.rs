@@ -16,11 +16,11 @@ use std::time::{Duration, Instant};
 const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
 fn service(actuation: Actuation) -> RobotService {
-    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).unwrap();
-    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).unwrap();
+    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
+    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
     let mut cfg = ServiceConfig::new(model, phantom, actuation);
     cfg.speed = Speed::Max;
-    RobotService::start(cfg).unwrap()
+    RobotService::start(cfg).expect("service starts")
 }
 
 const ACK: Duration = Duration::from_secs(5);
@@ -255,8 +255,8 @@ fn bad_requests_are_refused_before_anything_moves() {
 /// (≤ 10 ms) is quoted from the printed figures, not asserted by timing.
 #[test]
 fn abort_reaction_on_the_wall_clock() {
-    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).unwrap();
-    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).unwrap();
+    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
+    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
     let cfg = ServiceConfig::new(model, phantom, Actuation::Servo);
     let svc = RobotService::start(cfg).unwrap();
     let mut reactions = Vec::new();
