@@ -1,4 +1,5 @@
 //! Command-line subcommands.
+mod bench_cmd;
 mod emulate_cmd;
 mod eval_cmd;
 mod learn_cmd;
@@ -47,6 +48,8 @@ enum Command {
     User(user_cmd::UserArgs),
     /// Manage read-only API keys for tablets (`apikey create --name tablet-1`).
     Apikey(user_cmd::ApiKeyArgs),
+    /// Speed of the server during a scan: control tick with and without WebSocket clients, REST latency.
+    Bench(bench_cmd::BenchArgs),
 }
 
 /// How a subcommand failed: bad input (exit 2) or a failure while running (exit 1).
@@ -75,6 +78,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Serve(a) => serve_cmd::run(a),
         Command::User(a) => user_cmd::run_user(a),
         Command::Apikey(a) => user_cmd::run_apikey(a),
+        Command::Bench(a) => bench_cmd::run(a),
     }
 }
 
