@@ -144,7 +144,9 @@ async function main() {
     // The list finds it.
     log('patient registered');
 
-    // Create a scan with the policy's setpoint.
+    // Create a scan with the policy's setpoint, slow enough (1 mm/s: a 400 s sweep, several times
+    // the wall time the test needs even at max speed) to be still running when it is aborted.
+    await page.getByLabel('Speed (mm/s)').fill('1');
     await page.locator('#new-scan').getByRole('button', { name: 'Create scan' }).click();
     await page.waitForURL(/#\/scans\/\d+$/);
     const scanId = Number(page.url().match(/#\/scans\/(\d+)$/)[1]);

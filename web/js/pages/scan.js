@@ -118,9 +118,15 @@ export async function render(view, { id }, ctx) {
     updateStart();
     if (!live) {
       showEnd();
-      if (robotSocket) { robotSocket.close(); robotSocket = null; }
-      // Keep the scan stream a little longer to see the retract, then close it.
-      setTimeout(() => { if (scanSocket) { scanSocket.close(); scanSocket = null; linkStatus.textContent = 'live: closed (the scan has ended)'; } }, 8000);
+      // The scan's stream carries only its own samples: once it has ended, follow the arm (backing
+      // off, holding) on the robot's stream, and close the scan's a little later.
+      if (!robotSocket && !disposed) {
+        robotSocket = new LiveSocket(urls.robotLive(), {
+          sample: (x) => onSample(x, true),
+          status: (t) => { linkStatus.textContent = 'live (arm, the scan has ended): ' + t; },
+        });
+      }
+      setTimeout(() => { if (scanSocket) { scanSocket.close(); scanSocket = null; } }, 5000);
     }
   }
 
