@@ -153,14 +153,32 @@ async function main() {
     await page.locator('#robot-view canvas[data-ready="1"]').waitFor({ timeout: 60000 });
     const start = page.locator('#start');
     if (!(await start.isDisabled())) fail('Start is enabled before the checklist');
-    for (const name of ['check-gel', 'check-positioned']) await page.locator(`input[name="${name}"]`).check();
+    // The checklist and Start by keyboard: Space ticks, Tab moves on, the focus is visible.
+    await page.locator('input[name="check-gel"]').focus();
+    await page.keyboard.press('Space');
+    await page.keyboard.press('Tab');
+    await page.keyboard.press('Space');
     if (!(await start.isDisabled())) fail('Start is enabled with the checklist incomplete');
-    await page.locator('input[name="check-setpoint"]').check();
+    await page.keyboard.press('Tab');
+    await page.keyboard.press('Space');
     if (await start.isDisabled()) fail('Start is still disabled after the checklist');
+    await page.keyboard.press('Tab');
+    const focus = await page.evaluate(() => {
+      const a = document.activeElement;
+      const st = getComputedStyle(a);
+      return { id: a.id, outline: st.outlineStyle, width: parseFloat(st.outlineWidth) };
+    });
+    if (focus.id !== 'start') fail(`Tab after the checklist focused #${focus.id}, not Start`);
+    if (focus.outline === 'none' || !(focus.width >= 2)) fail(`the focused Start button shows no focus ring: ${JSON.stringify(focus)}`);
     await shot('04-checklist');
-    await start.click();
+    await page.keyboard.press('Enter');
     await page.locator('[data-state="running"]').first().waitFor({ timeout: 20000 });
     log(`scan ${scanId} running`);
+    const fits = await page.evaluate(() => {
+      const r = document.querySelector('#abort').getBoundingClientRect();
+      return { abortVisible: r.top >= 0 && r.bottom <= innerHeight && r.right <= innerWidth, hscroll: document.documentElement.scrollWidth > innerWidth };
+    });
+    if (!fits.abortVisible || fits.hscroll) fail(`at 1280×800 the scan page does not fit: ${JSON.stringify(fits)}`);
 
     // The force plot updates.
     const samples = async () => Number((await page.locator('#force-plot').getAttribute('data-samples')) || 0);
@@ -222,6 +240,8 @@ async function main() {
     // Tablet width.
     await page.setViewportSize({ width: 800, height: 1180 });
     await page.waitForTimeout(500);
+    const tablet = await page.evaluate(() => ({ hscroll: document.documentElement.scrollWidth > innerWidth, abortTop: document.querySelector('#abort').getBoundingClientRect().top }));
+    if (tablet.hscroll || tablet.abortTop > 600) fail(`at tablet width the scan page scrolls sideways or hides Abort: ${JSON.stringify(tablet)}`);
     await shot('07-scan-tablet');
     await page.setViewportSize({ width: 1280, height: 800 });
 
