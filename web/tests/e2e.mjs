@@ -146,6 +146,10 @@ async function main() {
 
     // Create a scan with the policy's setpoint, slow enough (1 mm/s: a 400 s sweep, several times
     // the wall time the test needs even at max speed) to be still running when it is aborted.
+    // An override outside the clamp is refused by the server's preview, and the field says so.
+    await page.getByLabel('Force setpoint (N)').fill('25');
+    await page.getByText('must be in [3, 20] N').waitFor();
+    await page.getByLabel('Force setpoint (N)').fill('');
     await page.getByLabel('Speed (mm/s)').fill('1');
     await page.locator('#new-scan').getByRole('button', { name: 'Create scan' }).click();
     await page.waitForURL(/#\/scans\/\d+$/);

@@ -122,16 +122,41 @@ export async function render(view, { id }, ctx) {
     const length = el('input', { name: 'length_mm', type: 'number', step: '5', min: '1', max: '400', placeholder: 'to T1' });
     const m = el('div', { 'aria-live': 'assertive' });
     const btn = el('button.primary', { type: 'submit' }, 'Create scan');
+    const overrideNote = el('div.small', { 'aria-live': 'polite' });
+    let previewTimer = null;
     setpointInput.addEventListener('input', () => {
       const v = setpointInput.value;
       reasonField.hidden = v === '' || Number(v) === policyN;
+      clearTimeout(previewTimer);
+      overrideNote.textContent = '';
+      if (v === '') return;
+      // The clamp the server's preview gave: outside it, say so without asking (a 422 would show in
+      // the browser's console); inside it, the server confirms the setpoint a scan would use.
+      const lo = Number(setpointInput.min), hi = Number(setpointInput.max);
+      if (setpointInput.min !== '' && !(Number(v) >= lo && Number(v) <= hi)) {
+        overrideNote.textContent = `must be in [${lo}, ${hi}] N`;
+        overrideNote.style.color = 'var(--bad)';
+        return;
+      }
+      previewTimer = setTimeout(async () => {
+        try {
+          const p = await api.forcePreview(id, Number(v));
+          overrideNote.textContent = Number(v) === p.policy_n ? 'The policy’s setpoint.' : `Override: ${fmt.n(p.setpoint_n)} N instead of the policy’s ${fmt.n(p.policy_n)} N.`;
+          overrideNote.style.color = '';
+        } catch (err) {
+          overrideNote.textContent = err.fields ? Object.values(err.fields).join('; ') : err.message;
+          overrideNote.style.color = 'var(--bad)';
+        }
+      }, 300);
     });
+    const spField = field('Force setpoint (N)', setpointInput, 'Empty: the policy\u2019s setpoint.');
+    spField.append(overrideNote);
     const f = el('form.panel#new-scan', { 'aria-labelledby': 'ns-h' },
       el('h2#ns-h', 'New scan'),
       el('p.small.muted', 'Nothing moves until the scan is started from its page, after the pre-scan checklist.'),
       m,
       el('div.form-grid',
-        field('Force setpoint (N)', setpointInput, 'Empty: the policy\u2019s setpoint.'),
+        spField,
         reasonField,
         field('Speed (mm/s)', speed, 'Up the spine, at most 10.'),
         field('Start above L5 (mm)', start),

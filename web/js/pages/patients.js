@@ -18,6 +18,14 @@ export async function render(view, { query }, ctx) {
   let timer = null;
   search.addEventListener('input', () => { clearTimeout(timer); timer = setTimeout(() => { page = 1; load(); }, 250); });
 
+  const policy = await api.forcePolicy().catch(() => null);
+  const setpoint = (bmi) => {
+    if (!policy) return '—';
+    const i = policy.bmi_below.filter((t) => bmi >= t).length;
+    const f = Math.min(policy.max_n, Math.max(policy.min_n, policy.force_n[i] ?? policy.max_n));
+    return `${fmt.n(f, 1)} N`;
+  };
+
   async function load() {
     let res;
     try {
@@ -33,12 +41,12 @@ export async function render(view, { query }, ctx) {
         const link = el('a', { href: `#/patients/${p.id}` }, p.pseudonym);
         const tr = el('tr.clickable', { onclick: (e) => { if (e.target !== link) ctx.go(`#/patients/${p.id}`); } },
           el('td', link), el('td', p.name), el('td', p.date_of_birth), el('td', p.sex),
-          el('td', fmt.n(p.height_cm, 0)), el('td', fmt.n(p.weight_kg, 1)), el('td', fmt.n(p.bmi, 1)));
+          el('td', fmt.n(p.height_cm, 0)), el('td', fmt.n(p.weight_kg, 1)), el('td', fmt.n(p.bmi, 1)), el('td', setpoint(p.bmi)));
         return tr;
       });
       body.replaceChildren(el('table',
         el('caption.muted.small', { style: 'text-align:left;padding:0.3rem 0' }, `${res.total} patient${res.total === 1 ? '' : 's'}`),
-        el('thead', el('tr', ['Pseudonym', 'Name', 'Date of birth', 'Sex', 'Height (cm)', 'Weight (kg)', 'BMI'].map((h) => el('th', { scope: 'col' }, h)))),
+        el('thead', el('tr', ['Pseudonym', 'Name', 'Date of birth', 'Sex', 'Height (cm)', 'Weight (kg)', 'BMI', 'Setpoint (policy)'].map((h) => el('th', { scope: 'col' }, h)))),
         el('tbody', rows)));
     }
     const pages = Math.max(1, Math.ceil(res.total / PER_PAGE));
