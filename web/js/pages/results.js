@@ -24,7 +24,7 @@ export async function render(view, { id }, ctx) {
 
   const transitions = await api.transitions(id).catch(() => []);
   const last = transitions[transitions.length - 1];
-  const e = endText(scan.state, last && `${last.reason} (${last.actor}).`, scan.result?.fault_code);
+  const e = endText(scan.state, last && `${last.reason} (${last.actor}).`, scan.result?.faults?.[0]?.code ?? scan.result?.fault_code);
   if (e) view.append(el(`div.banner.${e.kind}`, el('strong', e.title), el('div', e.text)));
   else if (scan.state === 'created' || scan.state === 'running') {
     view.append(el('div.banner.info', el('strong', `The scan is ${scan.state}`), el('div', 'Results appear when it has ended.')));
