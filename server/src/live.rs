@@ -30,7 +30,11 @@ pub fn router() -> Router<AppState> {
 #[derive(Debug)]
 pub enum LiveMsg {
     /// A JSON text message about a scan (`None`: the robot while idle).
-    Text { scan_id: Option<i64>, json: String },
+    /// Shared text: every client's copy is a reference count, not a new string.
+    Text {
+        scan_id: Option<i64>,
+        json: axum::extract::ws::Utf8Bytes,
+    },
     /// An ultrasound frame as PNG (preceded by its `frame` text message).
     Binary {
         scan_id: i64,
@@ -110,7 +114,7 @@ async fn forward(
                 let out = match msg {
                     Ok(m) => match (&*m, scan) {
                         (LiveMsg::Text { scan_id, json }, want) if want.is_none() || *scan_id == want => {
-                            Message::Text(json.clone().into())
+                            Message::Text(json.clone())
                         }
                         (LiveMsg::Binary { scan_id, bytes }, want) if want.is_none() || Some(*scan_id) == want => {
                             Message::Binary(bytes.clone())
@@ -159,7 +163,7 @@ async fn pump(state: AppState) {
             if let Ok(json) = sample_json(&s) {
                 state.live.send(LiveMsg::Text {
                     scan_id: s.scan_id,
-                    json,
+                    json: json.into(),
                 });
             }
             if s.scan_id.is_some() {
@@ -214,11 +218,9 @@ async fn pump(state: AppState) {
 }
 
 fn sample_json(s: &LiveSample) -> Result<String, serde_json::Error> {
-    let mut v = serde_json::to_value(s)?;
-    if let Some(o) = v.as_object_mut() {
-        o.insert("type".into(), "sample".into());
-    }
-    serde_json::to_string(&v)
+    // `{"type":"sample",` + the sample's own fields.
+    let body = serde_json::to_string(s)?;
+    Ok(format!("{{\"type\":\"sample\",{}", &body[1..]))
 }
 
 async fn store_rows(state: &AppState, rows: &[LiveSample]) -> Result<(), sqlx::Error> {
@@ -285,7 +287,7 @@ async fn store_frame(state: &AppState, f: LiveFrame, broadcast: bool) -> Result<
         });
         state.live.send(LiveMsg::Text {
             scan_id: Some(f.scan_id),
-            json: meta.to_string(),
+            json: meta.to_string().into(),
         });
         state.live.send(LiveMsg::Binary {
             scan_id: f.scan_id,
@@ -338,7 +340,7 @@ pub async fn record_end(state: &AppState, e: ScanEnded) -> ApiResult<()> {
     });
     state.live.send(LiveMsg::Text {
         scan_id: Some(e.scan_id),
-        json: msg.to_string(),
+        json: msg.to_string().into(),
     });
     Ok(())
 }

@@ -153,7 +153,7 @@ async fn bench(
         );
         if let Ok(m) = probe.recv().await {
             if let live::LiveMsg::Text { json, .. } = &*m {
-                if json.contains("\"activity\":\"sweep\"") {
+                if json.as_str().contains("\"activity\":\"sweep\"") {
                     break;
                 }
             }
@@ -222,6 +222,8 @@ async fn bench(
     for c in clients {
         c.abort();
     }
+    // The first phase again, to show how much the machine itself moved meanwhile.
+    let idle_after = tick_times(&mut probe, phase).await;
     let _ = client
         .call(
             "POST",
@@ -241,6 +243,7 @@ async fn bench(
     Ok(json!({
         "tick_update_us": {
             "no_clients": idle.json(),
+            "no_clients_after": idle_after.json(),
             "with_clients": with_clients.json(),
             "with_clients_and_rest": rest_ticks.json(),
             "p99_ratio_clients": ratio(&with_clients),
@@ -287,7 +290,7 @@ async fn tick_times(
         match tokio::time::timeout_at(end.into(), rx.recv()).await {
             Ok(Ok(m)) => {
                 if let live::LiveMsg::Text { json, .. } = &*m {
-                    if let Ok(s) = serde_json::from_str::<Value>(json) {
+                    if let Ok(s) = serde_json::from_str::<Value>(json.as_str()) {
                         if let Some(u) = s["update_us"].as_f64() {
                             v.push(u);
                         }
