@@ -58,11 +58,13 @@ pub struct VertebraPoint {
     /// Counted from the bottom of the scan (L5 first).
     pub level: Level,
     pub s_m: f64,
-    /// Lateral position used for the line (toward the patient's right), m.
+    /// Lateral position used for the line (toward the patient's right): the median of the
+    /// detections within 3 mm of the tip's height, m.
     pub lateral_m: f64,
     /// The detections' median lateral position, m.
     pub lateral_detected_m: f64,
-    /// The coronal image's centroid of the tip echo, if it was found, m.
+    /// The coronal image's centroid of the process's echo, if it was found (reported, not used
+    /// for the line), m.
     pub lateral_image_m: Option<f64>,
     /// Detections in the run.
     pub detections: usize,
@@ -96,6 +98,8 @@ pub struct Measurement {
 const GAP_M: f64 = 0.003;
 /// Runs shorter than this many detections are dropped (stray false positives).
 const MIN_RUN: usize = 5;
+/// The detections within this height of a tip give its lateral position, m.
+const TIP_HALF_M: f64 = 0.003;
 /// Search half-width for the tip echo on the coronal image, m.
 const IMAGE_HALF_M: f64 = 0.0025;
 /// An apex must stand out of the line by this much (hysteresis), m.
@@ -138,9 +142,19 @@ pub fn vertebra_points(tips: &[DetectedTip], coronal: Option<&Coronal>) -> Vec<V
         let s = tip_height(&kept, s_mean).unwrap_or(s_mean);
         let lat_mean = kept.iter().map(|t| t.lateral_m).sum::<f64>() / kept.len().max(1) as f64;
         let image = coronal.and_then(|c| image_centroid(c, run, lat_mean));
-        let lateral = match image {
-            Some(x) if (x - lat_mean).abs() < 0.0015 => 0.5 * (x + lat_mean),
-            _ => lat_mean,
+        // The line passes through the tips: the lateral position is that of the echoes at the
+        // tip's height (the median of the detections within `TIP_HALF_M` of it), not the run's
+        // mean, which a process slanted or rotated axially moves off the tip (0.5 mm on the
+        // double curve's lumbar vertebrae, 2.5° of angle).
+        let mut near: Vec<f64> = run
+            .iter()
+            .filter(|t| (t.s_m - s).abs() <= TIP_HALF_M)
+            .map(|t| t.lateral_m)
+            .collect();
+        let lateral = if near.len() >= 3 {
+            median(&mut near)
+        } else {
+            lat_mean
         };
         let level = Level::from_index(16usize.saturating_sub(rank)).unwrap_or(Level::T1);
         out.push(VertebraPoint {
@@ -334,7 +348,11 @@ fn apices(line: &[(f64, f64)]) -> Vec<(f64, Side)> {
 
 /// Measures the curves from the detected tips and the coronal image.
 pub fn measure(tips: &[DetectedTip], coronal: Option<&Coronal>, cfg: &ReconConfig) -> Measurement {
-    let vertebrae = vertebra_points(tips, coronal);
+    measure_points(vertebra_points(tips, coronal), cfg)
+}
+
+/// Measures the curves on the line through a set of vertebra points (height increasing).
+pub fn measure_points(vertebrae: Vec<VertebraPoint>, cfg: &ReconConfig) -> Measurement {
     let xs: Vec<f64> = vertebrae.iter().map(|v| v.s_m).collect();
     let ys: Vec<f64> = vertebrae.iter().map(|v| v.lateral_m).collect();
     let Some(spline) = Spline::new(&xs, &ys) else {

@@ -28,16 +28,20 @@
 //! The spinous-process line is found from the detections (each confident detection's echo top,
 //! through the calibration and pose, into the grid) and the reconstruction: the detections fall in
 //! runs, one per spinous process, separated by the intervertebral gaps; each run gives one point
-//! per vertebra (its height, and its lateral position refined on the coronal image by the centroid
-//! of the tip's echo), labelled from the bottom up (the scan starts at L5). The line is the
+//! per vertebra, labelled from the bottom up (the scan starts at L5): its height is the vertex of a
+//! parabola fitted to the echo's depth along the run (the tip is the process's shallowest point),
+//! its lateral position the median of the detections within 3 mm of that height (the run's mean
+//! would be moved off the tip by a slanted or axially rotated process). The line is the
 //! not-a-knot cubic spline through those points; its tilt `φ(s) = atan(dc/ds)` is sampled every
-//! 0.5 mm. As in the phantom's ground truth (`crate::phantom`, a spinous-process angle), the end
-//! vertebrae are the most tilted points, the inflection points of the line: the local extrema of
-//! `φ` (found with a 1° hysteresis against noise; the line's own ends do not count). Each pair of
-//! consecutive extrema bounds a curve whose angle is the difference of the two tilts; under
-//! `min_curve_deg` (5°) it is no curve. Its apex is the point farthest from the chord between the
-//! end points, its side the convex one (`φ_lower > φ_upper`: right), its kind from the apex level
-//! (T2..T11 thoracic, T12..L1 thoracolumbar, L2..L4 lumbar).
+//! 0.5 mm. The apices are the line's lateral extrema standing out by 1 mm on both sides (a
+//! zig-zag with that hysteresis, away from the line's ends); a maximum toward the patient's right is
+//! a right curve. Each curve's angle is then taken exactly as the phantom's ground truth is
+//! ([`crate::phantom::measure_curve_angles`], a spinous-process angle): between the apex and the
+//! previous apex (or the line's start) and between it and the next (or the line's end), the end
+//! vertebrae are the most tilted points, at the inflection points, and the angle is the difference
+//! of the two tilts; under `min_curve_deg` (5°) it is no curve. The apex level is the vertebra
+//! nearest the apex, the kind follows from it (T2..T11 thoracic, T12..L1 thoracolumbar, L2..
+//! lumbar).
 
 pub mod coronal;
 pub mod curvature;
