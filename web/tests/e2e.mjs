@@ -69,6 +69,7 @@ function startServer(dir) {
 
 async function main() {
   mkdirSync(out, { recursive: true });
+  rmSync(join(out, 'failure.png'), { force: true }); // from an earlier failed run
   const dir = mkdtempSync(join(tmpdir(), 'spinesweep-console-e2e-'));
   const server = startServer(dir);
   let browser, page;
