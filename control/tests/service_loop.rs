@@ -16,8 +16,10 @@ use std::time::{Duration, Instant};
 const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
 fn service(actuation: Actuation) -> RobotService {
-    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
-    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
+    let model =
+        RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
+    let phantom =
+        Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
     let mut cfg = ServiceConfig::new(model, phantom, actuation);
     cfg.speed = Speed::Max;
     RobotService::start(cfg).expect("service starts")
@@ -169,6 +171,7 @@ fn an_abort_backs_off_and_ends_the_scan() {
     let mut aborted_at: Option<f64> = None;
     let mut peak_after = 0.0f64;
     let mut max_force_after_2s = 0.0f64;
+    let mut max_measured_after_2s = 0.0f64;
     let (r, _, samples) = run_until_finished(&svc, &mut rec, Duration::from_secs(40), |s| {
         if aborted_at.is_none() && s.activity == Activity::Sweep && s.progress > 0.05 {
             svc.abort(ACK).unwrap();
@@ -178,6 +181,7 @@ fn an_abort_backs_off_and_ends_the_scan() {
             peak_after = peak_after.max(s.force_true_n);
             if s.t > t0 + 2.0 {
                 max_force_after_2s = max_force_after_2s.max(s.force_true_n);
+                max_measured_after_2s = max_measured_after_2s.max(s.force_measured_n.abs());
             }
         }
         true
@@ -203,6 +207,11 @@ fn an_abort_backs_off_and_ends_the_scan() {
     assert!(
         max_force_after_2s < 0.05,
         "still pressing {max_force_after_2s} N 2 s after the abort"
+    );
+    // Telemetry follows the force down in the safe state (it is not frozen at the fault).
+    assert!(
+        max_measured_after_2s < 1.0,
+        "measured {max_measured_after_2s} N off the back"
     );
     // Nothing to abort now.
     assert_eq!(
@@ -255,8 +264,10 @@ fn bad_requests_are_refused_before_anything_moves() {
 /// (≤ 10 ms) is quoted from the printed figures, not asserted by timing.
 #[test]
 fn abort_reaction_on_the_wall_clock() {
-    let model = RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
-    let phantom = Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
+    let model =
+        RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
+    let phantom =
+        Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
     let cfg = ServiceConfig::new(model, phantom, Actuation::Servo);
     let svc = RobotService::start(cfg).unwrap();
     let mut reactions = Vec::new();

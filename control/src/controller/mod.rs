@@ -672,6 +672,7 @@ impl Controller {
             return self.safe_tick(t, arm, command, Some(fault), false);
         }
         if self.safe.is_some() {
+            self.measure_force_in_safe_state(ft);
             return self.safe_tick(t, arm, command, None, true);
         }
         match self.control_tick(t, arm, ft, reference, command) {
@@ -681,6 +682,21 @@ impl Controller {
                 self.safe_tick(t, arm, command, Some(fault), true)
             }
         }
+    }
+
+    /// Keeps the reported pressing force current while the safe state backs off (at the last
+    /// pose: the sensor's frame moves with it), so that telemetry shows the force going.
+    fn measure_force_in_safe_state(&mut self, ft: &WrenchSample) {
+        let r = self.last_pose.rotation.to_rotation_matrix().into_inner();
+        let r_sensor = r * self.sensor_from_probe_rot;
+        let g = self.model.gravity();
+        let w_env = self.estimator.contact_wrench(&ft.wrench, &r_sensor, &g);
+        let nc = self.contact.nc();
+        let mut fc = [0.0; 3];
+        let mut fu = [0.0; 6];
+        self.contact
+            .split_wrench(&w_env, &mut fc[..nc], &mut fu[..6 - nc]);
+        self.last_measured_force = fc[nc - 1];
     }
 
     /// The state the model is evaluated at: measured (torque) or commanded (servo).
