@@ -257,9 +257,7 @@ pub fn reconstruct(
     let poses: Vec<_> = frames.iter().map(|f| f.0).collect();
     let grid = Grid::enclosing(&poses, calib, frame_size, cfg.voxel_m, cfg.margin_m)?;
     let mut rec = Reconstructor::new(grid, *cfg, *calib, frame_size)?;
-    for (k, (pose, _)) in frames.iter().enumerate() {
-        rec.add_frame(pose, &pixels[k * n..(k + 1) * n])?;
-    }
+    rec.add_frames(&poses, pixels)?;
     let t1 = std::time::Instant::now();
     let volume = rec.finish();
     let t2 = std::time::Instant::now();

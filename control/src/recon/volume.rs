@@ -132,6 +132,8 @@ pub struct Reconstructor {
     count: Vec<u16>,
     frames: usize,
     pixels_outside: u64,
+    /// Threads [`Reconstructor::add_frames`] uses (1 or 2).
+    threads: usize,
 }
 
 impl Reconstructor {
@@ -157,6 +159,7 @@ impl Reconstructor {
             count: vec![0; n],
             frames: 0,
             pixels_outside: 0,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
         })
     }
 
@@ -174,16 +177,8 @@ impl Reconstructor {
         self.pixels_outside
     }
 
-    /// Compounds one frame (row-major `width × height` pixels) taken at probe pose `pose`.
-    /// Does not allocate.
-    pub fn add_frame(&mut self, pose: &Isometry3<f64>, pixels: &[u8]) -> Result<(), ReconError> {
-        let (w, h) = self.frame_size;
-        if pixels.len() != w * h {
-            return Err(ReconError::FrameSize {
-                got: pixels.len(),
-                expected: w * h,
-            });
-        }
+    /// Where a frame taken at `pose` lands in the grid.
+    fn frame_map(&self, pose: &Isometry3<f64>) -> Result<FrameMap, ReconError> {
         let g = &self.grid;
         let rot = g.axes.transpose() * pose.rotation.to_rotation_matrix().into_inner() / g.spacing;
         let t = g.axes.transpose() * (pose.translation.vector - g.origin) / g.spacing;
@@ -192,65 +187,96 @@ impl Reconstructor {
         }
         let c = &self.calib;
         // Voxel coordinates of pixel (u, v)'s centre: p0 + u·du + v·dv.
-        let du = rot * Vector3::from(c.u_axis_m_per_px);
-        let dv = rot * Vector3::from(c.v_axis_m_per_px);
-        let p0 = rot * c.pixel_to_probe(0.5, 0.5) + t;
-        let (nx, ny, nz) = (g.dims[0], g.dims[1], g.dims[2]);
-        let (fx, fy, fz) = (nx as f64 - 0.5, ny as f64 - 0.5, nz as f64 - 0.5);
-        let max = self.cfg.compounding == Compounding::Max;
-        let mut outside = 0u64;
-        for v in 0..h {
-            let row = p0 + dv * v as f64;
-            // The u range whose voxel coordinates stay inside [-0.5, n - 0.5) on every axis.
-            let (mut ua, mut ub) = (0.0f64, w as f64 - 1.0);
-            for (c0, dc, hi) in [(row.x, du.x, fx), (row.y, du.y, fy), (row.z, du.z, fz)] {
-                if dc.abs() < 1e-12 {
-                    if !(c0 >= -0.5 && c0 < hi) {
-                        ub = -1.0;
-                    }
-                } else {
-                    let (t0, t1) = ((-0.5 - c0) / dc, (hi - c0) / dc);
-                    ua = ua.max(t0.min(t1));
-                    ub = ub.min(t0.max(t1));
-                }
-            }
-            // Integer bounds, shrunk by one pixel for rounding at the ends (checked below).
-            let u0 = ua.ceil().max(0.0) as usize;
-            let u1 = if ub < 0.0 {
-                0
-            } else {
-                (ub.floor() as usize + 1).min(w)
-            };
-            if u1 <= u0 {
-                outside += w as u64;
-                continue;
-            }
-            outside += (w - (u1 - u0)) as u64;
-            let line = &pixels[v * w + u0..v * w + u1];
-            for (n, &px) in line.iter().enumerate() {
-                let uf = (u0 + n) as f64;
-                let x = row.x + du.x * uf;
-                let y = row.y + du.y * uf;
-                let z = row.z + du.z * uf;
-                let (i, j, k) = (
-                    ((x + 0.5) as usize).min(nx - 1),
-                    ((y + 0.5) as usize).min(ny - 1),
-                    ((z + 0.5) as usize).min(nz - 1),
-                );
-                let idx = (k * ny + j) * nx + i;
-                let cnt = &mut self.count[idx];
-                *cnt = cnt.saturating_add(1);
-                let a = &mut self.acc[idx];
-                if max {
-                    *a = (*a).max(px as u32);
-                } else {
-                    *a += px as u32;
-                }
-            }
+        Ok(FrameMap {
+            p0: rot * c.pixel_to_probe(0.5, 0.5) + t,
+            du: rot * Vector3::from(c.u_axis_m_per_px),
+            dv: rot * Vector3::from(c.v_axis_m_per_px),
+            dims: g.dims,
+            size: self.frame_size,
+            max: self.cfg.compounding == Compounding::Max,
+        })
+    }
+
+    /// Compounds one frame (row-major `width × height` pixels) taken at probe pose `pose`: the
+    /// incremental step, on the calling thread. Does not allocate.
+    pub fn add_frame(&mut self, pose: &Isometry3<f64>, pixels: &[u8]) -> Result<(), ReconError> {
+        let (w, h) = self.frame_size;
+        if pixels.len() != w * h {
+            return Err(ReconError::FrameSize {
+                got: pixels.len(),
+                expected: w * h,
+            });
         }
-        self.pixels_outside += outside;
+        let map = self.frame_map(pose)?;
+        let nz = self.grid.dims[2];
+        let inside = compound(&map, pixels, 0, nz, &mut self.acc, &mut self.count);
+        self.pixels_outside += (w * h) as u64 - inside;
         self.frames += 1;
         Ok(())
+    }
+
+    /// Compounds a whole set of frames (`pixels` frame-major, as [`crate::recon::reconstruct`]
+    /// takes them). With two cores, the grid is split at the frames' median middle depth and each
+    /// half is compounded from every frame on its own thread (no synchronisation between frames);
+    /// the result is the same as adding the frames one by one.
+    pub fn add_frames(
+        &mut self,
+        poses: &[Isometry3<f64>],
+        pixels: &[u8],
+    ) -> Result<(), ReconError> {
+        let (w, h) = self.frame_size;
+        let n = w * h;
+        if pixels.len() != n * poses.len() {
+            return Err(ReconError::FrameSize {
+                got: pixels.len(),
+                expected: n * poses.len(),
+            });
+        }
+        let maps = poses
+            .iter()
+            .map(|p| self.frame_map(p))
+            .collect::<Result<Vec<_>, _>>()?;
+        let [nx, ny, nz] = self.grid.dims;
+        let mut mids: Vec<f64> = maps
+            .iter()
+            .map(|m| (m.p0 + m.du * (w as f64 / 2.0) + m.dv * (h as f64 / 2.0)).z)
+            .collect();
+        mids.sort_by(|a, b| a.total_cmp(b));
+        let k_mid = match mids.get(mids.len() / 2) {
+            Some(z) if self.threads > 1 && z.is_finite() => ((z + 0.5).max(0.0) as usize).min(nz),
+            _ => nz,
+        };
+        let all = |lo: usize, hi: usize, acc: &mut [u32], count: &mut [u16]| -> u64 {
+            maps.iter()
+                .enumerate()
+                .map(|(f, m)| compound(m, &pixels[f * n..(f + 1) * n], lo, hi, acc, count))
+                .sum()
+        };
+        let inside = if k_mid == 0 || k_mid == nz {
+            all(0, nz, &mut self.acc, &mut self.count)
+        } else {
+            let (acc_lo, acc_hi) = self.acc.split_at_mut(k_mid * nx * ny);
+            let (cnt_lo, cnt_hi) = self.count.split_at_mut(k_mid * nx * ny);
+            let all = &all;
+            std::thread::scope(|sc| {
+                let upper = sc.spawn(move || all(k_mid, nz, acc_hi, cnt_hi));
+                let lower = all(0, k_mid, acc_lo, cnt_lo);
+                lower
+                    + upper
+                        .join()
+                        .unwrap_or_else(|e| std::panic::resume_unwind(e))
+            })
+        };
+        self.pixels_outside += (n * poses.len()) as u64 - inside;
+        self.frames += poses.len();
+        Ok(())
+    }
+
+    /// [`Reconstructor::add_frames`] on one thread only (the default uses two when the machine
+    /// has them).
+    pub fn single_threaded(mut self) -> Self {
+        self.threads = 1;
+        self
     }
 
     /// The volume: compounded values, then hole filling.
@@ -289,6 +315,114 @@ impl Reconstructor {
             holes_filled,
         }
     }
+}
+
+/// Where a frame's pixels land: pixel `(u, v)`'s centre at voxel coordinates `p0 + u·du + v·dv`.
+struct FrameMap {
+    p0: Vector3<f64>,
+    du: Vector3<f64>,
+    dv: Vector3<f64>,
+    dims: [usize; 3],
+    size: (usize, usize),
+    max: bool,
+}
+
+/// Compounds the pixels of a frame that land in the voxel planes `k_lo..k_hi` into `acc` and
+/// `count` (those planes' voxels, plane `k_lo` first); returns how many landed in the grid's
+/// `i`, `j` range there. Consecutive pixels of a row landing in the same voxel (about four at
+/// 0.125 mm pixels and 0.5 mm voxels) are summed first and written once.
+fn compound(
+    map: &FrameMap,
+    pixels: &[u8],
+    k_lo: usize,
+    k_hi: usize,
+    acc: &mut [u32],
+    count: &mut [u16],
+) -> u64 {
+    let (w, h) = map.size;
+    let [nx, ny, nz] = map.dims;
+    let (du, dv) = (map.du, map.dv);
+    let (fx, fy, fz) = (nx as f64 - 0.5, ny as f64 - 0.5, nz as f64 - 0.5);
+    let base = k_lo * nx * ny;
+    let mut inside = 0u64;
+    let flush = |acc: &mut [u32], count: &mut [u16], idx: usize, sum: u32, n: u16| {
+        let cnt = &mut count[idx];
+        *cnt = cnt.saturating_add(n);
+        let a = &mut acc[idx];
+        if map.max {
+            *a = (*a).max(sum);
+        } else {
+            *a += sum;
+        }
+    };
+    for v in 0..h {
+        let row = map.p0 + dv * v as f64;
+        // The u range whose voxel coordinates stay inside [-0.5, n - 0.5) on every axis.
+        let (mut ua, mut ub) = (0.0f64, w as f64 - 1.0);
+        for (c0, dc, hi) in [(row.x, du.x, fx), (row.y, du.y, fy), (row.z, du.z, fz)] {
+            if dc.abs() < 1e-12 {
+                if !(c0 >= -0.5 && c0 < hi) {
+                    ub = -1.0;
+                }
+            } else {
+                let (t0, t1) = ((-0.5 - c0) / dc, (hi - c0) / dc);
+                ua = ua.max(t0.min(t1));
+                ub = ub.min(t0.max(t1));
+            }
+        }
+        let u0 = ua.ceil().max(0.0) as usize;
+        let u1 = if ub < 0.0 {
+            0
+        } else {
+            (ub.floor() as usize + 1).min(w)
+        };
+        if u1 <= u0 {
+            continue;
+        }
+        // The row's voxel planes (k is linear in u): skip the row if none is ours.
+        let (za, zb) = (row.z + du.z * u0 as f64, row.z + du.z * (u1 - 1) as f64);
+        let (kmin, kmax) = (
+            ((za.min(zb) + 0.5) as usize).min(nz - 1),
+            ((za.max(zb) + 0.5) as usize).min(nz - 1),
+        );
+        if kmax < k_lo || kmin >= k_hi {
+            continue;
+        }
+        let line = &pixels[v * w + u0..v * w + u1];
+        let (mut cur, mut sum, mut n) = (usize::MAX, 0u32, 0u16);
+        for (m, &px) in line.iter().enumerate() {
+            let uf = (u0 + m) as f64;
+            let x = row.x + du.x * uf;
+            let y = row.y + du.y * uf;
+            let z = row.z + du.z * uf;
+            let k = ((z + 0.5) as usize).min(nz - 1);
+            if k < k_lo || k >= k_hi {
+                continue;
+            }
+            let (i, j) = (
+                ((x + 0.5) as usize).min(nx - 1),
+                ((y + 0.5) as usize).min(ny - 1),
+            );
+            inside += 1;
+            let idx = (k * ny + j) * nx + i - base;
+            if idx != cur {
+                if n > 0 {
+                    flush(acc, count, cur, sum, n);
+                }
+                (cur, sum, n) = (idx, 0, 0);
+            }
+            if map.max {
+                sum = sum.max(px as u32);
+            } else {
+                sum += px as u32;
+            }
+            n = n.saturating_add(1);
+        }
+        if n > 0 {
+            flush(acc, count, cur, sum, n);
+        }
+    }
+    inside
 }
 
 /// Fills each empty voxel whose `k³` neighbourhood has at least `ratio · (k³ − 1)` filled voxels
