@@ -44,7 +44,7 @@ fn run_until_finished(
             start.elapsed() < deadline,
             "the scan did not finish in {deadline:?}; last sample {last:?}"
         );
-        while let Some(s) = rec.next() {
+        for s in rec.by_ref() {
             last = Some(s);
             if on_sample(&s) {
                 samples.push(s);
@@ -57,7 +57,7 @@ fn run_until_finished(
                 svc.recycle(f.frame);
             }
             Some(ServiceEvent::ScanFinished(r)) => {
-                while let Some(s) = rec.next() {
+                for s in rec.by_ref() {
                     if on_sample(&s) {
                         samples.push(s);
                     }

@@ -6,6 +6,11 @@ pub mod scan;
 use crate::controller::{Controller, Fault};
 use crate::hardware::{ArmCommand, ArmState, CycleStatus, Hardware, Truth, WrenchSample};
 
+/// `Fault::External` codes of a hardware link that broke or timed out, and of a reading that was
+/// not finite or out of the device's range (a device's own error code is passed through).
+pub const FAULT_DISCONNECTED: u16 = 0xD1;
+pub const FAULT_INVALID_DATA: u16 = 0xD2;
+
 /// What an experiment's cycle exchanges with the hardware each period: the state read, the command
 /// to write, the simulator's ground truth, and a hardware fault waiting for the next update.
 pub(crate) struct HardwareIo {
@@ -54,7 +59,9 @@ impl HardwareIo {
         if let Some(status) = self.fault.take() {
             let code = match status {
                 CycleStatus::DeviceError(c) => c,
-                _ => 1,
+                CycleStatus::Disconnected => FAULT_DISCONNECTED,
+                CycleStatus::InvalidData => FAULT_INVALID_DATA,
+                CycleStatus::Ok | CycleStatus::Stale => 1,
             };
             let f = controller.enter_safe_state(t, Fault::External { code });
             if faults.len() < faults.capacity() {

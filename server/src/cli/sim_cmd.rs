@@ -98,6 +98,7 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
     let urdf = crate::cli::resolve_config_path(&a.urdf);
     let model = RobotModel::from_urdf_file(&urdf).map_err(|e| CliError::Usage(e.to_string()))?;
     let mut setup = BoardSetup::new(a.reference, a.actuation);
+    let mut hardware = control::hw::config::HardwareConfig::default();
     if let Some(path) = &a.config {
         let text = std::fs::read_to_string(path)
             .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
@@ -109,12 +110,37 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
         setup.controller = file.controller;
         setup.sim = file.sim;
+        hardware = control::hw::config::HardwareConfig::from_config_file_str(&text)
+            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+    }
+    let on_drivers = !hardware.is_simulated();
+    if on_drivers && a.speed != Speed::Realtime {
+        return Err(CliError::Usage(
+            "--speed max: a [hardware] arm and sensor run on the wall clock; use --speed realtime"
+                .into(),
+        ));
+    }
+    if on_drivers && a.actuation != Actuation::Servo {
+        return Err(CliError::Usage(
+            "--actuation torque: the xArm has no torque interface; use --actuation servo".into(),
+        ));
     }
     setup.duration_s = a.duration;
     setup.seed = a.seed;
     setup.speed = a.speed;
     setup.rt_priority = (a.rt_priority > 0).then_some(a.rt_priority);
-    let out = board::run(&model, setup).map_err(|e| CliError::Failed(anyhow::anyhow!("{e}")))?;
+    let out = if on_drivers {
+        // The arm and the sensor of `[hardware]`: real, or the emulators (`spinesweep emulate xarm
+        // --board --ft300-pty PATH`). There is no ground truth then: true force is null.
+        let hw = hardware
+            .open()
+            .map_err(|e| CliError::Failed(anyhow::anyhow!("opening the [hardware] backend: {e}")))?
+            .ok_or_else(|| CliError::Failed(anyhow::anyhow!("[hardware] is the simulator")))?;
+        board::run_with_hardware(&model, setup, hw)
+    } else {
+        board::run(&model, setup)
+    }
+    .map_err(|e| CliError::Failed(anyhow::anyhow!("{e}")))?;
     if let Some(dir) = &a.out {
         write_outputs(dir, &out, a.actuation).map_err(CliError::Failed)?;
     }
@@ -139,6 +165,7 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
         },
         "qp_failures": out.qp_failures,
         "completed": out.completed,
+        "backend": if on_drivers { "drivers" } else { "sim" },
         "faults": faults,
         "ticks": s.ticks,
         "wall_s": s.wall_s,
