@@ -57,9 +57,18 @@ fn the_console_logs_in_registers_a_patient_runs_and_aborts_a_scan() {
         Path::new(&chromium).exists(),
         "no Chromium at {chromium}: install Debian's chromium (scripts/test does it as root) or set CHROMIUM"
     );
-    assert!(have("node", "--version"), "node is needed to drive the browser");
-    if !web.join("node_modules/playwright-core/package.json").exists() {
-        assert!(have("npm", "--version"), "npm is needed to install playwright-core");
+    assert!(
+        have("node", "--version"),
+        "node is needed to drive the browser"
+    );
+    if !web
+        .join("node_modules/playwright-core/package.json")
+        .exists()
+    {
+        assert!(
+            have("npm", "--version"),
+            "npm is needed to install playwright-core"
+        );
         let ok = Command::new("npm")
             .args(["ci", "--no-audit", "--no-fund"])
             .current_dir(&web)
