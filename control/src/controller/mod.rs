@@ -688,15 +688,29 @@ impl Controller {
     /// pose: the sensor's frame moves with it), so that telemetry shows the force going.
     fn measure_force_in_safe_state(&mut self, ft: &WrenchSample) {
         let r = self.last_pose.rotation.to_rotation_matrix().into_inner();
+        let (_, fc, _) = self.sensed_contact(&r, ft);
+        self.last_measured_force = fc[self.contact.nc() - 1];
+    }
+
+    /// The contact wrench the sensor measures with the probe at rotation `r` (probe axes, about
+    /// the probe origin), and its split: along the contact directions the pressing force `f_c`
+    /// (METHOD.md's sign, see contact.rs), along the free ones `f_u`, the force on the robot.
+    fn sensed_contact(
+        &self,
+        r: &Matrix3<f64>,
+        ft: &WrenchSample,
+    ) -> (Vector6<f64>, [f64; 3], [f64; 6]) {
+        // The sensor and the probe share a body.
         let r_sensor = r * self.sensor_from_probe_rot;
-        let g = self.model.gravity();
-        let w_env = self.estimator.contact_wrench(&ft.wrench, &r_sensor, &g);
+        let w_env = self
+            .estimator
+            .contact_wrench(&ft.wrench, &r_sensor, &self.model.gravity());
         let nc = self.contact.nc();
         let mut fc = [0.0; 3];
         let mut fu = [0.0; 6];
         self.contact
             .split_wrench(&w_env, &mut fc[..nc], &mut fu[..6 - nc]);
-        self.last_measured_force = fc[nc - 1];
+        (w_env, fc, fu)
     }
 
     /// The state the model is evaluated at: measured (torque) or commanded (servo).
@@ -729,24 +743,16 @@ impl Controller {
         self.contact
             .update(&r, self.data.jacobian(), self.data.jdot_qdot(), qd);
 
-        // Contact wrench from the sensor (probe axes, about the probe origin).
-        // The sensor and the probe share a body.
-        let r_sensor = r * self.sensor_from_probe_rot;
-        let g = self.model.gravity();
+        // Contact wrench from the sensor, after this tick's zeroing step.
         if reference.zero_sensor {
+            let r_sensor = r * self.sensor_from_probe_rot;
             self.estimator
                 .accumulate_zero(ft.seq, &ft.wrench, &r_sensor);
         } else {
             self.estimator.finish_zero();
         }
-        let w_env = self.estimator.contact_wrench(&ft.wrench, &r_sensor, &g);
+        let (w_env, fc_meas, fu) = self.sensed_contact(&r, ft);
         self.last_contact_wrench = w_env;
-        // Along the contact directions this is the pressing force f_c (METHOD.md's sign, see
-        // contact.rs); along the free ones it is f_u, the force on the robot.
-        let mut fc_meas = [0.0; 3];
-        let mut fu = [0.0; 6];
-        self.contact
-            .split_wrench(&w_env, &mut fc_meas[..nc], &mut fu[..nu]);
         let f_meas = fc_meas[nc - 1];
         self.last_measured_force = f_meas;
         self.fc_meas[..nc].copy_from_slice(&fc_meas[..nc]);
