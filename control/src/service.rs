@@ -31,6 +31,7 @@ use crate::controller::{
 };
 use crate::detector::{Detection, DetectorConfig, SpinousDetector};
 use crate::experiments::board::ErrorFigures;
+use crate::experiments::push_bounded;
 use crate::experiments::scan::{FrameRecord, ScanRow};
 use crate::guidance::{Guidance, GuidanceConfig};
 use crate::hardware::{Actuation, Hardware};
@@ -1249,9 +1250,7 @@ impl ServiceCycle {
                     if task.end.is_none() {
                         task.end = Some(ScanEnd::Aborted);
                     }
-                    if task.faults.len() < task.faults.capacity() {
-                        task.faults.push(f);
-                    }
+                    push_bounded(&mut task.faults, f);
                     self.last_fault = ABORT_CODE;
                     let _ = self.acks.try_send(Ok(()));
                 }
@@ -1330,12 +1329,11 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
             return Flow::Stop;
         }
         self.flush_events();
-        let mut faults_sink = Vec::new();
-        let faults: &mut Vec<Fault> = match self.task.as_mut() {
-            Some(task) => &mut task.faults,
-            None => &mut faults_sink,
-        };
-        self.io.apply_fault(&mut self.controller, t, faults);
+        if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
+            if let Some(task) = self.task.as_mut() {
+                push_bounded(&mut task.faults, f);
+            }
+        }
         let pose = self.controller_pose();
         let measured = self.last_tick.map_or(0.0, |r| r.measured_force_n);
         let reference = match self.task.as_mut() {
@@ -1359,9 +1357,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         let mut done = false;
         if let Some(task) = self.task.as_mut() {
             if let Some(f) = report.fault {
-                if task.faults.len() < task.faults.capacity() {
-                    task.faults.push(f);
-                }
+                push_bounded(&mut task.faults, f);
                 if task.end.is_none() {
                     task.end = Some(ScanEnd::Faulted { fault: f });
                 }

@@ -266,8 +266,9 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
     }
 
     fn update(&mut self, t: f64) -> Flow {
-        self.io
-            .apply_fault(&mut self.controller, t, &mut self.faults);
+        if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
+            super::push_bounded(&mut self.faults, f);
+        }
         // Phase transitions.
         match self.phase {
             Phase::Zero if t >= ZERO_S => {
@@ -312,9 +313,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
             if matches!(f, Fault::QpFailed { .. } | Fault::QpNonFiniteData) {
                 self.qp_failures += 1;
             }
-            if self.faults.len() < self.faults.capacity() {
-                self.faults.push(f);
-            }
+            super::push_bounded(&mut self.faults, f);
         }
         self.last = Some(report);
         if let Phase::Stroke { t0, .. } = self.phase {

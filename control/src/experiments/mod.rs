@@ -53,21 +53,25 @@ impl HardwareIo {
         }
     }
 
-    /// A hardware fault seen since the last update sends the controller to its safe state; the
-    /// fault is recorded in `faults` (preallocated; full means dropped, never a reallocation).
-    pub fn apply_fault(&mut self, controller: &mut Controller, t: f64, faults: &mut Vec<Fault>) {
-        if let Some(status) = self.fault.take() {
-            let code = match status {
-                CycleStatus::DeviceError(c) => c,
-                CycleStatus::Disconnected => FAULT_DISCONNECTED,
-                CycleStatus::InvalidData => FAULT_INVALID_DATA,
-                CycleStatus::Ok | CycleStatus::Stale => 1,
-            };
-            let f = controller.enter_safe_state(t, Fault::External { code });
-            if faults.len() < faults.capacity() {
-                faults.push(f);
-            }
-        }
+    /// A hardware fault seen since the last update sends the controller to its safe state and is
+    /// returned, for the caller to record.
+    pub fn apply_fault(&mut self, controller: &mut Controller, t: f64) -> Option<Fault> {
+        let status = self.fault.take()?;
+        let code = match status {
+            CycleStatus::DeviceError(c) => c,
+            CycleStatus::Disconnected => FAULT_DISCONNECTED,
+            CycleStatus::InvalidData => FAULT_INVALID_DATA,
+            CycleStatus::Ok | CycleStatus::Stale => 1,
+        };
+        Some(controller.enter_safe_state(t, Fault::External { code }))
+    }
+}
+
+/// Appends to a record whose capacity was reserved before the loop: full means dropped, never a
+/// reallocation on the real-time thread.
+pub(crate) fn push_bounded<T>(record: &mut Vec<T>, value: T) {
+    if record.len() < record.capacity() {
+        record.push(value);
     }
 }
 

@@ -217,8 +217,9 @@ impl<H: Hardware + ?Sized> Cycle<H> for ScanCycle {
     }
 
     fn update(&mut self, t: f64) -> Flow {
-        self.io
-            .apply_fault(&mut self.controller, t, &mut self.faults);
+        if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
+            super::push_bounded(&mut self.faults, f);
+        }
         if let Some((t_frame, pose, offset, depth, confidence)) = self.pending.take() {
             if matches!(self.phase, Phase::Settle { .. } | Phase::Sweep { .. }) {
                 self.guidance
@@ -312,9 +313,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for ScanCycle {
             &mut self.io.command,
         );
         if let Some(f) = report.fault {
-            if self.faults.len() < self.faults.capacity() {
-                self.faults.push(f);
-            }
+            super::push_bounded(&mut self.faults, f);
         }
         self.last_force = report.measured_force_n;
         self.last_pose = report.probe_pose;
