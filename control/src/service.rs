@@ -847,6 +847,11 @@ impl ScanTask {
         }
     }
 
+    /// Whether the lift (force ramped down, probe lifted off) has run its course.
+    fn lift_over(&self, t: f64) -> bool {
+        matches!(self.phase, Some(Phase::Lift { t0 }) if t - t0 >= LIFT_RAMP_S + LIFT_S)
+    }
+
     fn local_s(&self, p: &Vector3<f64>) -> f64 {
         self.phantom.frame().to_local(p).y
     }
@@ -991,7 +996,7 @@ impl ScanTask {
                 self.progress = 1.0;
                 Phase::Lift { t0: t }
             }
-            Phase::Lift { t0 } if t - t0 >= LIFT_RAMP_S + LIFT_S => {
+            Phase::Lift { .. } if self.lift_over(t) => {
                 if self.end.is_none() {
                     self.end = Some(ScanEnd::Completed);
                 }
@@ -1247,11 +1252,7 @@ impl ServiceCycle {
                     let f = self
                         .controller
                         .enter_safe_state(t, Fault::External { code: ABORT_CODE });
-                    if task.end.is_none() {
-                        task.end = Some(ScanEnd::Aborted);
-                    }
-                    push_bounded(&mut task.faults, f);
-                    self.last_fault = ABORT_CODE;
+                    self.record_fault(f);
                     let _ = self.acks.try_send(Ok(()));
                 }
                 None => {
@@ -1264,6 +1265,19 @@ impl ServiceCycle {
             }
         }
         Flow::Continue
+    }
+
+    /// Every fault, whatever raised it (the controller, the hardware, an abort), is recorded the
+    /// same way: its code in telemetry, and in the running scan's record and end.
+    fn record_fault(&mut self, f: Fault) {
+        self.last_fault = fault_code(&f);
+        if let Some(task) = self.task.as_mut() {
+            push_bounded(&mut task.faults, f);
+            task.end.get_or_insert(match f {
+                Fault::External { code: ABORT_CODE } => ScanEnd::Aborted,
+                _ => ScanEnd::Faulted { fault: f },
+            });
+        }
     }
 
     fn return_task(&mut self, task: Box<ScanTask>) {
@@ -1330,9 +1344,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         }
         self.flush_events();
         if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
-            if let Some(task) = self.task.as_mut() {
-                push_bounded(&mut task.faults, f);
-            }
+            self.record_fault(f);
         }
         let pose = self.controller_pose();
         let measured = self.last_tick.map_or(0.0, |r| r.measured_force_n);
@@ -1351,17 +1363,11 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         self.last_update_us = u0.elapsed().as_secs_f64() * 1e6;
         self.last_tick = Some(report);
         if let Some(f) = report.fault {
-            self.last_fault = fault_code(&f);
+            self.record_fault(f);
         }
         let truth = self.io.truth;
         let mut done = false;
         if let Some(task) = self.task.as_mut() {
-            if let Some(f) = report.fault {
-                push_bounded(&mut task.faults, f);
-                if task.end.is_none() {
-                    task.end = Some(ScanEnd::Faulted { fault: f });
-                }
-            }
             task.last_moment = self.controller.contact_moment();
             task.record_row(t, truth.as_ref(), report.measured_force_n, &reference);
             if report.mode == Mode::Safe {
@@ -1369,12 +1375,9 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
                     task.end = Some(ScanEnd::Aborted);
                 }
                 done = crate::experiments::safe_state_done(&self.controller, t, &mut task.fault_t);
-            } else if task.end.is_some() && matches!(task.phase, Some(Phase::Lift { .. })) {
+            } else {
                 // Completed or no contact, and the lift has run its course.
-                done = match task.phase {
-                    Some(Phase::Lift { t0 }) => t - t0 >= LIFT_RAMP_S + LIFT_S,
-                    _ => false,
-                };
+                done = task.end.is_some() && task.lift_over(t);
             }
         }
         self.publish(t, &report);
