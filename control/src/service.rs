@@ -539,12 +539,7 @@ impl RobotService {
         // One command in flight at a time, so that an ack answers the command just sent.
         let acks = self.acks.lock().map_err(|_| CommandError::Stopped)?;
         while acks.try_recv().is_ok() {}
-        self.commands
-            .send_timeout_compat(cmd, timeout)
-            .map_err(|e| match e {
-                SendError::Timeout => CommandError::Timeout(timeout),
-                SendError::Disconnected => CommandError::Stopped,
-            })?;
+        send_within(&self.commands, cmd, timeout)?;
         match acks.recv_timeout(timeout) {
             Ok(Ok(())) => Ok(()),
             Ok(Err(why)) => Err(CommandError::Refused(why)),
@@ -638,32 +633,23 @@ impl Drop for RobotService {
     }
 }
 
-enum SendError {
-    Timeout,
-    Disconnected,
-}
-
-/// `SyncSender::send` with a deadline (std has none): retries `try_send` until it fits.
-trait SendTimeout<T> {
-    fn send_timeout_compat(&self, value: T, timeout: Duration) -> Result<(), SendError>;
-}
-
-impl<T> SendTimeout<T> for SyncSender<T> {
-    fn send_timeout_compat(&self, mut value: T, timeout: Duration) -> Result<(), SendError> {
-        let start = std::time::Instant::now();
-        loop {
-            match self.try_send(value) {
-                Ok(()) => return Ok(()),
-                Err(std::sync::mpsc::TrySendError::Disconnected(_)) => {
-                    return Err(SendError::Disconnected)
+/// `SyncSender::send` with a deadline (std has none): retries `try_send` until it fits. The slot is
+/// empty in practice (one command in flight, the loop takes it at its next cycle); it is full only
+/// when the loop has stopped taking commands.
+fn send_within<T>(tx: &SyncSender<T>, mut value: T, timeout: Duration) -> Result<(), CommandError> {
+    let start = std::time::Instant::now();
+    loop {
+        match tx.try_send(value) {
+            Ok(()) => return Ok(()),
+            Err(std::sync::mpsc::TrySendError::Disconnected(_)) => {
+                return Err(CommandError::Stopped)
+            }
+            Err(std::sync::mpsc::TrySendError::Full(v)) => {
+                if start.elapsed() >= timeout {
+                    return Err(CommandError::Timeout(timeout));
                 }
-                Err(std::sync::mpsc::TrySendError::Full(v)) => {
-                    if start.elapsed() >= timeout {
-                        return Err(SendError::Timeout);
-                    }
-                    value = v;
-                    std::thread::sleep(Duration::from_micros(200));
-                }
+                value = v;
+                std::thread::sleep(Duration::from_micros(200));
             }
         }
     }
@@ -1397,9 +1383,8 @@ impl ServiceCycle {
         let pose = report.probe_pose;
         let q = pose.rotation;
         let mut qa = [0.0; 6];
-        for (i, v) in self.io.arm.q().iter().take(6).enumerate() {
-            qa[i] = *v;
-        }
+        let n = self.io.arm.q().len().min(6);
+        qa[..n].copy_from_slice(&self.io.arm.q()[..n]);
         let (scan_id, activity, progress, eta, offset) = match self.task.as_ref() {
             Some(task) => (
                 Some(task.scan_id),

@@ -443,8 +443,8 @@ pub fn run_with_hardware<H: Hardware + 'static>(
     }
     let q0 = state.q().to_vec();
     let mut data = crate::model::ModelData::new(model);
-    model.compute_all(&mut data, &q0, &vec![0.0; q0.len()], probe);
-    let pose = *data.frame_pose();
+    model.forward_kinematics(&mut data, &q0);
+    let pose = model.frame_pose(&data, probe);
     let want = start_pose(&setup);
     let dp = (pose.translation.vector - want.translation.vector).norm();
     let da = (pose.rotation.inverse() * want.rotation).angle();
