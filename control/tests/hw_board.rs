@@ -19,7 +19,6 @@ use control::model::RobotModel;
 use control::rt::Speed;
 use control::sim::{SimConfig, Simulator};
 use std::cell::Cell;
-use std::net::IpAddr;
 use std::sync::{Arc, Mutex};
 
 /// The drivers, plus the emulator's ground truth for evaluation.
@@ -60,18 +59,8 @@ fn run(profile: ForceProfile) -> board::BoardOutcome {
         5,
     )
     .expect("sim");
-    let arm = XArmEmulator::start(
-        sim,
-        &model,
-        XArmEmulatorConfig {
-            bind: Some(IpAddr::from([127, 0, 0, 1])),
-            command_port: 0,
-            report_port: 0,
-            rich_port: 0,
-            ..XArmEmulatorConfig::default()
-        },
-    )
-    .expect("virtual arm");
+    let arm = XArmEmulator::start(sim, &model, XArmEmulatorConfig::loopback_any_ports())
+        .expect("virtual arm");
     let dir = std::env::temp_dir().join(format!(
         "spinesweep-hwboard-{}-{profile:?}",
         std::process::id()

@@ -13,7 +13,6 @@ use control::hw::xarm_emulator::{board_start, XArmEmulator, XArmEmulatorConfig};
 use control::model::RobotModel;
 use control::rt::{self, Cycle, Flow, Speed};
 use control::sim::{NoSurface, SimConfig, Simulator};
-use std::net::IpAddr;
 
 struct Ramp {
     q0: [f64; MAX_JOINTS],
@@ -76,18 +75,8 @@ fn drivers_selected_by_configuration_run_under_the_real_time_loop() {
         3,
     )
     .expect("sim");
-    let arm = XArmEmulator::start(
-        sim,
-        &model,
-        XArmEmulatorConfig {
-            bind: Some(IpAddr::from([127, 0, 0, 1])),
-            command_port: 0,
-            report_port: 0,
-            rich_port: 0,
-            ..XArmEmulatorConfig::default()
-        },
-    )
-    .expect("virtual arm");
+    let arm = XArmEmulator::start(sim, &model, XArmEmulatorConfig::loopback_any_ports())
+        .expect("virtual arm");
     let dir = std::env::temp_dir().join(format!("spinesweep-hwloop-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let pty = dir.join("ft300");

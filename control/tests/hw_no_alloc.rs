@@ -18,7 +18,6 @@ use control::model::RobotModel;
 use control::sim::{NoSurface, SimConfig, Simulator};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::net::IpAddr;
 use std::time::{Duration, Instant};
 
 /// Forwards to `System`, counting allocations (and reallocations) per thread, so that the test
@@ -79,18 +78,8 @@ fn driver_cycles_do_not_allocate() {
         1,
     )
     .expect("sim");
-    let emu = XArmEmulator::start(
-        sim,
-        &model,
-        XArmEmulatorConfig {
-            bind: Some(IpAddr::from([127, 0, 0, 1])),
-            command_port: 0,
-            report_port: 0,
-            rich_port: 0,
-            ..XArmEmulatorConfig::default()
-        },
-    )
-    .expect("virtual arm");
+    let emu = XArmEmulator::start(sim, &model, XArmEmulatorConfig::loopback_any_ports())
+        .expect("virtual arm");
     let dir = std::env::temp_dir().join(format!("spinesweep-hwalloc-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let pty = dir.join("ft300");

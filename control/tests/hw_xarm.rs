@@ -8,7 +8,6 @@ use control::hw::xarm_emulator::{board_start, XArmEmulator, XArmEmulatorConfig, 
 use control::hw::xarm_proto::error_code;
 use control::model::RobotModel;
 use control::sim::{NoSurface, SimConfig, Simulator};
-use std::net::IpAddr;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -44,13 +43,7 @@ fn emulator(cfg: XArmEmulatorConfig) -> (XArmEmulator, Vec<f64>) {
 }
 
 fn tcp_config() -> XArmEmulatorConfig {
-    XArmEmulatorConfig {
-        bind: Some(IpAddr::from([127, 0, 0, 1])),
-        command_port: 0,
-        report_port: 0,
-        rich_port: 0,
-        ..XArmEmulatorConfig::default()
-    }
+    XArmEmulatorConfig::loopback_any_ports()
 }
 
 /// A driver with a lenient report-age bound (10 periods), for the tests of everything but that

@@ -98,6 +98,20 @@ impl Default for XArmEmulatorConfig {
     }
 }
 
+impl XArmEmulatorConfig {
+    /// Loopback TCP on ports the OS picks (read them back from [`XArmEmulator::endpoints`]): what
+    /// tests run beside each other need.
+    pub fn loopback_any_ports() -> Self {
+        Self {
+            bind: Some(IpAddr::from([127, 0, 0, 1])),
+            command_port: 0,
+            report_port: 0,
+            rich_port: 0,
+            ..Self::default()
+        }
+    }
+}
+
 /// What the virtual arm listens on.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct Endpoints {
