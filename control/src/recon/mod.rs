@@ -258,25 +258,113 @@ pub fn reconstruct(
     let grid = Grid::enclosing(&poses, calib, frame_size, cfg.voxel_m, cfg.margin_m)?;
     let mut rec = Reconstructor::new(grid, *cfg, *calib, frame_size)?;
     rec.add_frames(&poses, pixels)?;
+    let compound_s = t0.elapsed().as_secs_f64();
+    let mut r = measure_volume(rec, frames, calib, cfg);
+    r.compound_s = compound_s;
+    r.total_s = t0.elapsed().as_secs_f64();
+    Ok(r)
+}
+
+/// Hole filling, the coronal image and the measurement of a compounded reconstruction.
+fn measure_volume(
+    rec: Reconstructor,
+    frames: &[(nalgebra::Isometry3<f64>, crate::detector::Detection)],
+    calib: &ProbeCalibration,
+    cfg: &ReconConfig,
+) -> Reconstruction {
     let t1 = std::time::Instant::now();
+    let frame_width = rec.frame_size().0;
     let volume = rec.finish();
-    let t2 = std::time::Instant::now();
+    let finish_s = t1.elapsed().as_secs_f64();
     let tips = curvature::detected_tips(
         &volume.grid,
         calib,
-        frame_size.0,
+        frame_width,
         frames,
         cfg.detection_threshold,
     );
     let coronal = coronal::project(&volume, &tips, cfg);
     let measurement = measure(&tips, Some(&coronal), cfg);
-    let t3 = std::time::Instant::now();
-    Ok(Reconstruction {
+    Reconstruction {
         volume,
         coronal,
         measurement,
-        compound_s: (t1 - t0).as_secs_f64(),
-        finish_s: (t2 - t1).as_secs_f64(),
-        total_s: (t3 - t0).as_secs_f64(),
-    })
+        compound_s: 0.0,
+        finish_s,
+        total_s: t1.elapsed().as_secs_f64(),
+    }
+}
+
+/// Reconstruction while a scan runs: each frame is compounded as it arrives into a grid planned
+/// before the scan (the sweep's path with room for where the guidance may take the probe), so the
+/// volume is ready soon after the last frame. [`Incremental::finish`] trims the grid to the frames,
+/// fills holes and measures, exactly as [`reconstruct`] does.
+pub struct Incremental {
+    rec: Reconstructor,
+    frames: Vec<(nalgebra::Isometry3<f64>, crate::detector::Detection)>,
+    calib: ProbeCalibration,
+    cfg: ReconConfig,
+    compound_s: f64,
+}
+
+impl Incremental {
+    /// A reconstruction on the grid enclosing the probe at every pose of `plan` (the sweep's planned
+    /// path, each pose shifted as far across the back as the probe may stray).
+    pub fn new(
+        plan: &[nalgebra::Isometry3<f64>],
+        frame_size: (usize, usize),
+        calib: &ProbeCalibration,
+        cfg: &ReconConfig,
+    ) -> Result<Self, ReconError> {
+        cfg.validate().map_err(ReconError::Config)?;
+        let grid = Grid::enclosing(plan, calib, frame_size, cfg.voxel_m, cfg.margin_m)?;
+        Ok(Self {
+            rec: Reconstructor::new(grid, *cfg, *calib, frame_size)?,
+            frames: Vec::with_capacity(2048),
+            calib: *calib,
+            cfg: *cfg,
+            compound_s: 0.0,
+        })
+    }
+
+    /// Compounds one frame.
+    pub fn add(
+        &mut self,
+        pose: &nalgebra::Isometry3<f64>,
+        detection: crate::detector::Detection,
+        pixels: &[u8],
+    ) -> Result<(), ReconError> {
+        let t0 = std::time::Instant::now();
+        self.rec.add_frame(pose, pixels)?;
+        self.frames.push((*pose, detection));
+        self.compound_s += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Frames compounded so far.
+    pub fn frames(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Pixels of the frames so far that fell outside the planned grid (the probe strayed further
+    /// than planned).
+    pub fn pixels_outside(&self) -> u64 {
+        self.rec.pixels_outside()
+    }
+
+    /// The volume, the coronal image and the measurement. `compound_s` is the compounding time
+    /// spent while the scan ran; `finish_s` and `total_s` are what is left after the last frame.
+    pub fn finish(self) -> Result<Reconstruction, ReconError> {
+        if self.frames.is_empty() {
+            return Err(ReconError::NoFrames);
+        }
+        let t0 = std::time::Instant::now();
+        // The same room around the frames as a grid sized from their poses gets.
+        let margin = (self.cfg.margin_m / self.cfg.voxel_m).ceil() as usize;
+        let rec = self.rec.cropped(margin);
+        let mut r = measure_volume(rec, &self.frames, &self.calib, &self.cfg);
+        r.compound_s = self.compound_s;
+        r.total_s = t0.elapsed().as_secs_f64();
+        Ok(r)
+    }
 }

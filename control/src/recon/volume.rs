@@ -132,6 +132,10 @@ pub struct Reconstructor {
     count: Vec<u16>,
     frames: usize,
     pixels_outside: u64,
+    /// Voxel bounds (inclusive) of every frame added so far, clamped to the grid; `lo > hi` while
+    /// empty.
+    lo: [usize; 3],
+    hi: [usize; 3],
     /// Threads [`Reconstructor::add_frames`] uses (1 or 2).
     threads: usize,
 }
@@ -159,12 +163,19 @@ impl Reconstructor {
             count: vec![0; n],
             frames: 0,
             pixels_outside: 0,
+            lo: [usize::MAX; 3],
+            hi: [0; 3],
             threads: std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
         })
     }
 
     pub fn grid(&self) -> &Grid {
         &self.grid
+    }
+
+    /// Image width and height of the frames it takes.
+    pub fn frame_size(&self) -> (usize, usize) {
+        self.frame_size
     }
 
     /// Frames added so far.
@@ -175,6 +186,25 @@ impl Reconstructor {
     /// Pixels that fell outside the grid so far.
     pub fn pixels_outside(&self) -> u64 {
         self.pixels_outside
+    }
+
+    /// Widens the bounds of what has been added by a frame's corners (the image is a plane: its
+    /// corners bound it).
+    fn note_bounds(&mut self, m: &FrameMap) {
+        let (w, h) = (m.size.0 as f64, m.size.1 as f64);
+        for c in [
+            m.p0,
+            m.p0 + m.du * w,
+            m.p0 + m.dv * h,
+            m.p0 + m.du * w + m.dv * h,
+        ] {
+            for a in 0..3 {
+                let top = (m.dims[a] - 1) as f64;
+                let (l, u) = ((c[a] - 1.0).clamp(0.0, top), (c[a] + 1.0).clamp(0.0, top));
+                self.lo[a] = self.lo[a].min(l.floor() as usize);
+                self.hi[a] = self.hi[a].max(u.ceil() as usize);
+            }
+        }
     }
 
     /// Where a frame taken at `pose` lands in the grid.
@@ -208,6 +238,7 @@ impl Reconstructor {
             });
         }
         let map = self.frame_map(pose)?;
+        self.note_bounds(&map);
         let nz = self.grid.dims[2];
         let inside = compound(&map, pixels, 0, nz, &mut self.acc, &mut self.count);
         self.pixels_outside += (w * h) as u64 - inside;
@@ -236,6 +267,9 @@ impl Reconstructor {
             .iter()
             .map(|p| self.frame_map(p))
             .collect::<Result<Vec<_>, _>>()?;
+        for m in &maps {
+            self.note_bounds(m);
+        }
         let [nx, ny, nz] = self.grid.dims;
         let mut mids: Vec<f64> = maps
             .iter()
@@ -277,6 +311,51 @@ impl Reconstructor {
     pub fn single_threaded(mut self) -> Self {
         self.threads = 1;
         self
+    }
+
+    /// The same reconstruction on the smallest grid (same axes and spacing) that holds every frame
+    /// added so far with `margin` voxels to spare. A grid planned before a scan is sized for
+    /// where the probe might go; this trims it to where it went, so that hole filling and
+    /// projection work on that only. Nothing compounded is lost.
+    pub fn cropped(self, margin: usize) -> Self {
+        let (lo, hi) = (self.lo, self.hi);
+        if lo[0] > hi[0] {
+            return self;
+        }
+        let dims = self.grid.dims;
+        let lo: [usize; 3] = std::array::from_fn(|a| lo[a].saturating_sub(margin));
+        let hi: [usize; 3] = std::array::from_fn(|a| (hi[a] + margin).min(dims[a] - 1));
+        let new_dims: [usize; 3] = std::array::from_fn(|a| hi[a] - lo[a] + 1);
+        if new_dims == dims {
+            return self;
+        }
+        let [mx, my, mz] = new_dims;
+        let mut acc = vec![0u32; mx * my * mz];
+        let mut count = vec![0u16; mx * my * mz];
+        for k in 0..mz {
+            for j in 0..my {
+                let src = self.grid.index(lo[0], lo[1] + j, lo[2] + k);
+                let dst = (k * my + j) * mx;
+                acc[dst..dst + mx].copy_from_slice(&self.acc[src..src + mx]);
+                count[dst..dst + mx].copy_from_slice(&self.count[src..src + mx]);
+            }
+        }
+        let origin = self.grid.origin
+            + self.grid.axes
+                * Vector3::new(lo[0] as f64, lo[1] as f64, lo[2] as f64)
+                * self.grid.spacing;
+        Self {
+            grid: Grid {
+                origin,
+                dims: new_dims,
+                ..self.grid
+            },
+            acc,
+            count,
+            lo: std::array::from_fn(|a| self.lo[a] - lo[a]),
+            hi: std::array::from_fn(|a| self.hi[a] - lo[a]),
+            ..self
+        }
     }
 
     /// The volume: compounded values, then hole filling.
