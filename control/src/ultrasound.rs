@@ -134,6 +134,10 @@ pub struct UltrasoundConfig {
     pub half_coupling_force_n: f64,
     /// Electronic noise level, dB below a perpendicular bone echo.
     pub noise_db: f64,
+    /// Delay from acquisition to the frame (and its detection) reaching the control loop, s: the
+    /// ultrasound machine's processing and transfer. The simulated machine renders on its own
+    /// thread and delivers within this delay.
+    pub latency_s: f64,
 }
 
 impl Default for UltrasoundConfig {
@@ -149,6 +153,7 @@ impl Default for UltrasoundConfig {
             tgc_compensation: 0.85,
             half_coupling_force_n: 4.0,
             noise_db: -56.0,
+            latency_s: 0.02,
         }
     }
 }
@@ -182,6 +187,7 @@ impl UltrasoundConfig {
             100.0,
         )?;
         range("noise_db", self.noise_db, -120.0, 0.0)?;
+        range("latency_s", self.latency_s, 0.0, 0.5)?;
         Ok(())
     }
 }

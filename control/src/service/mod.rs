@@ -8,7 +8,10 @@
 //!                            ◀── Ack ─────  [1-slot channel] accepted / refused, with why
 //!  RobotService::subscribe   ◀── Sample ──  TelemetryRing: lock-free seqlock slots, every tick
 //!  RobotService::next_event  ◀── Event ───  [bounded channel] scan finished (its records), frames
-//!  (frame buffers go back)   ── Frame ───▶  [pool] the real-time side never allocates a frame
+//!  (frame buffers go back)   ── Frame ───▶  [pool] ──▶ spinesweep-us (the ultrasound machine)
+//!                                           renders and detects; the loop sends it the probe pose
+//!                                           and takes back the detection and the frame (bounded
+//!                                           channels, `try_` on the loop's side)
 //! ```
 //!
 //! Everything that allocates happens on the caller's thread: a scan (guidance, ultrasound renderer,
@@ -42,11 +45,14 @@ use crate::phantom::{Phantom, ProbePlacement};
 use crate::rt::{self, Cycle, Flow, LoopStats, Speed};
 use crate::sim::{SimConfig, Simulator};
 use crate::ultrasound::{Frame, UltrasoundConfig, UltrasoundRenderer};
+use imaging::{Acquire, Imaged, Imager, Imaging, ToImager};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+
+mod imaging;
 
 /// Fault code of an operator's abort (`Fault::External { code }`).
 pub const ABORT_CODE: u16 = 0xAB;
@@ -362,6 +368,12 @@ pub struct FrameMsg {
     pub offset_m: f64,
     pub depth_m: f64,
     pub confident: bool,
+    /// Taken during the sweep: the frames a reconstruction compounds (the scan's
+    /// [`ScanResult::frames`] records these, in order).
+    pub sweep: bool,
+    /// The true lateral offset of a visible spinous process in the image, m (simulator only, for
+    /// evaluation; nothing in the loop reads it).
+    pub true_offset_m: Option<f64>,
 }
 
 /// How a scan ended.
@@ -432,11 +444,24 @@ pub struct RobotService {
     recorder_progress: Arc<AtomicU64>,
     running: Arc<AtomicBool>,
     thread: Mutex<Option<std::thread::JoinHandle<(LoopStats, Simulator, ServiceCycle)>>>,
+    imager: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
 impl RobotService {
     /// Starts the loop on the embedded simulator, the probe parked 8 cm above L5.
     pub fn start(cfg: ServiceConfig) -> Result<Self, String> {
+        Self::launch(cfg, None)
+    }
+
+    /// Starts the loop with a scan that begins at its first cycle: a batch run whose every tick,
+    /// at [`Speed::Max`], is the same from run to run (with [`RobotService::start_scan`] the scan
+    /// begins whenever the command arrives, after some ticks of holding).
+    pub fn start_with_scan(cfg: ServiceConfig, req: ScanRequest) -> Result<Self, CommandError> {
+        let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
+        Self::launch(cfg, Some(Box::new(task))).map_err(CommandError::Invalid)
+    }
+
+    fn launch(cfg: ServiceConfig, task: Option<Box<ScanTask>>) -> Result<Self, String> {
         cfg.guidance.validate()?;
         cfg.ultrasound.validate()?;
         let model = &cfg.model;
@@ -484,6 +509,13 @@ impl RobotService {
                 .try_send(Frame::new(&geometry))
                 .map_err(|_| "frame pool".to_string())?;
         }
+        let imager = imaging::spawn(free_rx, cfg.speed == Speed::Max)
+            .map_err(|e| format!("cannot start the ultrasound thread: {e}"))?;
+        let Imager {
+            to: imager_tx,
+            from: imaged_rx,
+            thread: imager_thread,
+        } = imager;
         let ring = Arc::new(TelemetryRing::new(cfg.telemetry_capacity));
         let recorder_progress = Arc::new(AtomicU64::new(u64::MAX));
         let running = Arc::new(AtomicBool::new(true));
@@ -491,13 +523,14 @@ impl RobotService {
             controller,
             io: crate::experiments::HardwareIo::new(model.nv()),
             hold: park,
-            task: None,
+            task,
             commands: cmd_rx,
             acks: ack_tx,
             events: ev_tx,
             pending_result: None,
-            frames_free: free_rx,
-            spare: Vec::with_capacity(cfg.frame_pool),
+            imager: imager_tx,
+            imaged: imaged_rx,
+            frames_back: free_tx.clone(),
             ring: ring.clone(),
             recorder_progress: recorder_progress.clone(),
             speed: cfg.speed,
@@ -520,6 +553,7 @@ impl RobotService {
             recorder_progress,
             running,
             thread: Mutex::new(Some(handle)),
+            imager: Mutex::new(Some(imager_thread)),
         })
     }
 
@@ -623,7 +657,12 @@ impl RobotService {
             let _ = self.commands.send(Command::Shutdown);
         }
         let handle = self.thread.lock().ok()?.take()?;
-        handle.join().ok().map(|(stats, _, _)| stats)
+        let stats = handle.join().ok().map(|(stats, _, _)| stats);
+        // The loop's end of the imager's channel went with the loop: the imager ends too.
+        if let Some(imager) = self.imager.lock().ok().and_then(|mut g| g.take()) {
+            let _ = imager.join();
+        }
+        stats
     }
 }
 
@@ -701,12 +740,18 @@ struct ScanTask {
     scan_id: i64,
     guidance: Guidance,
     phantom: Phantom,
-    renderer: UltrasoundRenderer,
-    detector: SpinousDetector,
-    frame: Frame,
+    /// The renderer and detector, until they are handed to the imager at the scan's first cycle.
+    imaging: Option<Box<Imaging>>,
     frame_period: f64,
+    /// The machine's delay: at a simulated clock the loop waits for a frame once it has passed.
+    frame_latency: f64,
     next_frame_t: f64,
     frame_index: u32,
+    /// The acquisition the imager has not answered yet: its index and time.
+    awaiting: Option<(u32, f64)>,
+    /// The newest detection for the guidance: frame time, probe pose, offset, depth, confidence.
+    /// It is applied once the machine's delay from the frame time has passed, never earlier (so a
+    /// run does not depend on how fast the imager happened to be).
     pending: Option<(f64, Isometry3<f64>, f64, f64, f64)>,
     force_n: f64,
     length_m: f64,
@@ -790,17 +835,20 @@ impl ScanTask {
         );
         // Capacity for the sweep and its margins (the loop never grows these).
         let total_s = 60.0 + length_m / req.speed_m_per_s * 1.5;
-        let frame = Frame::new(renderer.geometry());
         Ok(Self {
             scan_id: req.scan_id,
             guidance,
             phantom: phantom.clone(),
+            imaging: Some(Box::new(Imaging {
+                scan_id: req.scan_id,
+                renderer,
+                detector,
+            })),
             frame_period: 1.0 / us_cfg.frame_rate_hz,
+            frame_latency: us_cfg.latency_s,
             next_frame_t: f64::INFINITY,
             frame_index: 0,
-            renderer,
-            detector,
-            frame,
+            awaiting: None,
             pending: None,
             force_n: req.force_n,
             length_m,
@@ -851,66 +899,85 @@ impl ScanTask {
         }
     }
 
-    /// The simulated ultrasound machine: a frame every 1/10 s from where the probe really is.
-    /// Returns the frame to publish (from `pool`), if one was taken.
+    /// The ultrasound machine's trigger: a frame every 1/10 s from where the probe really is. The
+    /// imager renders it; a full queue (the imager far behind, real time only) drops it, counted.
     fn acquire(
         &mut self,
         t: f64,
         truth: Option<&crate::hardware::Truth>,
-        pool: FramePool<'_>,
+        imager: &SyncSender<ToImager>,
         dropped: &mut u64,
-    ) -> Option<FrameMsg> {
+    ) {
+        if let Some(imaging) = self.imaging.take() {
+            if let Err(e) = imager.try_send(ToImager::Begin(imaging)) {
+                // Not yet (the queue is full): again next cycle.
+                let (std::sync::mpsc::TrySendError::Full(back)
+                | std::sync::mpsc::TrySendError::Disconnected(back)) = e;
+                if let ToImager::Begin(i) = back {
+                    self.imaging = Some(i);
+                }
+                return;
+            }
+        }
         if t + 1e-9 < self.next_frame_t {
-            return None;
+            return;
         }
         self.next_frame_t += self.frame_period;
-        let truth = truth?;
-        let ft = self.renderer.render(
+        let Some(truth) = truth else { return };
+        let req = Acquire {
+            scan_id: self.scan_id,
+            index: self.frame_index,
             t,
-            &truth.probe_pose,
-            truth.contact_normal_force,
-            &mut self.frame,
-        );
-        let det = self.detector.detect(&self.frame);
-        let offset = self.detector.offset_m(&det);
-        let depth = self.detector.depth_m(&det);
-        self.pending = Some((t, truth.probe_pose, offset, depth, det.confidence));
-        let sweeping = matches!(self.phase, Some(Phase::Sweep { .. }));
-        if sweeping && self.frames.len() < self.frames.capacity() {
+            pose: truth.probe_pose,
+            force_n: truth.contact_normal_force,
+            sweep: matches!(self.phase, Some(Phase::Sweep { .. })),
+        };
+        self.frame_index += 1;
+        match imager.try_send(ToImager::Acquire(req)) {
+            Ok(()) => self.awaiting = Some((req.index, t)),
+            Err(_) => *dropped += 1,
+        }
+    }
+
+    /// Whether the loop, at a simulated clock, should wait for the imager now.
+    fn frame_due(&self, t: f64) -> bool {
+        self.awaiting
+            .is_some_and(|(_, t0)| t + 1e-9 >= t0 + self.frame_latency)
+    }
+
+    /// Takes in what the imager made of an acquisition: the detection for the guidance, the record,
+    /// and the frame to publish.
+    fn collect(&mut self, r: Imaged) -> Option<FrameMsg> {
+        let req = r.req;
+        if self.awaiting.is_some_and(|(i, _)| i == req.index) {
+            self.awaiting = None;
+        }
+        self.pending = Some((
+            req.t,
+            req.pose,
+            r.offset_m,
+            r.depth_m,
+            r.detection.confidence,
+        ));
+        if req.sweep && self.frames.len() < self.frames.capacity() {
             self.frames.push(FrameRecord {
-                t,
-                pose: truth.probe_pose,
-                detection: det,
-                true_offset_m: ft
-                    .process
-                    .filter(|p| p.visibility > 0.5)
-                    .map(|p| p.offset_m),
+                t: req.t,
+                pose: req.pose,
+                detection: r.detection,
+                true_offset_m: r.true_offset_m,
             });
         }
-        let index = self.frame_index;
-        self.frame_index += 1;
-        match pool.take() {
-            Some(mut buf) if buf.pixels.len() == self.frame.pixels.len() => {
-                buf.t = t;
-                buf.pose = self.frame.pose;
-                buf.width = self.frame.width;
-                buf.height = self.frame.height;
-                buf.pixels.copy_from_slice(&self.frame.pixels);
-                Some(FrameMsg {
-                    scan_id: self.scan_id,
-                    index,
-                    frame: buf,
-                    detection: det,
-                    offset_m: offset,
-                    depth_m: depth,
-                    confident: det.is_confident(self.detector.threshold()),
-                })
-            }
-            _ => {
-                *dropped += 1;
-                None
-            }
-        }
+        r.frame.map(|frame| FrameMsg {
+            scan_id: self.scan_id,
+            index: req.index,
+            frame,
+            detection: r.detection,
+            offset_m: r.offset_m,
+            depth_m: r.depth_m,
+            confident: r.confident,
+            sweep: req.sweep,
+            true_offset_m: r.true_offset_m,
+        })
     }
 
     /// This tick's reference; sets `end` when the scan is over.
@@ -921,7 +988,10 @@ impl ScanTask {
         measured_force: f64,
         controller: &Controller,
     ) -> Reference {
-        if let Some((t_frame, fpose, offset, depth, confidence)) = self.pending.take() {
+        let ready = self
+            .pending
+            .is_some_and(|(t_frame, ..)| t + 1e-9 >= t_frame + self.frame_latency);
+        if let Some((t_frame, fpose, offset, depth, confidence)) = self.pending.take_if(|_| ready) {
             if matches!(self.phase, Some(Phase::Settle { .. } | Phase::Sweep { .. })) {
                 self.guidance
                     .on_detection(t_frame, &fpose, offset, depth, confidence);
@@ -1173,9 +1243,11 @@ struct ServiceCycle {
     events: SyncSender<Internal>,
     /// A finished scan waiting for room in the event channel.
     pending_result: Option<Box<ScanTask>>,
-    frames_free: Receiver<Frame>,
-    /// Frame buffers that could not be published (capacity reserved: pushing never allocates).
-    spare: Vec<Frame>,
+    imager: SyncSender<ToImager>,
+    imaged: Receiver<Imaged>,
+    /// Where the buffer of a frame that cannot be published goes back (the pool has room for every
+    /// buffer, so this never fails or allocates).
+    frames_back: SyncSender<Frame>,
     ring: Arc<TelemetryRing>,
     recorder_progress: Arc<AtomicU64>,
     speed: Speed,
@@ -1276,6 +1348,9 @@ impl ServiceCycle {
         if let Some(task) = self.task.take() {
             self.hold = self.controller_pose();
             self.pending_result = Some(task);
+            // Frees the scan's renderer and detector on the imager's thread. If its queue is full
+            // they go when the next scan begins.
+            let _ = self.imager.try_send(ToImager::End);
         }
     }
 
@@ -1301,26 +1376,9 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         self.pace();
         self.io.read(t, hw);
         let truth = self.io.truth;
+        self.collect_frames(t);
         if let Some(task) = self.task.as_mut() {
-            let wait = self.speed == Speed::Max;
-            let source = FramePool {
-                free: &self.frames_free,
-                spare: &mut self.spare,
-                wait,
-            };
-            if let Some(msg) = task.acquire(t, truth.as_ref(), source, &mut self.dropped) {
-                if let Err(e) = self.events.try_send(Internal::Frame(msg)) {
-                    // The server is behind: the frame is dropped but its buffer is kept.
-                    self.dropped += 1;
-                    let (std::sync::mpsc::TrySendError::Full(back)
-                    | std::sync::mpsc::TrySendError::Disconnected(back)) = e;
-                    if let Internal::Frame(m) = back {
-                        if self.spare.len() < self.spare.capacity() {
-                            self.spare.push(m.frame);
-                        }
-                    }
-                }
-            }
+            task.acquire(t, truth.as_ref(), &self.imager, &mut self.dropped);
         }
     }
 
@@ -1379,6 +1437,54 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
 }
 
 impl ServiceCycle {
+    /// Takes in the imager's results. At a simulated clock it waits (up to 2 s) for a frame whose
+    /// delay has passed; in real time it never waits.
+    fn collect_frames(&mut self, t: f64) {
+        loop {
+            let wait =
+                self.speed == Speed::Max && self.task.as_ref().is_some_and(|k| k.frame_due(t));
+            let r = if wait {
+                match self.imaged.recv_timeout(Duration::from_secs(2)) {
+                    Ok(r) => r,
+                    Err(_) => {
+                        // The imager is gone or stuck: stop waiting for this frame.
+                        if let Some(task) = self.task.as_mut() {
+                            task.awaiting = None;
+                        }
+                        self.dropped += 1;
+                        return;
+                    }
+                }
+            } else {
+                match self.imaged.try_recv() {
+                    Ok(r) => r,
+                    Err(_) => return,
+                }
+            };
+            let msg = match self.task.as_mut() {
+                Some(task) if task.scan_id == r.req.scan_id => task.collect(r),
+                // A late frame of a scan that has ended: its buffer goes back.
+                _ => {
+                    if let Some(frame) = r.frame {
+                        let _ = self.frames_back.try_send(frame);
+                    }
+                    None
+                }
+            };
+            if let Some(msg) = msg {
+                if let Err(e) = self.events.try_send(Internal::Frame(msg)) {
+                    // The server is behind: the frame is dropped, its buffer goes back.
+                    self.dropped += 1;
+                    let (std::sync::mpsc::TrySendError::Full(back)
+                    | std::sync::mpsc::TrySendError::Disconnected(back)) = e;
+                    if let Internal::Frame(m) = back {
+                        let _ = self.frames_back.try_send(m.frame);
+                    }
+                }
+            }
+        }
+    }
+
     fn publish(&mut self, t: f64, report: &crate::controller::TickReport) {
         let pose = report.probe_pose;
         let q = pose.rotation;
@@ -1430,26 +1536,5 @@ impl ServiceCycle {
         };
         self.ring.push(&sample);
         self.seq += 1;
-    }
-}
-
-/// Where a frame's buffer comes from: the pool, or a buffer kept back from an earlier drop. At a
-/// simulated clock the loop waits for the server to give one back rather than drop the frame.
-struct FramePool<'a> {
-    free: &'a Receiver<Frame>,
-    spare: &'a mut Vec<Frame>,
-    wait: bool,
-}
-
-impl FramePool<'_> {
-    fn take(self) -> Option<Frame> {
-        if let Some(f) = self.spare.pop() {
-            return Some(f);
-        }
-        if self.wait {
-            self.free.recv_timeout(Duration::from_secs(2)).ok()
-        } else {
-            self.free.try_recv().ok()
-        }
     }
 }
