@@ -99,6 +99,7 @@ pub(crate) fn recon_json(r: &Reconstruction) -> Value {
         "voxel_mm": r.volume.grid.spacing * 1e3,
         "frames": r.volume.frames,
         "holes_filled": r.volume.holes_filled,
+        "pixels_outside": r.volume.pixels_outside,
         "vertebrae_found": r.measurement.vertebrae.len(),
         "compound_s": r.compound_s,
         "finish_s": r.finish_s,

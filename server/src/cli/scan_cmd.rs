@@ -121,15 +121,17 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             ProbeCalibration::from_geometry(&setup.ultrasound.geometry),
         ),
     };
-    let out = scan::run(&model, &phantom, setup).map_err(|e| CliError::Usage(e.to_string()))?;
-    let frames: Vec<_> = out.frames.iter().map(|f| (f.pose, f.detection)).collect();
-    let recon = recon::reconstruct(&frames, &out.pixels, out.frame_size, &calib, &recon_cfg)
+    setup.reconstruction = Some((recon_cfg, calib));
+    let mut out = scan::run(&model, &phantom, setup).map_err(|e| CliError::Usage(e.to_string()))?;
+    let recon = out
+        .reconstruction
+        .take()
+        .ok_or_else(|| CliError::Failed(anyhow::anyhow!("the scan made no reconstruction")))?
         .map_err(|e| CliError::Failed(e.into()))?;
+    let volume_ready_s = out.volume_ready_s.unwrap_or(f64::NAN);
     eprintln!(
-        "reconstructed {} frames into {:?} voxels in {:.2} s",
-        frames.len(),
-        recon.volume.grid.dims,
-        recon.total_s
+        "reconstructed {} frames into {:?} voxels while scanning; ready {:.2} s after the last frame",
+        recon.volume.frames, recon.volume.grid.dims, volume_ready_s
     );
     if let Some(dir) = &a.out {
         write_outputs(dir, &out).map_err(CliError::Failed)?;
@@ -184,6 +186,8 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
         "curves": super::reconstruct_cmd::curves_json(&recon),
         "truth": super::reconstruct_cmd::truth_json(&phantom),
         "reconstruction": super::reconstruct_cmd::recon_json(&recon),
+        "volume_ready_s": volume_ready_s,
+        "frames_dropped": out.frames_dropped,
         "completed": out.completed,
         "wall_s": s.wall_s,
     }))
