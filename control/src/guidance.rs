@@ -2,7 +2,12 @@
 //!
 //! - Lateral (probe `x`): the detector's offset of the spinous process from the image's centre line,
 //!   low-pass filtered and gated by its confidence, drives the probe sideways so the process stays
-//!   centred; through intervertebral gaps (no confident detection) the lateral motion holds.
+//!   centred. The detections also build a model of the line ahead: each run of confident detections
+//!   (one spinous process) gives one point of the line (its mean height and lateral position across
+//!   the back), and the curve through the last three points gives the line's slope, fed forward as
+//!   lateral speed (slope × sweep speed), and — through an intervertebral gap, where nothing is
+//!   seen — the line's expected position, which the probe is steered to. Until three processes
+//!   have been seen, the lateral speed's trend is learnt by an integral of the offset instead.
 //! - Along the spine (probe `y`): constant speed.
 //! - Orientation: normal to the back, estimated from what the probe senses, never from the phantom:
 //!   about probe `y` (the image plane leaning sideways) the contact moment is nulled by an orientation
@@ -112,6 +117,93 @@ impl GuidanceConfig {
 
 const PATH_SAMPLES: usize = 64;
 
+/// Spinous-process points kept (the model uses the last three).
+const LINE_POINTS: usize = 8;
+/// Confident detections a run needs to count as a process.
+const MIN_RUN: u32 = 3;
+/// The model extrapolates at most this far beyond its newest point, m (about one vertebra and a
+/// half); further on, the probe keeps the last slope.
+const MAX_EXTRAPOLATION_M: f64 = 0.035;
+/// The three points must span at least this much height, m.
+const MIN_SPAN_M: f64 = 0.012;
+
+/// The spinous-process line ahead, from what the detector saw: one point per process.
+#[derive(Debug, Clone)]
+struct LineModel {
+    /// Height along the sweep and lateral position across the back (m) of each process seen.
+    points: [(f64, f64); LINE_POINTS],
+    len: usize,
+    head: usize,
+    /// The open run: sums of heights and positions and how many detections.
+    run_s: f64,
+    run_c: f64,
+    run_n: u32,
+}
+
+impl LineModel {
+    fn new() -> Self {
+        Self {
+            points: [(0.0, 0.0); LINE_POINTS],
+            len: 0,
+            head: 0,
+            run_s: 0.0,
+            run_c: 0.0,
+            run_n: 0,
+        }
+    }
+
+    fn detection(&mut self, s: f64, c: f64) {
+        self.run_s += s;
+        self.run_c += c;
+        self.run_n += 1;
+    }
+
+    /// No process in the image: the open run, if long enough, becomes a point.
+    fn gap(&mut self) {
+        if self.run_n >= MIN_RUN {
+            let n = f64::from(self.run_n);
+            self.points[self.head] = (self.run_s / n, self.run_c / n);
+            self.head = (self.head + 1) % LINE_POINTS;
+            self.len = (self.len + 1).min(LINE_POINTS);
+        }
+        self.run_s = 0.0;
+        self.run_c = 0.0;
+        self.run_n = 0;
+    }
+
+    /// The line's lateral position and slope at height `s`: the parabola through the last three
+    /// points (the open run counting as the newest while it lasts), or `None` without them.
+    fn at(&self, s: f64) -> Option<(f64, f64)> {
+        let mut p = [(0.0, 0.0); 3];
+        let mut k = 3;
+        if self.run_n >= MIN_RUN {
+            let n = f64::from(self.run_n);
+            k -= 1;
+            p[k] = (self.run_s / n, self.run_c / n);
+        }
+        let mut i = 0;
+        while k > 0 && i < self.len {
+            k -= 1;
+            p[k] = self.points[(self.head + LINE_POINTS - 1 - i) % LINE_POINTS];
+            i += 1;
+        }
+        if k > 0 || p[2].0 - p[0].0 < MIN_SPAN_M || p[1].0 <= p[0].0 || p[2].0 <= p[1].0 {
+            return None;
+        }
+        // Beyond the reach of the extrapolation the parabola's ends run away: hold the slope there.
+        let sq = s.min(p[2].0 + MAX_EXTRAPOLATION_M);
+        let [(s0, c0), (s1, c1), (s2, c2)] = p;
+        // Newton's divided differences.
+        let d01 = (c1 - c0) / (s1 - s0);
+        let d12 = (c2 - c1) / (s2 - s1);
+        let d012 = (d12 - d01) / (s2 - s0);
+        let c = c0 + d01 * (sq - s0) + d012 * (sq - s0) * (sq - s1);
+        let slope = d01 + d012 * ((sq - s0) + (sq - s1));
+        let c = c + slope * (s - sq);
+        (c.is_finite() && slope.is_finite()).then_some((c, slope.clamp(-1.0, 1.0)))
+    }
+}
+
 /// The guidance state: filtered offset, travelled path, and the desired pose it integrates.
 #[derive(Debug, Clone)]
 pub struct Guidance {
@@ -126,6 +218,10 @@ pub struct Guidance {
     /// The back's outward normal at the start (the probe's −z there); lateral errors are measured
     /// across it, in the coronal plane, so a probe tilted on the rib hump is still placed over the line.
     start_normal: Vector3<f64>,
+    /// Directions across the back and up the sweep at the start, in that coronal plane.
+    across: Vector3<f64>,
+    along: Vector3<f64>,
+    line: LineModel,
     /// Travelled probe positions, spaced by at least `path_window_m / PATH_SAMPLES`.
     path: [Vector3<f64>; PATH_SAMPLES],
     path_len: usize,
@@ -147,6 +243,9 @@ impl Guidance {
             last_detection_t: None,
             advancing: false,
             start_normal: -rotation.column(2).into_owned(),
+            across: rotation.column(0).into_owned(),
+            along: rotation.column(1).into_owned(),
+            line: LineModel::new(),
             path: [Vector3::zeros(); PATH_SAMPLES],
             path_len: 0,
             path_head: 0,
@@ -179,6 +278,7 @@ impl Guidance {
             || !depth_m.is_finite()
         {
             self.locked = false;
+            self.line.gap();
             return;
         }
         let r = probe_pose.rotation.to_rotation_matrix().into_inner();
@@ -187,6 +287,9 @@ impl Guidance {
         let across = (x - n * n.dot(&x)).try_normalize(1e-9).unwrap_or(x);
         let rel = r * Vector3::new(offset_m, 0.0, depth_m);
         let error = rel.dot(&across);
+        let tip = probe_pose.translation.vector + rel;
+        self.line
+            .detection(tip.dot(&self.along), tip.dot(&self.across));
         let a = self.cfg.offset_filter_alpha;
         self.offset_m = if self.locked {
             (1.0 - a) * self.offset_m + a * error
@@ -229,13 +332,26 @@ impl Guidance {
         if !advance {
             self.trend_m_per_s = 0.0;
         }
-        // Through a gap the lateral motion keeps its trend (the line's slope), not its last error.
-        let v_x = if self.locked {
-            (c.lateral_gain_per_s * self.offset_m + self.trend_m_per_s)
-                .clamp(-c.lateral_max_speed_m_per_s, c.lateral_max_speed_m_per_s)
+        // The line ahead, once three processes have been seen: its slope is fed forward, and
+        // through a gap the probe is steered to where the line is expected. Before that, the trend
+        // is the integral's, kept through gaps.
+        let model = if advance {
+            self.line.at(measured_position.dot(&self.along))
         } else {
-            self.trend_m_per_s
+            None
         };
+        let v_x = match (model, self.locked) {
+            (Some((_, slope)), true) => {
+                c.lateral_gain_per_s * self.offset_m + slope * c.speed_m_per_s
+            }
+            (Some((line_c, slope)), false) => {
+                c.lateral_gain_per_s * (line_c - measured_position.dot(&self.across))
+                    + slope * c.speed_m_per_s
+            }
+            (None, true) => c.lateral_gain_per_s * self.offset_m + self.trend_m_per_s,
+            (None, false) => self.trend_m_per_s,
+        }
+        .clamp(-c.lateral_max_speed_m_per_s, c.lateral_max_speed_m_per_s);
         let v_y = if advance { c.speed_m_per_s } else { 0.0 };
         // Orientation: comply with the contact moment about y; pitch toward the travelled tangent.
         let w_y = (c.moment_gain_rad_per_s_per_nm * contact_moment.y)
@@ -316,6 +432,38 @@ mod tests {
         g.step(0.01, &Vector3::zeros(), &Vector3::zeros(), true);
         assert_eq!(g.velocity.x, trend, "keeps the trend through a gap");
         assert!((g.velocity.y - 0.003).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_line_seen_so_far_steers_through_a_gap() {
+        // Processes every 24 mm up +y, on the line x = 0.05·y + 0.5·y² (bending to +x).
+        let line = |y: f64| 0.05 * y + 0.5 * y * y;
+        let mut g = Guidance::new(
+            GuidanceConfig::default(),
+            Vector3::zeros(),
+            Matrix3::identity(),
+        );
+        let mut t = 0.0;
+        for v in 0..4 {
+            for k in 0..5 {
+                // Five frames 2 mm apart over each process, the probe centred on the line.
+                let y = v as f64 * 0.024 + k as f64 * 0.002;
+                let pose = nalgebra::Isometry3::translation(line(y), y, 0.0);
+                g.on_detection(t, &pose, 0.0, 0.02, 0.9);
+                t += 0.1;
+            }
+            // The gap after it.
+            g.on_detection(t, &nalgebra::Isometry3::identity(), 0.0, 0.0, 0.0);
+            t += 0.1;
+        }
+        let (c, slope) = g.line.at(0.085).expect("three processes seen");
+        assert!((c - line(0.085)).abs() < 2e-4, "{c} vs {}", line(0.085));
+        assert!((slope - (0.05 + 0.085)).abs() < 0.01, "{slope}");
+        // In the gap, 2 mm left of where the line is expected: steered right (toward +x) faster
+        // than the slope alone would.
+        let here = Vector3::new(line(0.085) - 0.002, 0.085, 0.0);
+        g.step(0.004, &here, &Vector3::zeros(), true);
+        assert!(g.velocity.x > slope * 0.003 + 0.004, "{} m/s", g.velocity.x);
     }
 
     #[test]
