@@ -206,13 +206,23 @@ impl ProbeCalibration {
     }
 }
 
-/// A reconstruction configuration file: `[reconstruction]` and `[probe_calibration]` (both
-/// optional; unknown tables and fields are refused, naming them).
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+/// The reconstruction's part of a configuration file: `[reconstruction]` and
+/// `[probe_calibration]` (both optional; unknown fields in them, and unknown tables, are refused,
+/// naming them). The other tables of the project's configuration (`config/default.toml`) are
+/// allowed and left to their owners, which read them strictly.
+#[derive(Debug, Clone, PartialEq, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReconFile {
     pub reconstruction: ReconConfig,
     pub probe_calibration: ProbeCalibration,
+    #[serde(rename = "controller")]
+    _controller: Option<toml::Value>,
+    #[serde(rename = "sim")]
+    _sim: Option<toml::Value>,
+    #[serde(rename = "server")]
+    _server: Option<toml::Value>,
+    #[serde(rename = "hardware")]
+    _hardware: Option<toml::Value>,
 }
 
 impl ReconFile {
@@ -366,5 +376,41 @@ impl Incremental {
         r.compound_s = self.compound_s;
         r.total_s = t0.elapsed().as_secs_f64();
         Ok(r)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_shipped_default_config_holds_the_defaults() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/default.toml"
+        ))
+        .expect("config/default.toml");
+        let f = super::ReconFile::from_toml_str(&text).expect("loads");
+        assert_eq!(f.reconstruction, super::ReconConfig::default());
+        let c = f.probe_calibration;
+        let d = super::ProbeCalibration::default();
+        for (a, b) in [
+            (c.origin_m, d.origin_m),
+            (c.u_axis_m_per_px, d.u_axis_m_per_px),
+            (c.v_axis_m_per_px, d.v_axis_m_per_px),
+        ] {
+            assert!(
+                (0..3).all(|i| (a[i] - b[i]).abs() < 1e-12),
+                "{a:?} vs {b:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_unknown_table_or_field_is_refused_by_name() {
+        let e = super::ReconFile::from_toml_str("[reconstuction]\nvoxel_m = 0.001\n")
+            .expect_err("refused");
+        assert!(e.contains("reconstuction"), "{e}");
+        let e = super::ReconFile::from_toml_str("[reconstruction]\nvoxel = 0.001\n")
+            .expect_err("refused");
+        assert!(e.contains("voxel"), "{e}");
     }
 }

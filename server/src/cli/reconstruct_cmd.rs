@@ -28,16 +28,17 @@ pub struct ReconstructArgs {
 }
 
 /// Reads a reconstruction config file; `None` gives the defaults.
-pub(crate) fn read_config(path: Option<&Path>) -> Result<Option<ReconFile>, CliError> {
+/// `flag` names the option in errors.
+pub(crate) fn read_config(flag: &str, path: Option<&Path>) -> Result<Option<ReconFile>, CliError> {
     let Some(path) = path else {
         return Ok(None);
     };
     let path = crate::cli::resolve_config_path(path);
     let text = std::fs::read_to_string(&path)
-        .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+        .map_err(|e| CliError::Usage(format!("{flag} {}: {e}", path.display())))?;
     ReconFile::from_toml_str(&text)
         .map(Some)
-        .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))
+        .map_err(|e| CliError::Usage(format!("{flag} {}: {e}", path.display())))
 }
 
 /// The measured curves as JSON.
@@ -108,7 +109,7 @@ pub(crate) fn recon_json(r: &Reconstruction) -> Value {
 }
 
 pub fn run(a: ReconstructArgs) -> Result<(), CliError> {
-    let file = read_config(a.config.as_deref())?;
+    let file = read_config("--config", a.config.as_deref())?;
     if !a.frames.exists() {
         return Err(CliError::Usage(format!(
             "--frames: {} does not exist",

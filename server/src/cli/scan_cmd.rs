@@ -48,9 +48,9 @@ pub struct ScanArgs {
     /// reconstruction (volume.mha) and the coronal images (coronal.png, coronal_annotated.png).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// TOML file with `[reconstruction]` and `[probe_calibration]` tables (unknown fields are
-    /// refused).
-    #[arg(long = "recon-config")]
+    /// Configuration file whose `[reconstruction]` and `[probe_calibration]` tables are used
+    /// (unknown fields are refused).
+    #[arg(long = "recon-config", default_value = "config/default.toml")]
     recon_config: Option<PathBuf>,
     /// Robot description.
     #[arg(long, default_value = "config/robots/xarm6.urdf")]
@@ -110,7 +110,8 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
                 .map_err(|e| CliError::Usage(format!("{}: {e}", p.display())))?,
         );
     }
-    let recon_file = super::reconstruct_cmd::read_config(a.recon_config.as_deref())?;
+    let recon_file =
+        super::reconstruct_cmd::read_config("--recon-config", a.recon_config.as_deref())?;
     let (recon_cfg, calib) = match recon_file {
         Some(f) => (f.reconstruction, f.probe_calibration),
         None => (
