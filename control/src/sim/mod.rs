@@ -333,6 +333,11 @@ impl Simulator {
         self.plant.set_hand_wrench(wrench);
     }
 
+    /// Where the hand holds (see [`Plant::set_hand_above_sensor`]).
+    pub fn set_hand_above_sensor(&mut self, above: bool) {
+        self.plant.set_hand_above_sensor(above);
+    }
+
     /// Simulated time, s.
     pub fn time_s(&self) -> f64 {
         self.plant.time_s()

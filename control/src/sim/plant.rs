@@ -247,6 +247,8 @@ pub struct Plant {
     manual_compensation: f64,
     torque_command: Option<[f64; MAX_JOINTS]>,
     hand_wrench: Vector6<f64>,
+    /// The hand holds the arm above the FT300 (its wrench does not pass through the sensor).
+    hand_above_sensor: bool,
     probe_pose: Isometry3<f64>,
     faulted: bool,
     // Workspace, allocated once.
@@ -400,6 +402,7 @@ impl Plant {
             manual_compensation: pc.manual_friction_compensation,
             torque_command: None,
             hand_wrench: Vector6::zeros(),
+            hand_above_sensor: false,
             probe_pose: Isometry3::identity(),
             faulted: false,
             system_base: DMatrix::zeros(n, n),
@@ -500,6 +503,14 @@ impl Plant {
     /// contact, passes through the FT300.
     pub fn set_hand_wrench(&mut self, wrench: Vector6<f64>) {
         self.hand_wrench = wrench;
+    }
+
+    /// Where the hand holds: on the probe (the default; its wrench passes through the FT300 with the
+    /// contact's) or on a handle on the flange, above the sensor, as when demonstrating, so that
+    /// the sensor measures the contact alone. The arm's motion is the same either way (all of it is
+    /// one rigid body); only what the sensor sees differs.
+    pub fn set_hand_above_sensor(&mut self, above: bool) {
+        self.hand_above_sensor = above;
     }
 
     pub fn hand_wrench(&self) -> &Vector6<f64> {
@@ -744,7 +755,11 @@ impl Plant {
         let omega = Vector3::new(vel[3], vel[4], vel[5]);
         let alpha = Vector3::new(acc[3], acc[4], acc[5]);
         let accel = Vector3::new(acc[0], acc[1], acc[2]);
-        let external = self.contact_state.wrench + self.hand_wrench;
+        let external = if self.hand_above_sensor {
+            self.contact_state.wrench
+        } else {
+            self.contact_state.wrench + self.hand_wrench
+        };
         let w = self.tool.sensor_wrench(
             &sensor_pose,
             &omega,
