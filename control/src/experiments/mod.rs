@@ -1,6 +1,7 @@
 //! Whole experiments on the embedded simulator, driven by the real-time loop exactly as a clinical
 //! run would be: they measure what the paper measured.
 pub mod board;
+pub mod demonstrate;
 pub mod scan;
 
 use crate::controller::{Controller, Fault};

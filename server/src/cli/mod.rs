@@ -1,5 +1,6 @@
 //! Command-line subcommands.
 mod bench_cmd;
+mod demonstrate_cmd;
 mod emulate_cmd;
 mod eval_cmd;
 mod learn_cmd;
@@ -32,6 +33,8 @@ enum Command {
     Sim(sim_cmd::SimArgs),
     /// Run an autonomous scan of a phantom on the embedded simulator.
     Scan(scan_cmd::ScanArgs),
+    /// Record expert demonstrations on the simulator (manual mode, a simulated hand).
+    Demonstrate(demonstrate_cmd::DemonstrateArgs),
     /// Learn an impedance profile (GMMs and a gain schedule) from demonstrations.
     Learn(learn_cmd::LearnArgs),
     /// Gaussian mixture regression of a learned profile at given times.
@@ -70,6 +73,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Model(a) => model_cmd::run(a),
         Command::Sim(a) => sim_cmd::run(a),
         Command::Scan(a) => scan_cmd::run(a),
+        Command::Demonstrate(a) => demonstrate_cmd::run(a),
         Command::Learn(a) => learn_cmd::run_learn(a),
         Command::Gmr(a) => learn_cmd::run_gmr(a),
         Command::Reconstruct(a) => reconstruct_cmd::run(a),

@@ -1,0 +1,387 @@
+//! Demonstrations by an expert's hand on the simulator (issue #4, METHOD.md "Impedance from
+//! demonstrations").
+//!
+//! The arm is in manual mode, as an xArm in mode 2: the plant compensates gravity (and part of the
+//! joint friction) and nothing else, so whatever moves the probe is the hand. The simulated expert's
+//! hand holds the probe like a person does — a stiff but compliant grip: a spring-damper in the
+//! plane of the back toward where the expert means the probe to be, a push into the back with the
+//! force the expert means to press with, and a rotational spring-damper toward the orientation the
+//! expert means to hold. What the expert means varies as a person's would, smoothly along the back:
+//! the intended lateral position, tilt and force wander about the spinous-process line (which the
+//! expert sees in the image) with a spread that is wider over the bony thoracic region and tighter
+//! over the thick soft tissue of the lumbar region (both configurable), and the pace is uneven.
+//!
+//! The hand holds the handle on the flange, above the FT300, so the sensor measures the contact.
+//! What is recorded every `sample_period_s`, as a real demonstration would be: the probe pose from
+//! the model's forward kinematics at the measured joints, and the sensed force (the FT300 zeroed in
+//! the air before the demonstration, rotated into the base frame).
+
+use crate::hardware::{Actuation, ArmState, Hardware, WrenchSample};
+use crate::lfd::demo::Demonstration;
+use crate::model::{ModelData, RobotModel};
+use crate::phantom::{Phantom, ProbePlacement};
+use crate::rng::Rng;
+use crate::sim::{SimConfig, Simulator};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector6};
+
+/// The simulated expert and their hand.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandConfig {
+    /// Mean pace up the spine, m/s.
+    pub speed_m_per_s: f64,
+    /// Relative unevenness of the pace, (0, 0.5).
+    pub pace_jitter: f64,
+    /// Length of the stroke from L5 up the spine, m (`0`: to T1).
+    pub length_m: f64,
+    /// Mean pressing force, N (`0`: the phantom's BMI setpoint).
+    pub force_n: f64,
+    /// Spread of the pressing force, N.
+    pub force_spread_n: f64,
+    /// Spread of the intended lateral position about the line over bony and over soft regions, m.
+    pub spread_bony_m: f64,
+    pub spread_soft_m: f64,
+    /// Spread of the intended tilt over bony and soft regions, rad.
+    pub tilt_bony_rad: f64,
+    pub tilt_soft_rad: f64,
+    /// The grip: translational stiffness and damping in the plane of the back, N/m and N·s/m;
+    /// damping along the push, N·s/m; rotational stiffness and damping, N·m/rad and N·m·s/rad.
+    pub grip_stiffness_n_per_m: f64,
+    pub grip_damping_n_s_per_m: f64,
+    pub push_damping_n_s_per_m: f64,
+    pub grip_rot_stiffness_nm_per_rad: f64,
+    pub grip_rot_damping_nm_s_per_rad: f64,
+    /// Recording period, s (the paper: 0.05).
+    pub sample_period_s: f64,
+}
+
+impl Default for HandConfig {
+    fn default() -> Self {
+        Self {
+            speed_m_per_s: 0.01,
+            pace_jitter: 0.15,
+            length_m: 0.0,
+            force_n: 0.0,
+            force_spread_n: 0.8,
+            spread_bony_m: 0.004,
+            spread_soft_m: 0.001,
+            tilt_bony_rad: 0.05,
+            tilt_soft_rad: 0.012,
+            grip_stiffness_n_per_m: 600.0,
+            grip_damping_n_s_per_m: 80.0,
+            push_damping_n_s_per_m: 40.0,
+            grip_rot_stiffness_nm_per_rad: 6.0,
+            grip_rot_damping_nm_s_per_rad: 0.6,
+            sample_period_s: 0.05,
+        }
+    }
+}
+
+impl HandConfig {
+    /// Checks every value; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let range = |f: &str, x: f64, lo: f64, hi: f64| {
+            if x.is_finite() && (lo..=hi).contains(&x) {
+                Ok(())
+            } else {
+                Err(format!("hand.{f}: {x} is outside [{lo}, {hi}]"))
+            }
+        };
+        range("speed_m_per_s", self.speed_m_per_s, 0.001, 0.05)?;
+        range("pace_jitter", self.pace_jitter, 0.0, 0.5)?;
+        range("length_m", self.length_m, 0.0, 1.0)?;
+        range("force_n", self.force_n, 0.0, 20.0)?;
+        range("force_spread_n", self.force_spread_n, 0.0, 5.0)?;
+        range("spread_bony_m", self.spread_bony_m, 0.0, 0.02)?;
+        range("spread_soft_m", self.spread_soft_m, 0.0, 0.02)?;
+        range("tilt_bony_rad", self.tilt_bony_rad, 0.0, 0.3)?;
+        range("tilt_soft_rad", self.tilt_soft_rad, 0.0, 0.3)?;
+        range(
+            "grip_stiffness_n_per_m",
+            self.grip_stiffness_n_per_m,
+            10.0,
+            1e4,
+        )?;
+        range(
+            "grip_damping_n_s_per_m",
+            self.grip_damping_n_s_per_m,
+            1.0,
+            1e3,
+        )?;
+        range(
+            "push_damping_n_s_per_m",
+            self.push_damping_n_s_per_m,
+            0.0,
+            1e3,
+        )?;
+        range(
+            "grip_rot_stiffness_nm_per_rad",
+            self.grip_rot_stiffness_nm_per_rad,
+            0.1,
+            100.0,
+        )?;
+        range(
+            "grip_rot_damping_nm_s_per_rad",
+            self.grip_rot_damping_nm_s_per_rad,
+            0.01,
+            10.0,
+        )?;
+        range("sample_period_s", self.sample_period_s, 0.004, 1.0)
+    }
+}
+
+/// A smooth random function of height along the spine with unit spread: a sum of sinusoids with
+/// wavelengths of 4–15 cm and random phases.
+#[derive(Debug, Clone, Copy)]
+struct Wander {
+    waves: [(f64, f64, f64); 4],
+}
+
+impl Wander {
+    fn new(rng: &mut Rng) -> Self {
+        let mut waves = [(0.0, 0.0, 0.0); 4];
+        for w in &mut waves {
+            let wavelength = 0.04 + 0.11 * rng.uniform();
+            *w = (
+                std::f64::consts::TAU / wavelength,
+                std::f64::consts::TAU * rng.uniform(),
+                0.5 + rng.uniform(),
+            );
+        }
+        // Unit root-mean-square: the sinusoids' mean squares add.
+        let norm = (waves.iter().map(|w| w.2 * w.2 / 2.0).sum::<f64>()).sqrt();
+        for w in &mut waves {
+            w.2 /= norm;
+        }
+        Self { waves }
+    }
+
+    fn at(&self, s: f64) -> f64 {
+        self.waves
+            .iter()
+            .map(|(k, p, a)| a * (k * s + p).sin())
+            .sum()
+    }
+}
+
+/// What the demonstrations did, besides their records.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoSummary {
+    /// Per demonstration: duration, s; samples; the true normal force's mean and spread, N; the
+    /// largest lateral distance of the probe from the true line, m.
+    pub duration_s: f64,
+    pub samples: usize,
+    pub force_mean_n: f64,
+    pub force_std_n: f64,
+    pub lateral_max_m: f64,
+}
+
+const ZERO_S: f64 = 0.3;
+const PRESS_S: f64 = 1.5;
+const DT: f64 = 0.004;
+
+/// Records `count` demonstrations of `hand` on `phantom`, demonstration `i` from seed `seed + i`.
+pub fn run(
+    model: &RobotModel,
+    phantom: &Phantom,
+    sim_cfg: &SimConfig,
+    hand: &HandConfig,
+    count: usize,
+    seed: u64,
+) -> Result<(Vec<Demonstration>, Vec<DemoSummary>), String> {
+    hand.validate()?;
+    if count == 0 {
+        return Err("at least one demonstration".into());
+    }
+    let probe = model
+        .frame_id("probe")
+        .ok_or("the model has no 'probe' frame")?;
+    let sensor = model
+        .frame_id("ft_sensor")
+        .ok_or("the model has no 'ft_sensor' frame")?;
+    let reach = phantom.reach_report(model, probe)?;
+    let spine = phantom.spine_length_m();
+    let length = if hand.length_m > 0.0 {
+        hand.length_m
+    } else {
+        spine
+    };
+    if length > spine + 1e-9 {
+        return Err(format!(
+            "hand.length_m: {length} m is longer than the phantom's {spine} m spine"
+        ));
+    }
+    let force_n = if hand.force_n > 0.0 {
+        hand.force_n
+    } else {
+        crate::guidance::force_for_bmi(phantom.bmi())
+    };
+    let start = phantom.probe_pose(&ProbePlacement {
+        press_m: -0.005,
+        ..Default::default()
+    });
+    let seed_q = reach
+        .q
+        .first()
+        .cloned()
+        .unwrap_or_else(|| vec![0.0; model.nv()]);
+    let q0 = crate::ik::solve(model, probe, &start, &seed_q)
+        .map_err(|e| format!("start pose unreachable: {e}"))?;
+    let frame = *phantom.frame();
+    let nominal: UnitQuaternion<f64> =
+        nalgebra::Rotation3::from_matrix_unchecked(phantom.nominal_rotation()).into();
+    // Bony (thoracic) from about a quarter of the way up: L5–L1 are the lowest five of 17.
+    let bony = |s: f64| {
+        let x = ((s / spine - 5.0 / 17.0) / 0.08 + 0.5).clamp(0.0, 1.0);
+        x * x * (3.0 - 2.0 * x)
+    };
+    let mut demos = Vec::with_capacity(count);
+    let mut summaries = Vec::with_capacity(count);
+    for i in 0..count {
+        let mut rng = Rng::new(seed.wrapping_add(i as u64));
+        let (lat, tilt_x, tilt_y, push, pace) = (
+            Wander::new(&mut rng),
+            Wander::new(&mut rng),
+            Wander::new(&mut rng),
+            Wander::new(&mut rng),
+            Wander::new(&mut rng),
+        );
+        let mut sim = Simulator::new(
+            model,
+            sim_cfg,
+            Box::new(phantom.surface().clone()),
+            &q0,
+            Actuation::Manual,
+            seed.wrapping_add(1000 + i as u64),
+        )
+        .map_err(|e| e.to_string())?;
+        // The expert guides the arm by the handle on the flange, above the sensor, which then
+        // measures the contact alone (holding the probe itself, the sensor would see the hand's
+        // push and the skin's reaction cancel).
+        sim.set_hand_above_sensor(true);
+        let mut state = ArmState::new(model.nv());
+        let mut sample = WrenchSample::default();
+        let mut data = ModelData::new(model);
+        let mut demo = Demonstration::new(format!("demo_{}", i + 1), true);
+        let (mut bias, mut bias_n) = (Vector6::zeros(), 0usize);
+        let mut last: Option<(Vector3<f64>, UnitQuaternion<f64>)> = None;
+        let (mut v, mut w) = (Vector3::zeros(), Vector3::zeros());
+        let mut s_target = 0.0;
+        let mut t_move: Option<f64> = None;
+        let mut next_sample = 0.0;
+        let (mut f_sum, mut f_sq, mut f_n, mut lat_max) = (0.0, 0.0, 0usize, 0.0f64);
+        let limit_s = ZERO_S + PRESS_S + 3.0 * length / hand.speed_m_per_s + 10.0;
+        let mut k = 0u64;
+        loop {
+            let t = k as f64 * DT;
+            k += 1;
+            if t > limit_s {
+                return Err(format!(
+                    "demonstration {} did not reach its length in {limit_s:.0} s",
+                    i + 1
+                ));
+            }
+            if sim.arm().read(t, &mut state).is_fault() {
+                return Err(format!(
+                    "demonstration {}: the arm faulted at {t:.3} s",
+                    i + 1
+                ));
+            }
+            let _ = sim.sensor().read(t, &mut sample);
+            let truth = sim.truth().ok_or("the simulator has no truth")?;
+            let p = truth.probe_pose.translation.vector;
+            let r = truth.probe_pose.rotation;
+            if let Some((p0, r0)) = last {
+                // The hand feels the probe's motion: filtered finite differences.
+                v = 0.8 * v + 0.2 * (p - p0) / DT;
+                w = 0.8 * w + 0.2 * (r * r0.inverse()).scaled_axis() / DT;
+            }
+            last = Some((p, r));
+            if t < ZERO_S {
+                // In the air, still: the sensor is zeroed on this.
+                bias += sample.wrench;
+                bias_n += 1;
+                sim.set_hand_wrench(Vector6::zeros());
+                continue;
+            }
+            let bias_mean = bias / bias_n.max(1) as f64;
+            // Pace: uneven but never backwards.
+            let pressing = t < ZERO_S + PRESS_S;
+            let ramp = ((t - ZERO_S) / PRESS_S).clamp(0.0, 1.0);
+            let ds = if pressing {
+                0.0
+            } else {
+                hand.speed_m_per_s * (1.0 + hand.pace_jitter * pace.at(s_target)).max(0.2)
+            };
+            s_target += ds * DT;
+            if s_target >= length {
+                break;
+            }
+            let b = bony(s_target);
+            let spread = hand.spread_soft_m + (hand.spread_bony_m - hand.spread_soft_m) * b;
+            let tilt = hand.tilt_soft_rad + (hand.tilt_bony_rad - hand.tilt_soft_rad) * b;
+            let line_r = phantom.lateral_offset_m(s_target);
+            let local = frame.to_local(&p);
+            let target = frame.to_world(line_r + spread * lat.at(s_target), s_target, local.z);
+            let n = frame.out;
+            let e = target - p;
+            let e_t = e - n * n.dot(&e);
+            let v_target = frame.up * ds;
+            let dv = v_target - v;
+            let dv_t = dv - n * n.dot(&dv);
+            let force = (force_n + hand.force_spread_n * push.at(s_target)).max(1.0)
+                * (ramp * ramp * (3.0 - 2.0 * ramp));
+            let f = hand.grip_stiffness_n_per_m * e_t + hand.grip_damping_n_s_per_m * dv_t
+                - n * force
+                - n * (hand.push_damping_n_s_per_m * n.dot(&v));
+            let r_target = nominal
+                * UnitQuaternion::from_scaled_axis(Vector3::new(
+                    tilt * tilt_x.at(s_target),
+                    tilt * tilt_y.at(s_target),
+                    0.0,
+                ));
+            let e_r = (r_target * r.inverse()).scaled_axis();
+            let tau =
+                hand.grip_rot_stiffness_nm_per_rad * e_r - hand.grip_rot_damping_nm_s_per_rad * w;
+            sim.set_hand_wrench(Vector6::new(f.x, f.y, f.z, tau.x, tau.y, tau.z));
+            if pressing {
+                continue;
+            }
+            let t0 = *t_move.get_or_insert(t);
+            let tn = truth.contact_normal_force;
+            f_sum += tn;
+            f_sq += tn * tn;
+            f_n += 1;
+            lat_max = lat_max.max((local.x - phantom.lateral_offset_m(local.y)).abs());
+            if t + 1e-9 >= next_sample {
+                next_sample = t + hand.sample_period_s;
+                // As a real demonstration records: forward kinematics at the measured joints,
+                // and the zeroed sensor rotated into the base frame.
+                model.forward_kinematics(&mut data, state.q());
+                let pose = model.frame_pose(&data, probe);
+                let rs: Matrix3<f64> = model
+                    .frame_pose(&data, sensor)
+                    .rotation
+                    .to_rotation_matrix()
+                    .into_inner();
+                let sensed = rs * (sample.wrench - bias_mean).fixed_rows::<3>(0);
+                demo.push(
+                    t - t0,
+                    pose.translation.vector,
+                    pose.rotation.to_rotation_matrix().into_inner(),
+                    Some(sensed),
+                );
+            }
+        }
+        let mean = f_sum / f_n.max(1) as f64;
+        summaries.push(DemoSummary {
+            duration_s: demo.t.last().copied().unwrap_or(0.0),
+            samples: demo.len(),
+            force_mean_n: mean,
+            force_std_n: (f_sq / f_n.max(1) as f64 - mean * mean).max(0.0).sqrt(),
+            lateral_max_m: lat_max,
+        });
+        demos.push(demo);
+    }
+    Ok((demos, summaries))
+}
