@@ -32,7 +32,11 @@ fn check(name: &str) {
         ProbeCalibration::from_geometry(&setup.ultrasound.geometry),
     ));
     let mut out = scan::run(&model(), &phantom, setup).expect("scan runs");
-    assert!(out.completed && out.faults.is_empty(), "{name}: {:?}", out.faults);
+    assert!(
+        out.completed && out.faults.is_empty(),
+        "{name}: {:?}",
+        out.faults
+    );
     assert_eq!(out.frames_dropped, 0, "{name}");
     let recon = out
         .reconstruction
