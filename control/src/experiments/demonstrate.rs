@@ -21,6 +21,7 @@ use crate::lfd::demo::Demonstration;
 use crate::model::{ModelData, RobotModel};
 use crate::phantom::{Phantom, ProbePlacement};
 use crate::rng::Rng;
+use crate::rt::{self, Cycle, Flow, Speed};
 use crate::sim::{SimConfig, Simulator};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector6};
 
@@ -196,9 +197,6 @@ pub fn run(
     let probe = model
         .frame_id("probe")
         .ok_or("the model has no 'probe' frame")?;
-    let sensor = model
-        .frame_id("ft_sensor")
-        .ok_or("the model has no 'ft_sensor' frame")?;
     let reach = phantom.reach_report(model, probe)?;
     let spine = phantom.spine_length_m();
     let length = if hand.length_m > 0.0 {
@@ -259,18 +257,16 @@ pub fn run(
         // measures the contact alone (holding the probe itself, the sensor would see the hand's
         // push and the skin's reaction cancel).
         sim.set_hand_above_sensor(true);
-        let mut state = ArmState::new(model.nv());
-        let mut sample = WrenchSample::default();
-        let mut data = ModelData::new(model);
-        let mut demo = Demonstration::new(format!("demo_{}", i + 1), true);
-        let (mut bias, mut bias_n) = (Vector6::zeros(), 0usize);
+        let limit_s = ZERO_S + PRESS_S + 3.0 * length / hand.speed_m_per_s + 10.0;
+        let mut recorder = Recorder::new(
+            model,
+            hand.sample_period_s,
+            (limit_s / hand.sample_period_s) as usize + 8,
+        )?;
         let mut last: Option<(Vector3<f64>, UnitQuaternion<f64>)> = None;
         let (mut v, mut w) = (Vector3::zeros(), Vector3::zeros());
         let mut s_target = 0.0;
-        let mut t_move: Option<f64> = None;
-        let mut next_sample = 0.0;
         let (mut f_sum, mut f_sq, mut f_n, mut lat_max) = (0.0, 0.0, 0usize, 0.0f64);
-        let limit_s = ZERO_S + PRESS_S + 3.0 * length / hand.speed_m_per_s + 10.0;
         let mut k = 0u64;
         loop {
             let t = k as f64 * DT;
@@ -281,13 +277,14 @@ pub fn run(
                     i + 1
                 ));
             }
-            if sim.arm().read(t, &mut state).is_fault() {
+            let moving = t >= ZERO_S + PRESS_S;
+            if !recorder.step(t, &mut sim, moving) {
                 return Err(format!(
-                    "demonstration {}: the arm faulted at {t:.3} s",
-                    i + 1
+                    "demonstration {}: {}",
+                    i + 1,
+                    recorder.fault.take().unwrap_or_default()
                 ));
             }
-            let _ = sim.sensor().read(t, &mut sample);
             let truth = sim.truth().ok_or("the simulator has no truth")?;
             let p = truth.probe_pose.translation.vector;
             let r = truth.probe_pose.rotation;
@@ -298,13 +295,10 @@ pub fn run(
             }
             last = Some((p, r));
             if t < ZERO_S {
-                // In the air, still: the sensor is zeroed on this.
-                bias += sample.wrench;
-                bias_n += 1;
+                // In the air, still: the recorder zeroes the sensor on this.
                 sim.set_hand_wrench(Vector6::zeros());
                 continue;
             }
-            let bias_mean = bias / bias_n.max(1) as f64;
             // Pace: uneven but never backwards.
             let pressing = t < ZERO_S + PRESS_S;
             let ramp = ((t - ZERO_S) / PRESS_S).clamp(0.0, 1.0);
@@ -347,32 +341,13 @@ pub fn run(
             if pressing {
                 continue;
             }
-            let t0 = *t_move.get_or_insert(t);
             let tn = truth.contact_normal_force;
             f_sum += tn;
             f_sq += tn * tn;
             f_n += 1;
             lat_max = lat_max.max((local.x - phantom.lateral_offset_m(local.y)).abs());
-            if t + 1e-9 >= next_sample {
-                next_sample = t + hand.sample_period_s;
-                // As a real demonstration records: forward kinematics at the measured joints,
-                // and the zeroed sensor rotated into the base frame.
-                model.forward_kinematics(&mut data, state.q());
-                let pose = model.frame_pose(&data, probe);
-                let rs: Matrix3<f64> = model
-                    .frame_pose(&data, sensor)
-                    .rotation
-                    .to_rotation_matrix()
-                    .into_inner();
-                let sensed = rs * (sample.wrench - bias_mean).fixed_rows::<3>(0);
-                demo.push(
-                    t - t0,
-                    pose.translation.vector,
-                    pose.rotation.to_rotation_matrix().into_inner(),
-                    Some(sensed),
-                );
-            }
         }
+        let demo = recorder.into_demonstration(format!("demo_{}", i + 1));
         let mean = f_sum / f_n.max(1) as f64;
         summaries.push(DemoSummary {
             duration_s: demo.t.last().copied().unwrap_or(0.0),
@@ -384,4 +359,166 @@ pub fn run(
         demos.push(demo);
     }
     Ok((demos, summaries))
+}
+
+/// What a demonstration records, from any arm and sensor: the probe pose by forward kinematics at
+/// the measured joints and the sensed force, zeroed on the first [`ZERO_S`] (the probe in the air,
+/// nobody touching it) and rotated into the base frame, every `period` s. Its buffers are reserved
+/// for `capacity` samples, so recording allocates nothing.
+pub struct Recorder {
+    model: RobotModel,
+    probe: crate::model::FrameId,
+    sensor: crate::model::FrameId,
+    data: ModelData,
+    state: ArmState,
+    sample: WrenchSample,
+    bias: Vector6<f64>,
+    bias_n: usize,
+    period: f64,
+    next: f64,
+    t0: Option<f64>,
+    demo: Demonstration,
+    capacity: usize,
+    /// The first failed read of the arm, if any.
+    pub fault: Option<String>,
+}
+
+impl Recorder {
+    pub fn new(model: &RobotModel, period: f64, capacity: usize) -> Result<Self, String> {
+        let frame = |n: &str| {
+            model
+                .frame_id(n)
+                .ok_or_else(|| format!("the model has no '{n}' frame"))
+        };
+        let mut demo = Demonstration::new("demo", true);
+        demo.t.reserve(capacity);
+        demo.position.reserve(capacity);
+        demo.rotation.reserve(capacity);
+        if let Some(f) = demo.force.as_mut() {
+            f.reserve(capacity);
+        }
+        Ok(Self {
+            probe: frame("probe")?,
+            sensor: frame("ft_sensor")?,
+            data: ModelData::new(model),
+            state: ArmState::new(model.nv()),
+            sample: WrenchSample::default(),
+            bias: Vector6::zeros(),
+            bias_n: 0,
+            period,
+            next: 0.0,
+            t0: None,
+            demo,
+            capacity,
+            fault: None,
+            model: model.clone(),
+        })
+    }
+
+    /// Reads the arm and the sensor at loop time `t`; zeroes the sensor while `t < ZERO_S`, and
+    /// records a sample when one is due and `recording` (times from the first recorded sample).
+    /// Returns false once the arm has faulted.
+    fn step(&mut self, t: f64, hw: &mut (impl Hardware + ?Sized), recording: bool) -> bool {
+        let status = hw.arm().read(t, &mut self.state);
+        if status.is_fault() {
+            self.fault
+                .get_or_insert_with(|| format!("the arm's read failed at {t:.3} s: {status:?}"));
+            return false;
+        }
+        let _ = hw.sensor().read(t, &mut self.sample);
+        if t < ZERO_S {
+            self.bias += self.sample.wrench;
+            self.bias_n += 1;
+            return true;
+        }
+        if !recording || t + 1e-9 < self.next || self.demo.len() >= self.capacity {
+            return true;
+        }
+        self.next = t + self.period;
+        let t0 = *self.t0.get_or_insert(t);
+        self.model
+            .forward_kinematics(&mut self.data, self.state.q());
+        let pose = self.model.frame_pose(&self.data, self.probe);
+        let rs: Matrix3<f64> = self
+            .model
+            .frame_pose(&self.data, self.sensor)
+            .rotation
+            .to_rotation_matrix()
+            .into_inner();
+        let bias = self.bias / self.bias_n.max(1) as f64;
+        let sensed = rs * (self.sample.wrench - bias).fixed_rows::<3>(0);
+        self.demo.push(
+            t - t0,
+            pose.translation.vector,
+            pose.rotation.to_rotation_matrix().into_inner(),
+            Some(sensed),
+        );
+        true
+    }
+
+    pub fn into_demonstration(self, name: impl Into<String>) -> Demonstration {
+        let mut d = self.demo;
+        d.name = name.into();
+        d
+    }
+}
+
+struct RecordCycle {
+    recorder: Recorder,
+}
+
+impl<H: Hardware + ?Sized> Cycle<H> for RecordCycle {
+    fn read(&mut self, t: f64, hw: &mut H) {
+        self.recorder.step(t, hw, true);
+    }
+
+    fn update(&mut self, _t: f64) -> Flow {
+        if self.recorder.fault.is_some() {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+
+    fn write(&mut self, _t: f64, _hw: &mut H) {}
+}
+
+/// A demonstration on a real (or emulated) arm through its drivers: the arm is switched to manual
+/// mode (xArm mode 2: gravity compensated, moved by hand) and `duration_s` of the operator's
+/// guiding is recorded on the wall clock. The first 0.3 s zero the sensor: the probe must be in
+/// the air and nobody touching the arm when it starts.
+pub fn record_with_hardware<H: Hardware + 'static>(
+    model: &RobotModel,
+    mut hw: H,
+    duration_s: f64,
+    sample_period_s: f64,
+) -> Result<Demonstration, String> {
+    if !(duration_s > 0.0 && duration_s <= 600.0) {
+        return Err(format!("duration {duration_s} s is outside (0, 600] s"));
+    }
+    if !(0.004..=1.0).contains(&sample_period_s) {
+        return Err(format!(
+            "sample period {sample_period_s} s is outside [0.004, 1] s"
+        ));
+    }
+    hw.arm()
+        .activate(Actuation::Manual)
+        .map_err(|e| format!("cannot switch the arm to manual mode: {e}"))?;
+    let capacity = (duration_s / sample_period_s) as usize + 8;
+    let cycle = RecordCycle {
+        recorder: Recorder::new(model, sample_period_s, capacity)?,
+    };
+    let period = Actuation::Manual.period_s();
+    let ticks = ((ZERO_S + duration_s) / period).ceil() as u64;
+    let handle = rt::spawn(period, Speed::Realtime, ticks, None, hw, cycle)
+        .map_err(|e| format!("cannot start the recording thread: {e}"))?;
+    let (_stats, mut hw, cycle) = handle
+        .join()
+        .map_err(|_| "the recording thread panicked".to_string())?;
+    // Leave the arm holding where the operator left it.
+    let _ = hw.arm().deactivate();
+    if let Some(f) = cycle.recorder.fault {
+        return Err(f);
+    }
+    Ok(cycle.recorder.into_demonstration("demo"))
 }
