@@ -259,24 +259,109 @@ pub fn reconstruct(
     let mut rec = Reconstructor::new(grid, *cfg, *calib, frame_size)?;
     rec.add_frames(&poses, pixels)?;
     let t1 = std::time::Instant::now();
-    let volume = rec.finish();
-    let t2 = std::time::Instant::now();
-    let tips = curvature::detected_tips(
-        &volume.grid,
-        calib,
-        frame_size.0,
-        frames,
-        cfg.detection_threshold,
-    );
-    let coronal = coronal::project(&volume, &tips, cfg);
-    let measurement = measure(&tips, Some(&coronal), cfg);
-    let t3 = std::time::Instant::now();
-    Ok(Reconstruction {
-        volume,
-        coronal,
-        measurement,
-        compound_s: (t1 - t0).as_secs_f64(),
-        finish_s: (t2 - t1).as_secs_f64(),
-        total_s: (t3 - t0).as_secs_f64(),
-    })
+    let mut r = Reconstruction::from_reconstructor(rec, frames, cfg);
+    r.compound_s = (t1 - t0).as_secs_f64();
+    r.total_s = t0.elapsed().as_secs_f64();
+    Ok(r)
+}
+
+impl Reconstruction {
+    /// The end of a reconstruction whose frames have all been added (in one go, or one at a time
+    /// as a scan ran): hole filling, the coronal image and the measurement. `frames` are the added
+    /// frames' poses and detections, in the order they were added. `compound_s` is left at 0 and
+    /// `total_s` covers this step only: the caller knows how long its compounding took.
+    pub fn from_reconstructor(
+        rec: Reconstructor,
+        frames: &[(nalgebra::Isometry3<f64>, crate::detector::Detection)],
+        cfg: &ReconConfig,
+    ) -> Reconstruction {
+        let t0 = std::time::Instant::now();
+        let calib = *rec.calibration();
+        let frame_width = rec.frame_size().0;
+        let volume = rec.finish();
+        let t1 = std::time::Instant::now();
+        let tips = curvature::detected_tips(
+            &volume.grid,
+            &calib,
+            frame_width,
+            frames,
+            cfg.detection_threshold,
+        );
+        let coronal = coronal::project(&volume, &tips, cfg);
+        let measurement = measure(&tips, Some(&coronal), cfg);
+        Reconstruction {
+            volume,
+            coronal,
+            measurement,
+            compound_s: 0.0,
+            finish_s: (t1 - t0).as_secs_f64(),
+            total_s: t0.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// The measured curves in the shape every output uses (`spinesweep scan`/`reconstruct --json`,
+    /// the server's results).
+    pub fn curve_summaries(&self) -> Vec<CurveSummary> {
+        self.measurement
+            .curves
+            .iter()
+            .map(|c| CurveSummary {
+                kind: c.kind.name().to_string(),
+                apex: c.apex.label().to_string(),
+                angle_deg: c.angle_deg,
+                side: c.side.name().to_string(),
+                lower_end: CurveEnd {
+                    level: c.lower_level.label().to_string(),
+                    s_mm: c.lower.0 * 1e3,
+                    tilt_deg: c.lower.2,
+                },
+                upper_end: CurveEnd {
+                    level: c.upper_level.label().to_string(),
+                    s_mm: c.upper.0 * 1e3,
+                    tilt_deg: c.upper.2,
+                },
+            })
+            .collect()
+    }
+
+    /// Writes `coronal.png`, `coronal_annotated.png` and `volume.mha` into `dir` (created if
+    /// missing); the error names the file.
+    pub fn write_outputs(&self, dir: &std::path::Path) -> Result<(), String> {
+        std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+        self.coronal
+            .write_png(&dir.join(CORONAL_PNG))
+            .map_err(|e| format!("writing {CORONAL_PNG}: {e}"))?;
+        self.coronal
+            .write_annotated_png(&dir.join(CORONAL_ANNOTATED_PNG), &self.measurement)
+            .map_err(|e| format!("writing {CORONAL_ANNOTATED_PNG}: {e}"))?;
+        self.volume
+            .write_mha(&dir.join(VOLUME_MHA))
+            .map_err(|e| format!("writing {VOLUME_MHA}: {e}"))?;
+        Ok(())
+    }
+}
+
+/// File names [`Reconstruction::write_outputs`] uses.
+pub const CORONAL_PNG: &str = "coronal.png";
+pub const CORONAL_ANNOTATED_PNG: &str = "coronal_annotated.png";
+pub const VOLUME_MHA: &str = "volume.mha";
+
+/// One measured curve: `{kind, apex, angle_deg, side}` as the phantom's ground truth states it,
+/// with its end vertebrae (level, height along the sweep, tilt).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CurveSummary {
+    pub kind: String,
+    pub apex: String,
+    pub angle_deg: f64,
+    pub side: String,
+    pub lower_end: CurveEnd,
+    pub upper_end: CurveEnd,
+}
+
+/// An end vertebra of a curve.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CurveEnd {
+    pub level: String,
+    pub s_mm: f64,
+    pub tilt_deg: f64,
 }

@@ -167,6 +167,16 @@ impl Reconstructor {
         &self.grid
     }
 
+    /// The probe calibration frames are placed with.
+    pub fn calibration(&self) -> &ProbeCalibration {
+        &self.calib
+    }
+
+    /// The frames' size, `(width, height)`.
+    pub fn frame_size(&self) -> (usize, usize) {
+        self.frame_size
+    }
+
     /// Frames added so far.
     pub fn frames(&self) -> usize {
         self.frames

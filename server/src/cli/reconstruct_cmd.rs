@@ -1,7 +1,6 @@
 //! `spinesweep reconstruct`: 3D reconstruction, coronal image and curve angles from recorded frames
 //! (`scan --out DIR` writes them under `DIR/frames/`).
 use super::{print_json, CliError};
-use anyhow::Context;
 use control::phantom::Phantom;
 use control::recon::{self, ReconConfig, ReconFile, Reconstruction};
 use serde_json::{json, Value};
@@ -40,21 +39,11 @@ pub(crate) fn read_config(path: Option<&Path>) -> Result<Option<ReconFile>, CliE
         .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))
 }
 
-/// The measured curves as JSON.
+/// The measured curves as JSON (the shape the server's results use too).
 pub(crate) fn curves_json(r: &Reconstruction) -> Vec<Value> {
-    r.measurement
-        .curves
+    r.curve_summaries()
         .iter()
-        .map(|c| {
-            json!({
-                "kind": c.kind.name(),
-                "apex": c.apex.label(),
-                "angle_deg": c.angle_deg,
-                "side": c.side.name(),
-                "lower_end": {"level": c.lower_level.label(), "s_mm": c.lower.0 * 1e3, "tilt_deg": c.lower.2},
-                "upper_end": {"level": c.upper_level.label(), "s_mm": c.upper.0 * 1e3, "tilt_deg": c.upper.2},
-            })
-        })
+        .map(|c| serde_json::to_value(c).unwrap_or(Value::Null))
         .collect()
 }
 
@@ -77,19 +66,7 @@ pub(crate) fn truth_json(p: &Phantom) -> Vec<Value> {
 
 /// Writes coronal.png, coronal_annotated.png and volume.mha into `dir`.
 pub(crate) fn write_recon_outputs(dir: &Path, r: &Reconstruction) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    r.coronal
-        .write_png(&dir.join("coronal.png"))
-        .map_err(anyhow::Error::msg)
-        .context("writing coronal.png")?;
-    r.coronal
-        .write_annotated_png(&dir.join("coronal_annotated.png"), &r.measurement)
-        .map_err(anyhow::Error::msg)
-        .context("writing coronal_annotated.png")?;
-    r.volume
-        .write_mha(&dir.join("volume.mha"))
-        .context("writing volume.mha")?;
-    Ok(())
+    r.write_outputs(dir).map_err(anyhow::Error::msg)
 }
 
 /// Figures of a reconstruction shared by `scan` and `reconstruct`.
