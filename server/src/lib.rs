@@ -8,9 +8,11 @@ pub mod audit;
 pub mod auth;
 pub mod config;
 pub mod db;
+pub mod dicom;
 pub mod error;
 pub mod live;
 pub mod openapi;
+pub mod results;
 pub mod robot;
 
 use axum::routing::get;
@@ -32,6 +34,8 @@ pub struct AppState {
     /// Held while a scan is started or aborted and while an end reported by the control thread is
     /// recorded, so that the two never interleave.
     pub scan_control: Arc<tokio::sync::Mutex<()>>,
+    /// The scans' reconstruction (disabled unless `serve` starts it).
+    pub results: results::Results,
 }
 
 impl AppState {
@@ -43,6 +47,7 @@ impl AppState {
             live: live::LiveHub::new(256),
             setup_token_hash: Arc::new(Mutex::new(None)),
             scan_control: Arc::new(tokio::sync::Mutex::new(())),
+            results: results::Results::disabled(),
         }
     }
 

@@ -153,6 +153,7 @@ async fn pump(state: AppState) {
     loop {
         tick.tick().await;
         while let Some(s) = cursor.next() {
+            state.results.on_sample(&s);
             if s.t < last_emit_t {
                 last_emit_t = f64::NEG_INFINITY; // a new clock (a restarted simulation)
             }
@@ -171,13 +172,21 @@ async fn pump(state: AppState) {
             }
         }
         let mut ends = Vec::new();
-        // Frames are PNG-encoded as they are taken: off the async workers.
+        // Frames are PNG-encoded as they are taken, and handed to the reconstruction (which may
+        // block while it catches up): off the async workers.
         let robot = state.robot.clone();
+        let results = state.results.clone();
         let events = tokio::task::spawn_blocking(move || {
             let mut v = Vec::new();
             while v.len() < 64 {
                 match robot.next_event() {
-                    Some(e) => v.push(e),
+                    Some(mut e) => {
+                        match &mut e {
+                            RobotEvent::Frame(f) => results.on_frame(f),
+                            RobotEvent::Ended(end) => results.on_end(end),
+                        }
+                        v.push(e)
+                    }
                     None => break,
                 }
             }

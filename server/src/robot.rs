@@ -97,6 +97,13 @@ pub struct LiveFrame {
     pub offset_m: Option<f64>,
     pub confident: bool,
     pub png: Vec<u8>,
+    /// The detector's finding, in pixels (for the reconstruction's spinous-process line).
+    pub detection: control::detector::Detection,
+    /// The raw 8-bit image, row-major `width × height`, for the reconstruction (which takes it;
+    /// empty afterwards).
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<u8>,
 }
 
 /// What the control thread reports besides telemetry.
@@ -327,6 +334,10 @@ pub mod service {
                         offset_m: f.offset_m.is_finite().then_some(f.offset_m),
                         confident: f.confident,
                         png,
+                        detection: f.detection,
+                        width: f.frame.width,
+                        height: f.frame.height,
+                        pixels: f.frame.pixels.clone(),
                     };
                     self.recycle(f.frame);
                     Some(RobotEvent::Frame(ev))

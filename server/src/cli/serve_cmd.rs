@@ -62,7 +62,13 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf) -> anyhow::Result<()> {
         );
     }
     let robot = super::serve_robot::start(&cfg, &config_path).map_err(anyhow::Error::msg)?;
-    let state = AppState::new(pool, cfg.clone(), robot);
+    let mut state = AppState::new(pool.clone(), cfg.clone(), robot);
+    let config_text = std::fs::read_to_string(&config_path)
+        .with_context(|| format!("reading {}", config_path.display()))?;
+    state.results = spinesweep_server::results::Results::start(&cfg, &config_text, pool)
+        .await
+        .map_err(anyhow::Error::msg)
+        .context("starting the reconstruction")?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind)
         .await
         .with_context(|| format!("binding {}", cfg.bind))?;
