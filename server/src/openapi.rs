@@ -1,5 +1,5 @@
 //! The OpenAPI 3.1 description, generated from the handlers' annotations.
-use crate::api::{admin, patients, scans, session};
+use crate::api::{admin, patients, results, scans, session};
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
@@ -15,6 +15,8 @@ use utoipa::{Modify, OpenApi};
         patients::policy,
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
         scans::telemetry_csv, scans::frames, scans::frame_png,
+        results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
+        results::coronal_dcm,
         crate::live::scan_live, crate::live::robot_live,
     ),
     components(schemas(crate::error::ErrorBody, crate::robot::LiveSample)),
