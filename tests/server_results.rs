@@ -380,3 +380,153 @@ async fn a_scan_gets_its_results_and_its_coronal_image_exports_as_dicom_read_bac
         .collect();
     assert!(exports.len() >= 5 && exports.contains(&"cli"), "{audit}");
 }
+
+async fn results_of(addr: &str, cookie: &str, id: i64) -> Value {
+    let (s, r) = json_call(
+        addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/results"),
+        Some(cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{r}");
+    r
+}
+
+/// Polls the results until `done` says so (at most `secs`).
+async fn wait_results(
+    addr: &str,
+    cookie: &str,
+    id: i64,
+    secs: u64,
+    done: impl Fn(&Value) -> bool,
+) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        let r = results_of(addr, cookie, id).await;
+        if done(&r) {
+            return r;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "results still {r} after {secs} s"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn reconstructing(r: &Value) -> bool {
+    r["status"] == "pending" && r["reason"] == "the sweep is being reconstructed"
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_aborted_scan_and_one_cut_short_by_a_server_kill_get_no_results_and_say_why() {
+    let dir = tempdir("e2e-results-fail");
+    let config = write_config(&dir, "max");
+    let mut server = start(&config);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+
+    // Aborted during the sweep: failed, with the reason; the files are a 409 saying so.
+    let id = new_scan_of(&addr, &cookie, None).await;
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    wait_results(&addr, &cookie, id, 120, reconstructing).await;
+    let (s, a) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/abort"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{a}");
+    let r = wait_results(&addr, &cookie, id, 60, |r| r["status"] != "pending").await;
+    assert_eq!(r["status"], "failed", "{r}");
+    let reason = r["reason"].as_str().expect("reason");
+    assert!(
+        reason.contains("aborted") && reason.contains("complete sweeps only"),
+        "{r}"
+    );
+    assert!(r["curves"].is_null(), "{r}");
+    let (s, e) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/coronal.dcm"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "{e}");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .expect("message")
+            .contains("has no results"),
+        "{e}"
+    );
+
+    // Killed while reconstructing: failed at the next start, saying the server stopped.
+    let (s, scan) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/scans",
+        Some(&cookie),
+        Some(json!({"patient_id": 1, "speed_mm_s": 10.0})),
+    )
+    .await;
+    assert_eq!(s, 201, "{scan}");
+    let id2 = scan["id"].as_i64().expect("id");
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id2}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    wait_results(&addr, &cookie, id2, 120, reconstructing).await;
+    server.child.kill().expect("kill");
+    server.child.wait().expect("wait");
+    drop(server);
+    let server = start(&config);
+    let addr = server.addr.clone();
+    let (s, headers, _) = http(
+        &addr,
+        "POST",
+        "/api/v1/session",
+        None,
+        Some(json!({"name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(s, 200);
+    let cookie = headers
+        .iter()
+        .find(|(k, _)| k == "set-cookie")
+        .and_then(|(_, v)| v.split(';').next())
+        .expect("cookie")
+        .to_string();
+    let r = results_of(&addr, &cookie, id2).await;
+    assert_eq!(r["status"], "failed", "{r}");
+    assert!(
+        r["reason"]
+            .as_str()
+            .expect("reason")
+            .contains("server stopped"),
+        "{r}"
+    );
+    let r = results_of(&addr, &cookie, id).await;
+    assert_eq!(
+        r["status"], "failed",
+        "the aborted scan's record is kept: {r}"
+    );
+}

@@ -591,7 +591,28 @@ async fn store(db: &SqlitePool, scan_id: i64, f: &Finished) -> Result<(), sqlx::
 
 #[cfg(test)]
 mod tests {
-    use super::Timeline;
+    use super::{recon_settings, Timeline};
+
+    #[test]
+    fn the_reconstruction_tables_are_optional_and_strict() {
+        let (cfg, calib) = recon_settings("[server]\nbind = \"127.0.0.1:0\"\n").expect("defaults");
+        assert_eq!(
+            cfg.detection_threshold,
+            control::detector::DetectorConfig::default().threshold
+        );
+        assert_eq!(
+            calib,
+            control::recon::ProbeCalibration::from_geometry(
+                &control::ultrasound::UltrasoundConfig::default().geometry
+            )
+        );
+        let (cfg, _) = recon_settings("[reconstruction]\nvoxel_m = 0.001\n").expect("voxel");
+        assert_eq!(cfg.voxel_m, 0.001);
+        let e = recon_settings("[reconstruction]\nvoxel_mm = 1.0\n").expect_err("unknown field");
+        assert!(e.contains("voxel_mm"), "{e}");
+        let e = recon_settings("[reconstruction]\nvoxel_m = 1.0\n").expect_err("out of range");
+        assert!(e.contains("reconstruction.voxel_m"), "{e}");
+    }
 
     #[test]
     fn a_frame_counts_when_the_sample_before_it_says_sweep() {
