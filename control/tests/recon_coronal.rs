@@ -220,7 +220,7 @@ fn a_straight_line_gives_no_curve() {
 }
 
 #[test]
-fn compounding_a_whole_set_on_two_threads_equals_adding_frames_one_by_one() {
+fn compounding_a_whole_set_and_filling_holes_on_two_threads_equals_one_by_one_on_one() {
     let (frames, pixels, _) = scan(c);
     let calib = calibration();
     let poses: Vec<_> = frames.iter().map(|f| f.0).collect();
@@ -231,7 +231,9 @@ fn compounding_a_whole_set_on_two_threads_equals_adding_frames_one_by_one() {
         };
         let grid = recon::Grid::enclosing(&poses, &calib, (W, H), cfg.voxel_m, cfg.margin_m)
             .expect("grid");
-        let mut one = recon::Reconstructor::new(grid, cfg, calib, (W, H)).expect("recon");
+        let mut one = recon::Reconstructor::new(grid, cfg, calib, (W, H))
+            .expect("recon")
+            .single_threaded();
         for (k, p) in poses.iter().enumerate() {
             one.add_frame(p, &pixels[k * W * H..(k + 1) * W * H])
                 .expect("frame");

@@ -282,8 +282,8 @@ impl Reconstructor {
         Ok(())
     }
 
-    /// [`Reconstructor::add_frames`] on one thread only (the default uses two when the machine
-    /// has them).
+    /// [`Reconstructor::add_frames`] and the hole filling of [`Reconstructor::finish`] on one
+    /// thread only (the default uses two when the machine has them).
     pub fn single_threaded(mut self) -> Self {
         self.threads = 1;
         self
@@ -314,6 +314,7 @@ impl Reconstructor {
                 &mut filled,
                 self.cfg.hole_kernel_voxels,
                 self.cfg.hole_min_ratio,
+                self.threads,
             );
         }
         Volume {
@@ -437,7 +438,14 @@ fn compound(
 
 /// Fills each empty voxel whose `k³` neighbourhood has at least `ratio · (k³ − 1)` filled voxels
 /// with their mean (read from the compounded volume, not from voxels filled in the same pass).
-fn fill_holes(grid: &Grid, data: &mut [u8], filled: &mut [bool], k: usize, ratio: f64) -> usize {
+fn fill_holes(
+    grid: &Grid,
+    data: &mut [u8],
+    filled: &mut [bool],
+    k: usize,
+    ratio: f64,
+    threads: usize,
+) -> usize {
     let [nx, ny, nz] = grid.dims;
     let r = (k / 2) as isize;
     let need = (ratio * ((k * k * k - 1) as f64)).ceil().max(1.0) as u32;
@@ -451,38 +459,16 @@ fn fill_holes(grid: &Grid, data: &mut [u8], filled: &mut [bool], k: usize, ratio
             *sp = (first, last);
         }
     }
-    let mut fills: Vec<(usize, u8)> = Vec::new();
-    for z in 0..nz {
-        for y in 0..ny {
-            // The union of the neighbouring rows' spans, widened by the kernel.
-            let (mut lo, mut hi) = (usize::MAX, 0usize);
-            for dz in -r..=r {
-                let zz = z as isize + dz;
-                if zz < 0 || zz >= nz as isize {
-                    continue;
-                }
-                for dy in -r..=r {
-                    let yy = y as isize + dy;
-                    if yy < 0 || yy >= ny as isize {
-                        continue;
-                    }
-                    let (a, b) = span[zz as usize * ny + yy as usize];
-                    if a != usize::MAX {
-                        lo = lo.min(a);
-                        hi = hi.max(b);
-                    }
-                }
-            }
-            if lo == usize::MAX {
-                continue;
-            }
-            let (lo, hi) = (lo.saturating_sub(r as usize), (hi + r as usize).min(nx - 1));
-            let base = (z * ny + y) * nx;
-            for x in lo..=hi {
-                if filled[base + x] {
-                    continue;
-                }
-                let (mut n, mut sum) = (0u32, 0u32);
+    // Every hole is decided on the volume as compounded (fills are applied at the end), so the
+    // planes can be split between threads with the same result.
+    let (data_r, filled_r, span_r) = (&*data, &*filled, &span);
+    let holes_in = |z_lo: usize, z_hi: usize| -> Vec<(usize, u8)> {
+        let (data, filled, span) = (data_r, filled_r, span_r);
+        let mut fills: Vec<(usize, u8)> = Vec::new();
+        for z in z_lo..z_hi {
+            for y in 0..ny {
+                // The union of the neighbouring rows' spans, widened by the kernel.
+                let (mut lo, mut hi) = (usize::MAX, 0usize);
                 for dz in -r..=r {
                     let zz = z as isize + dz;
                     if zz < 0 || zz >= nz as isize {
@@ -493,23 +479,67 @@ fn fill_holes(grid: &Grid, data: &mut [u8], filled: &mut [bool], k: usize, ratio
                         if yy < 0 || yy >= ny as isize {
                             continue;
                         }
-                        let b = (zz as usize * ny + yy as usize) * nx;
-                        let x0 = (x as isize - r).max(0) as usize;
-                        let x1 = (x as isize + r).min(nx as isize - 1) as usize;
-                        for xx in x0..=x1 {
-                            if filled[b + xx] {
-                                n += 1;
-                                sum += data[b + xx] as u32;
-                            }
+                        let (a, b) = span[zz as usize * ny + yy as usize];
+                        if a != usize::MAX {
+                            lo = lo.min(a);
+                            hi = hi.max(b);
                         }
                     }
                 }
-                if n >= need {
-                    fills.push((base + x, ((sum + n / 2) / n) as u8));
+                if lo == usize::MAX {
+                    continue;
+                }
+                let (lo, hi) = (lo.saturating_sub(r as usize), (hi + r as usize).min(nx - 1));
+                let base = (z * ny + y) * nx;
+                for x in lo..=hi {
+                    if filled[base + x] {
+                        continue;
+                    }
+                    let (mut n, mut sum) = (0u32, 0u32);
+                    for dz in -r..=r {
+                        let zz = z as isize + dz;
+                        if zz < 0 || zz >= nz as isize {
+                            continue;
+                        }
+                        for dy in -r..=r {
+                            let yy = y as isize + dy;
+                            if yy < 0 || yy >= ny as isize {
+                                continue;
+                            }
+                            let b = (zz as usize * ny + yy as usize) * nx;
+                            let x0 = (x as isize - r).max(0) as usize;
+                            let x1 = (x as isize + r).min(nx as isize - 1) as usize;
+                            for xx in x0..=x1 {
+                                if filled[b + xx] {
+                                    n += 1;
+                                    sum += data[b + xx] as u32;
+                                }
+                            }
+                        }
+                    }
+                    if n >= need {
+                        fills.push((base + x, ((sum + n / 2) / n) as u8));
+                    }
                 }
             }
         }
-    }
+        fills
+    };
+    let fills = if threads > 1 && nz >= 2 {
+        let mid = nz / 2;
+        std::thread::scope(|sc| {
+            let upper = sc.spawn(|| holes_in(mid, nz));
+            let mut lower = holes_in(0, mid);
+            lower.extend(
+                upper
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e)),
+            );
+            lower
+        })
+    } else {
+        holes_in(0, nz)
+    };
     for &(idx, v) in &fills {
         data[idx] = v;
         filled[idx] = true;
