@@ -11,6 +11,7 @@
 //! frame in the next tick's read, so a frame at `t` is a sweep frame exactly when the last sample
 //! before `t` says `sweep`, i.e. when `t_sweep_first < t ≤ t_after_sweep` (the first sample of the
 //! sweep and the first one after it). A frame whose time the telemetry has not reached yet waits.
+//! A frame that says it itself ([`LiveFrame::sweep`]) is taken at its word.
 //!
 //! # The grid
 //! The volume grows while the scan runs, so its grid is fixed before the first frame: it encloses
@@ -108,6 +109,7 @@ struct FrameIn {
     detection: Detection,
     size: (usize, usize),
     pixels: Vec<u8>,
+    sweep: Option<bool>,
 }
 
 impl Results {
@@ -196,6 +198,7 @@ impl Results {
             detection: f.detection,
             size: (f.width, f.height),
             pixels: std::mem::take(&mut f.pixels),
+            sweep: f.sweep,
         };
         let _ = inner.tx.send(Msg::Frame(Box::new(msg)));
     }
@@ -400,7 +403,7 @@ impl Worker {
             return;
         };
         while let Some(f) = s.pending.front() {
-            let sweep = match tl.is_sweep(f.t) {
+            let sweep = match f.sweep.or_else(|| tl.is_sweep(f.t)) {
                 Some(v) => v,
                 None if closing => false,
                 None => break,

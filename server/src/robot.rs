@@ -104,6 +104,9 @@ pub struct LiveFrame {
     pub width: usize,
     pub height: usize,
     pub pixels: Vec<u8>,
+    /// Whether the frame was taken during the sweep, when the control thread says so (`None`: the
+    /// results tell it from the telemetry, see [`crate::results`]).
+    pub sweep: Option<bool>,
 }
 
 /// What the control thread reports besides telemetry.
@@ -338,6 +341,7 @@ pub mod service {
                         width: f.frame.width,
                         height: f.frame.height,
                         pixels: f.frame.pixels.clone(),
+                        sweep: None,
                     };
                     self.recycle(f.frame);
                     Some(RobotEvent::Frame(ev))
