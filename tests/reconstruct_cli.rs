@@ -106,7 +106,20 @@ fn scan_out_writes_the_images_volume_and_frames_and_reconstruct_redoes_them() {
         .collect();
     assert_eq!(voxels.len(), 3);
     assert!(voxels.iter().all(|&n| n > 10), "{voxels:?}");
-    assert_eq!(rv["voxels"], v["reconstruction"]["voxels"]);
+    // The scan compounds into a grid planned before it (nominal orientation, trimmed to the
+    // frames); offline, the grid follows the frames' mean orientation: nearly the same size.
+    let scan_voxels: Vec<u64> = v["reconstruction"]["voxels"]
+        .as_array()
+        .expect("scan voxels")
+        .iter()
+        .map(|x| x.as_u64().expect("voxel count"))
+        .collect();
+    for (a, b) in voxels.iter().zip(&scan_voxels) {
+        assert!(
+            a.abs_diff(*b) * 10 <= *b,
+            "offline {voxels:?} vs during the scan {scan_voxels:?}"
+        );
+    }
     assert!(rv["seconds"].as_f64().is_some_and(|s| s > 0.0), "{rv}");
     assert_eq!(rv["frames"].as_u64(), Some(frames));
     assert!(re_out.join("coronal_annotated.png").exists());
