@@ -41,6 +41,11 @@ pub struct ServerConfig {
     pub live_rate_hz: f64,
     /// Ultrasound frames sent on the live streams, per second.
     pub live_frames_per_s: f64,
+    /// `human` or `json` (one object per line); `SPINESWEEP_LOG_FORMAT` overrides it.
+    pub log_format: String,
+    /// Serve `/metrics` without authentication (for a scraper on a closed internal network; the
+    /// metrics hold no patient data). By default it needs a session or an API key.
+    pub metrics_public: bool,
     pub force_policy: ForcePolicy,
 }
 
@@ -60,6 +65,8 @@ impl Default for ServerConfig {
             command_timeout_ms: 2000,
             live_rate_hz: 50.0,
             live_frames_per_s: 10.0,
+            log_format: "human".into(),
+            metrics_public: false,
             force_policy: ForcePolicy::default(),
         }
     }
@@ -198,6 +205,14 @@ impl ServerConfig {
         })
     }
 
+    /// The control loop's period for the configured actuation, s.
+    pub fn control_period_s(&self) -> f64 {
+        match self.actuation.as_str() {
+            "torque" => control::hardware::Actuation::Torque.period_s(),
+            _ => control::hardware::Actuation::Servo.period_s(),
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.bind.parse::<std::net::SocketAddr>().is_err() && !self.bind.contains(':') {
             return Err(invalid("bind", "expected host:port"));
@@ -219,6 +234,9 @@ impl ServerConfig {
         }
         if !(self.live_frames_per_s > 0.0 && self.live_frames_per_s <= 100.0) {
             return Err(invalid("live_frames_per_s", "must be in (0, 100]"));
+        }
+        if crate::logging::LogFormat::parse(&self.log_format).is_none() {
+            return Err(invalid("log_format", "human or json"));
         }
         if self.command_timeout_ms == 0 {
             return Err(invalid("command_timeout_ms", "must be positive"));

@@ -10,7 +10,10 @@ pub mod config;
 pub mod db;
 pub mod error;
 pub mod live;
+pub mod logging;
+pub mod metrics;
 pub mod openapi;
+pub mod recording;
 pub mod robot;
 
 use axum::routing::get;
@@ -27,6 +30,7 @@ pub struct AppState {
     pub cfg: Arc<ServerConfig>,
     pub robot: Arc<dyn Robot>,
     pub live: live::LiveHub,
+    pub metrics: Arc<metrics::Metrics>,
     /// SHA-256 of the one-time setup token, while no account exists.
     setup_token_hash: Arc<Mutex<Option<String>>>,
     /// Held while a scan is started or aborted and while an end reported by the control thread is
@@ -37,6 +41,7 @@ pub struct AppState {
 impl AppState {
     pub fn new(db: SqlitePool, cfg: ServerConfig, robot: Arc<dyn Robot>) -> Self {
         AppState {
+            metrics: Arc::new(metrics::Metrics::new(cfg.control_period_s())),
             db,
             cfg: Arc::new(cfg),
             robot,
@@ -85,18 +90,23 @@ impl AppState {
     }
 }
 
-/// The whole HTTP surface: `/healthz`, `/api/openapi.json`, `/api/v1/...` and the console's static
-/// files at `/`.
+/// The whole HTTP surface: `/healthz`, `/metrics`, `/api/openapi.json`, `/api/v1/...` and the
+/// console's static files at `/`; every request timed by route ([`metrics::track_http`]) and
+/// logged with its request id ([`logging::layer`]).
 pub fn app(state: AppState) -> Router {
     let web = tower_http::services::ServeDir::new(&state.cfg.web_dir)
         .append_index_html_on_directories(true);
-    Router::new()
+    let routes = Router::new()
         .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics::metrics))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .nest("/api/v1", api::router())
         .fallback_service(web)
-        .layer(tower_http::trace::TraceLayer::new_for_http())
-        .with_state(state)
+        .layer(axum::middleware::from_fn_with_state(
+            state.metrics.clone(),
+            metrics::track_http,
+        ));
+    logging::layer(routes).with_state(state)
 }
 
 /// Liveness: the process answers and the database responds.

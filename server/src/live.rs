@@ -9,6 +9,7 @@ use crate::api::Path;
 use crate::audit::{self, Actor};
 use crate::auth::Caller;
 use crate::error::ApiResult;
+use crate::recording::{Record, Recorder};
 use crate::robot::{LiveFrame, LiveSample, RobotEvent, ScanEnded};
 use crate::AppState;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
@@ -142,6 +143,7 @@ pub fn spawn_pump(state: AppState) -> tokio::task::JoinHandle<()> {
 
 async fn pump(state: AppState) {
     let mut cursor = state.robot.subscribe();
+    let recorder = start_recorder(&state);
     let period_s = 1.0 / state.cfg.live_rate_hz;
     let frame_period_s = 1.0 / state.cfg.live_frames_per_s;
     let mut last_emit_t = f64::NEG_INFINITY;
@@ -152,7 +154,14 @@ async fn pump(state: AppState) {
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
         tick.tick().await;
+        // Every tick's sample goes to the metrics and the MCAP recorder, before the live rate's
+        // decimation.
+        let mut recorded = Vec::new();
         while let Some(s) = cursor.next() {
+            state.metrics.observe_sample(&s);
+            if recorder.is_some() {
+                recorded.push(s.clone());
+            }
             if s.t < last_emit_t {
                 last_emit_t = f64::NEG_INFINITY; // a new clock (a restarted simulation)
             }
@@ -169,6 +178,9 @@ async fn pump(state: AppState) {
             if s.scan_id.is_some() {
                 rows.push(s);
             }
+        }
+        if let (Some(r), false) = (&recorder, recorded.is_empty()) {
+            r.send(Record::Samples(recorded)).await;
         }
         let mut ends = Vec::new();
         // Frames are PNG-encoded as they are taken: off the async workers.
@@ -188,6 +200,9 @@ async fn pump(state: AppState) {
         for ev in events {
             match ev {
                 RobotEvent::Frame(f) => {
+                    if let Some(r) = &recorder {
+                        r.send(Record::Frame(f.clone())).await;
+                    }
                     let broadcast =
                         f.t - last_frame_t + 1e-9 >= frame_period_s || f.t < last_frame_t;
                     if broadcast {
@@ -210,9 +225,28 @@ async fn pump(state: AppState) {
             last_flush = Instant::now();
         }
         for e in ends {
+            if let Some(r) = &recorder {
+                r.send(Record::Ended(e.clone())).await;
+            }
             if let Err(err) = record_end(&state, e).await {
                 tracing::error!(error = %err, "recording a scan's end");
             }
+        }
+    }
+}
+
+/// The MCAP writer of every scan (`None` if its thread cannot start: logged, scans still run).
+fn start_recorder(state: &AppState) -> Option<Recorder> {
+    match Recorder::start(
+        state.cfg.data_dir.clone(),
+        state.cfg.control_period_s(),
+        state.cfg.speed == "max",
+        state.metrics.recording_dropped.clone(),
+    ) {
+        Ok(r) => Some(r),
+        Err(e) => {
+            tracing::error!(error = %e, "cannot start the MCAP recorder: scans are not recorded");
+            None
         }
     }
 }

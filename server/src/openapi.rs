@@ -16,6 +16,7 @@ use utoipa::{Modify, OpenApi};
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
         scans::telemetry_csv, scans::frames, scans::frame_png,
         crate::live::scan_live, crate::live::robot_live,
+        crate::api::recordings::recording_mcap, crate::metrics::metrics,
     ),
     components(schemas(crate::error::ErrorBody, crate::robot::LiveSample)),
     modifiers(&Security),

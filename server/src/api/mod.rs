@@ -1,6 +1,7 @@
 //! REST under `/api/v1`: one module per resource, each with its own router.
 pub mod admin;
 pub mod patients;
+pub mod recordings;
 pub mod scans;
 pub mod session;
 
@@ -16,6 +17,7 @@ pub fn router() -> Router<AppState> {
         .merge(admin::router())
         .merge(patients::router())
         .merge(scans::router())
+        .merge(recordings::router())
         .merge(crate::live::router())
         .fallback(|| async { ApiError::NotFound("route") })
 }

@@ -2,6 +2,7 @@
 mod bench_cmd;
 mod emulate_cmd;
 mod eval_cmd;
+mod export_cmd;
 mod learn_cmd;
 mod model_cmd;
 mod reconstruct_cmd;
@@ -50,6 +51,8 @@ enum Command {
     Apikey(user_cmd::ApiKeyArgs),
     /// Speed of the server during a scan: control tick with and without WebSocket clients, REST latency.
     Bench(bench_cmd::BenchArgs),
+    /// A scan's records in the formats other tools open (`export mcap --scan ID --out FILE`).
+    Export(export_cmd::ExportArgs),
 }
 
 /// How a subcommand failed: bad input (exit 2) or a failure while running (exit 1).
@@ -79,6 +82,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::User(a) => user_cmd::run_user(a),
         Command::Apikey(a) => user_cmd::run_apikey(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::Export(a) => export_cmd::run(a),
     }
 }
 

@@ -3,6 +3,7 @@
 use super::CliError;
 use anyhow::Context;
 use spinesweep_server::config::ServerConfig;
+use spinesweep_server::logging::LogFormat;
 use spinesweep_server::{app, db, live, AppState};
 use std::path::PathBuf;
 
@@ -25,25 +26,26 @@ pub fn run(a: ServeArgs) -> Result<(), CliError> {
         cfg.validate()
             .map_err(|e| CliError::Usage(format!("--bind: {e}")))?;
     }
-    init_logging();
+    let format = LogFormat::resolve(&cfg.log_format).map_err(CliError::Usage)?;
+    spinesweep_server::logging::init(format);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    rt.block_on(serve(cfg, path)).map_err(CliError::Failed)
+    rt.block_on(serve(cfg, path, format)).map_err(CliError::Failed)
 }
 
-pub(crate) fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn,sqlx=warn"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
+/// A line for the operator on stderr: plain text, or with JSON logs a log event (so that every
+/// stderr line is one JSON object for a log shipper).
+fn say(format: LogFormat, msg: &str) {
+    match format {
+        LogFormat::Human => eprintln!("spinesweep: {msg}"),
+        LogFormat::Json => tracing::info!(target: "spinesweep", "{msg}"),
+    }
 }
 
-async fn serve(cfg: ServerConfig, config_path: PathBuf) -> anyhow::Result<()> {
+async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> anyhow::Result<()> {
     std::fs::create_dir_all(&cfg.data_dir)
         .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
     // The data directory holds patient records: never let it be committed by accident.
@@ -72,12 +74,12 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e:?}"))?
     {
-        eprintln!("spinesweep: no account exists; create the admin account at http://{addr}/setup?token={token}");
-        eprintln!("spinesweep: (or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)");
+        say(format, &format!("no account exists; create the admin account at http://{addr}/setup?token={token}"));
+        say(format, &format!("(or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)"));
     }
     let pump = live::spawn_pump(state.clone());
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
-    eprintln!("spinesweep: listening on http://{addr}");
+    say(format, &format!("listening on http://{addr}"));
     axum::serve(listener, app(state))
         .with_graceful_shutdown(shutdown_signal())
         .await
