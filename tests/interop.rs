@@ -49,7 +49,8 @@ fn samples(text: &str) -> BTreeMap<String, f64> {
 }
 
 fn get(m: &BTreeMap<String, f64>, key: &str) -> f64 {
-    *m.get(key).unwrap_or_else(|| panic!("no {key} in the metrics"))
+    *m.get(key)
+        .unwrap_or_else(|| panic!("no {key} in the metrics"))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -183,7 +184,10 @@ async fn a_scan_is_recorded_as_mcap_that_python_reads_and_shows_in_the_metrics()
     // Every control tick of the scan, at the servo period of 4 ms.
     let rate = topics["/joint_states"]["rate_hz"].as_f64().expect("rate");
     assert!((rate - 250.0).abs() < 2.5, "joint states at {rate} Hz");
-    assert_eq!(py["sequence_gaps"], 0, "no tick lost at the simulated clock");
+    assert_eq!(
+        py["sequence_gaps"], 0,
+        "no tick lost at the simulated clock"
+    );
     assert!(
         ticks as f64 >= sweep_s * 250.0,
         "{ticks} ticks for a {sweep_s} s sweep"
@@ -226,7 +230,14 @@ async fn a_scan_is_recorded_as_mcap_that_python_reads_and_shows_in_the_metrics()
     // The command line's export: the same file, and its figures.
     let exported = dir.join("export.mcap");
     let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
-        .args(["export", "mcap", "--scan", &id.to_string(), "--json", "--out"])
+        .args([
+            "export",
+            "mcap",
+            "--scan",
+            &id.to_string(),
+            "--json",
+            "--out",
+        ])
         .arg(&exported)
         .arg("--config")
         .arg(&config)
@@ -238,7 +249,11 @@ async fn a_scan_is_recorded_as_mcap_that_python_reads_and_shows_in_the_metrics()
         String::from_utf8_lossy(&out.stderr)
     );
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(stdout.lines().count(), 1, "exactly one JSON object: {stdout}");
+    assert_eq!(
+        stdout.lines().count(),
+        1,
+        "exactly one JSON object: {stdout}"
+    );
     let ex: Value = serde_json::from_str(&stdout).expect("JSON");
     assert_eq!(ex["source"], "recorded");
     assert_eq!(ex["messages"], py["messages"]);
@@ -251,7 +266,12 @@ async fn a_scan_is_recorded_as_mcap_that_python_reads_and_shows_in_the_metrics()
     for (args, why) in [
         (vec!["--scan", "99999", "--out", "x.mcap"], "no such scan"),
         (
-            vec!["--scan", &id.to_string(), "--out", "/nonexistent-dir/x.mcap"],
+            vec![
+                "--scan",
+                &id.to_string(),
+                "--out",
+                "/nonexistent-dir/x.mcap",
+            ],
             "no directory",
         ),
         (vec!["--scan", "abc", "--out", "x.mcap"], "invalid value"),
@@ -307,7 +327,10 @@ async fn a_scan_is_recorded_as_mcap_that_python_reads_and_shows_in_the_metrics()
     assert!(get(&m, "spinesweep_control_overruns_total") < seen_ticks * 0.05);
     assert_eq!(get(&m, "spinesweep_control_qp_failures_total"), 0.0);
     let sweep_ticks = get(&m, "spinesweep_force_error_newtons_count");
-    assert!(sweep_ticks >= recorded_sweep_s * 250.0 * 0.95, "{sweep_ticks}");
+    assert!(
+        sweep_ticks >= recorded_sweep_s * 250.0 * 0.95,
+        "{sweep_ticks}"
+    );
     let mean_error = get(&m, "spinesweep_force_error_newtons_sum") / sweep_ticks;
     assert!(
         mean_error < 2.0,
@@ -334,7 +357,14 @@ async fn a_scan_is_recorded_as_mcap_that_python_reads_and_shows_in_the_metrics()
 
     // A tablet's API key reads the metrics too (Prometheus' bearer credentials).
     let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
-        .args(["apikey", "create", "--name", "prometheus", "--json", "--config"])
+        .args([
+            "apikey",
+            "create",
+            "--name",
+            "prometheus",
+            "--json",
+            "--config",
+        ])
         .arg(&config)
         .output()
         .expect("apikey");
@@ -376,7 +406,10 @@ async fn json_logs_carry_the_request_id_that_the_response_echoes() {
     assert_eq!(r.header("x-request-id"), Some(given), "echoed");
     let r = http(&addr, "GET", "/api/v1/patients?q=Secret", None, &[], None).await;
     assert_eq!(r.status, 401);
-    let made = r.header("x-request-id").expect("made when absent").to_string();
+    let made = r
+        .header("x-request-id")
+        .expect("made when absent")
+        .to_string();
     assert_eq!(made.len(), 36, "a UUID: {made}");
     assert_eq!(made.matches('-').count(), 4, "a UUID: {made}");
     assert_ne!(made, given);
@@ -404,7 +437,10 @@ async fn json_logs_carry_the_request_id_that_the_response_echoes() {
         })
         .collect();
     for o in &objects {
-        assert!(o.is_object() && o["level"].is_string() && o["timestamp"].is_string(), "{o}");
+        assert!(
+            o.is_object() && o["level"].is_string() && o["timestamp"].is_string(),
+            "{o}"
+        );
     }
     let answered = |id: &str| {
         objects
@@ -421,4 +457,114 @@ async fn json_logs_carry_the_request_id_that_the_response_echoes() {
         !lines.iter().any(|l| l.contains("Secret")),
         "a query string (a patient search) was logged"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_recording_of_a_scan_whose_server_was_killed_is_recovered_up_to_the_kill() {
+    let python = python_with_mcap();
+    let dir = tempdir("interop-kill");
+    let config = write_config(&dir, "realtime", "");
+    let mut server = start(&config, &[]);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+    let id = new_scan(&addr, &cookie, 200.0).await;
+    let r = http(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        &[],
+        None,
+    )
+    .await;
+    assert_eq!(r.status, 200, "{}", r.json());
+    // At the wall clock: 3 s of scan, then kill -9.
+    let recorded_s = 3.0;
+    tokio::time::sleep(Duration::from_secs_f64(recorded_s)).await;
+    server.child.kill().expect("kill");
+    server.child.wait().expect("wait");
+    drop(server);
+    let partial = dir.join(format!("data/scans/{id}/recording.mcap.partial"));
+    assert!(partial.exists(), "the kill left {}", partial.display());
+
+    let server = start(&config, &[]);
+    let addr = server.addr.clone();
+    let r = http(
+        &addr,
+        "POST",
+        "/api/v1/session",
+        None,
+        &[],
+        Some(serde_json::json!({"name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(r.status, 200);
+    let cookie = r
+        .header("set-cookie")
+        .expect("cookie")
+        .split(';')
+        .next()
+        .expect("c")
+        .to_string();
+    let r = http(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/recording.mcap"),
+        Some(&cookie),
+        &[],
+        None,
+    )
+    .await;
+    assert_eq!(r.status, 200);
+    assert_eq!(r.header("x-spinesweep-recording"), Some("recovered"));
+    let file = dir.join("recovered.mcap");
+    std::fs::write(&file, &r.body).expect("write");
+    let out = Command::new(&python)
+        .arg(PathBuf::from(ROOT).join("tests/python/check_mcap.py"))
+        .arg("--partial")
+        .arg(&file)
+        .output()
+        .expect("run check_mcap.py");
+    assert!(
+        out.status.success(),
+        "check_mcap.py: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    println!("python mcap (recovered): {py}");
+    let joints = &py["topics"]["/joint_states"];
+    // The writer hands a chunk to the OS every second: all but about the last second survives.
+    let kept_s = joints["span_s"].as_f64().expect("span");
+    assert!(
+        kept_s >= recorded_s - 2.0 && kept_s <= recorded_s + 0.5,
+        "{kept_s} s of {recorded_s} s kept"
+    );
+    let rate = joints["rate_hz"].as_f64().expect("rate");
+    assert!((rate - 250.0).abs() < 5.0, "joint states at {rate} Hz");
+
+    // The command line rebuilds the same.
+    let exported = dir.join("export.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
+        .args([
+            "export",
+            "mcap",
+            "--scan",
+            &id.to_string(),
+            "--json",
+            "--out",
+        ])
+        .arg(&exported)
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .expect("export");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ex: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(ex["source"], "recovered");
+    assert_eq!(ex["messages"], py["messages"]);
 }

@@ -42,8 +42,9 @@ impl LogFormat {
     /// the environment is an error naming it.
     pub fn resolve(configured: &str) -> Result<Self, String> {
         match std::env::var(FORMAT_ENV) {
-            Ok(v) if !v.is_empty() => Self::parse(&v)
-                .ok_or_else(|| format!("{FORMAT_ENV}={v}: expected human or json")),
+            Ok(v) if !v.is_empty() => {
+                Self::parse(&v).ok_or_else(|| format!("{FORMAT_ENV}={v}: expected human or json"))
+            }
             _ => Self::parse(configured)
                 .ok_or_else(|| format!("log_format '{configured}': expected human or json")),
         }

@@ -145,7 +145,10 @@ impl Metrics {
     pub fn render(&self, websocket_clients: usize) -> String {
         let mut out = String::with_capacity(8192);
         let counter = |out: &mut String, name: &str, help: &str, v: u64| {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+            let _ = writeln!(
+                out,
+                "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}"
+            );
         };
         let gauge = |out: &mut String, name: &str, help: &str, v: u64| {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
@@ -225,7 +228,11 @@ impl Metrics {
                 escape(&k.route),
                 k.status
             );
-            h.render(&mut out, "spinesweep_http_request_duration_seconds", &labels);
+            h.render(
+                &mut out,
+                "spinesweep_http_request_duration_seconds",
+                &labels,
+            );
         }
         out
     }
@@ -340,7 +347,10 @@ pub async fn metrics(
     }
     let text = state.metrics.render(state.live.receivers());
     Ok((
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
         text,
     )
         .into_response())
@@ -421,7 +431,10 @@ mod tests {
             1.0
         );
         assert_eq!(
-            value(&t, &format!("spinesweep_http_request_duration_seconds_count{{{l}}} ")),
+            value(
+                &t,
+                &format!("spinesweep_http_request_duration_seconds_count{{{l}}} ")
+            ),
             2.0
         );
         assert!(t.contains("status=\"404\""));

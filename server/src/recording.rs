@@ -56,6 +56,9 @@ pub const JOINT_NAMES: [&str; 6] = ["joint1", "joint2", "joint3", "joint4", "joi
 /// every 5 ms, so this is about 5 s of slack for a stalled disk.
 const QUEUE: usize = 1024;
 
+/// At most this much wall time between chunks written out: what a killed process can lose.
+const FLUSH_EVERY: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// The scan directory of a scan, relative to the data directory (as `scans.files_dir`).
 pub fn scan_dir(data_dir: &Path, scan_id: i64) -> PathBuf {
     data_dir.join("scans").join(scan_id.to_string())
@@ -162,6 +165,8 @@ pub enum RecordingError {
     Mcap(#[from] mcap::McapError),
     #[error("JSON: {0}")]
     Json(#[from] serde_json::Error),
+    #[error("not an MCAP file")]
+    NotMcap,
 }
 
 /// The writer thread's state: at most one open recording (one scan runs at a time).
@@ -225,6 +230,9 @@ impl Writer {
                     open.end = Some(e);
                 }
             }
+        }
+        if let Some(Err(e)) = self.open.as_mut().map(OpenRecording::flush_if_due) {
+            self.fail(e);
         }
     }
 
@@ -318,6 +326,7 @@ struct OpenRecording {
     messages: u64,
     /// The scan's end, once reported.
     end: Option<ScanEnded>,
+    last_flush: std::time::Instant,
 }
 
 impl OpenRecording {
@@ -340,6 +349,7 @@ impl OpenRecording {
             dropped_at_open: 0,
             messages: 0,
             end: None,
+            last_flush: std::time::Instant::now(),
         }
     }
 
@@ -364,8 +374,16 @@ impl OpenRecording {
             Ok::<u16, RecordingError>(w.add_channel(sid, topic, "json", &BTreeMap::new())?)
         };
         let ch = Channels {
-            joints: channel("/joint_states", "spinesweep.JointState", schemas::joint_state())?,
-            pose: channel("/probe/pose", "foxglove.PoseInFrame", schemas::pose_in_frame())?,
+            joints: channel(
+                "/joint_states",
+                "spinesweep.JointState",
+                schemas::joint_state(),
+            )?,
+            pose: channel(
+                "/probe/pose",
+                "foxglove.PoseInFrame",
+                schemas::pose_in_frame(),
+            )?,
             wrench: channel(
                 "/probe/wrench",
                 "spinesweep.ContactWrench",
@@ -377,7 +395,11 @@ impl OpenRecording {
                 "spinesweep.GuidanceState",
                 schemas::guidance_state(),
             )?,
-            tick: channel("/control/tick", "spinesweep.ControlTick", schemas::control_tick())?,
+            tick: channel(
+                "/control/tick",
+                "spinesweep.ControlTick",
+                schemas::control_tick(),
+            )?,
             image: channel(
                 "/ultrasound/image",
                 "foxglove.CompressedImage",
@@ -412,7 +434,20 @@ impl OpenRecording {
             dropped_at_open,
             messages: 0,
             end: None,
+            last_flush: std::time::Instant::now(),
         })
+    }
+
+    /// Ends the current chunk and hands it to the OS once a second, so that a killed process
+    /// leaves all but the last second readable (zstd chunks are only readable whole).
+    fn flush_if_due(&mut self) -> Result<(), RecordingError> {
+        if let Some(w) = &mut self.mcap {
+            if self.last_flush.elapsed() >= FLUSH_EVERY {
+                w.flush()?;
+                self.last_flush = std::time::Instant::now();
+            }
+        }
+        Ok(())
     }
 
     fn write<T: Serialize>(
@@ -728,11 +763,15 @@ pub struct Contents {
 
 /// Reads a recording message by message (chunk CRCs checked). A file that ends early (a killed
 /// process) gives what its complete chunks hold, with `complete: false`; `sink` sees each message.
+/// Anything but an MCAP file is an error.
 pub fn read(
     bytes: &[u8],
     mut sink: impl FnMut(&mcap::Message<'static>) -> Result<(), RecordingError>,
 ) -> Result<Contents, RecordingError> {
     use mcap::read::Options;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(RecordingError::NotMcap);
+    }
     let stream = mcap::MessageStream::new_with_options(
         bytes,
         Options::IgnoreEndMagic | Options::ValidateChunkCrcs,
@@ -743,12 +782,11 @@ pub fn read(
     for m in stream {
         let m = match m {
             Ok(m) => m,
-            Err(e) if messages > 0 => {
-                tracing::debug!(error = %e, "the recording ends early");
+            Err(e) => {
+                tracing::debug!(error = %e, messages, "the recording ends early");
                 complete = false;
                 break;
             }
-            Err(e) => return Err(e.into()),
         };
         sink(&m)?;
         *channels.entry(m.channel.topic.clone()).or_insert(0) += 1;
@@ -786,7 +824,8 @@ pub fn recover<W: std::io::Write + std::io::Seek>(
         name: "spinesweep.recovered".into(),
         metadata: BTreeMap::from([(
             "note".to_string(),
-            "re-encoded from the complete chunks of a recording that was never finished".to_string(),
+            "re-encoded from the complete chunks of a recording that was never finished"
+                .to_string(),
         )]),
     })?;
     w.finish()?;
@@ -996,7 +1035,10 @@ mod tests {
         assert!((c.duration_s - 0.4).abs() < 1e-9, "{}", c.duration_s);
         let image = image.expect("an image");
         assert_eq!(image["format"], "png");
-        assert_eq!(image["timestamp"], serde_json::json!({"sec": 1, "nsec": 200_000_000}));
+        assert_eq!(
+            image["timestamp"],
+            serde_json::json!({"sec": 1, "nsec": 200_000_000})
+        );
         let png = base64::engine::general_purpose::STANDARD
             .decode(image["data"].as_str().expect("base64"))
             .expect("decodes");
@@ -1032,10 +1074,20 @@ mod tests {
         let out = dir.join("recovered.mcap");
         let c = recover(cut, BufWriter::new(File::create(&out).expect("out"))).expect("recovers");
         assert!(!c.complete);
-        assert!(c.messages > 0 && c.messages < 40 * 500 * 6, "{}", c.messages);
+        assert!(
+            c.messages > 0 && c.messages < 40 * 500 * 6,
+            "{}",
+            c.messages
+        );
         let again = read(&std::fs::read(&out).expect("out"), |_| Ok(())).expect("reads");
         assert!(again.complete);
         assert_eq!(again.messages, c.messages);
+        assert!(matches!(
+            read(b"PNG or anything", |_| Ok(())),
+            Err(RecordingError::NotMcap)
+        ));
+        let none = read(&partial[..16], |_| Ok(())).expect("a cut header reads");
+        assert_eq!((none.messages, none.complete), (0, false));
         std::mem::forget(w); // as a killed process: no finish
         let _ = std::fs::remove_dir_all(&dir);
     }

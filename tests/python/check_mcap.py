@@ -7,6 +7,9 @@ are built on) and checks what any MCAP consumer relies on:
 - the images are `foxglove.CompressedImage` whose base64 `data` decodes to a PNG;
 - per-tick sequence numbers have no gap.
 
+With `--partial` (a recording rebuilt after a kill) the channels that had no message before the
+kill may be missing; the per-tick ones must be there.
+
 Prints one JSON object: per topic the count, rate over its own span, first and last log time; the
 frame rate during the sweep (from `/guidance`'s activity); the scan metadata.
 """
@@ -38,6 +41,7 @@ def fail(msg):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("file")
+    p.add_argument("--partial", action="store_true")
     a = p.parse_args()
     with open(a.file, "rb") as f:
         reader = make_reader(f)
@@ -58,15 +62,20 @@ def main():
                 fail(f"{ch.topic}: schema {schema.name} titled {js.get('title')}")
             topics[cid] = (ch.topic, schema.name, set(js["properties"]))
         names = {t: n for t, n, _ in topics.values()}
-        if names != EXPECTED:
+        if a.partial:
+            if any(EXPECTED.get(t) != n for t, n in names.items()) or not all(
+                t in names for t in PER_TICK
+            ):
+                fail(f"channels {names}")
+        elif names != EXPECTED:
             fail(f"channels {names}")
-        img_schema = json.loads(
-            next(s for s in summary.schemas.values() if s.name == "foxglove.CompressedImage").data
-        )
-        if img_schema["properties"]["data"].get("contentEncoding") != "base64":
-            fail("CompressedImage data is not base64 in its schema")
+        for sch in summary.schemas.values():
+            if sch.name == "foxglove.CompressedImage":
+                data = json.loads(sch.data)["properties"]["data"]
+                if data.get("contentEncoding") != "base64":
+                    fail("CompressedImage data is not base64 in its schema")
 
-        stats = {t: {"count": 0, "first_ns": None, "last_ns": None} for t in EXPECTED}
+        stats = {t: {"count": 0, "first_ns": None, "last_ns": None} for t in names}
         last_seq = {}
         gaps = 0
         sweep = [None, None]

@@ -33,7 +33,8 @@ pub fn run(a: ServeArgs) -> Result<(), CliError> {
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    rt.block_on(serve(cfg, path, format)).map_err(CliError::Failed)
+    rt.block_on(serve(cfg, path, format))
+        .map_err(CliError::Failed)
 }
 
 /// A line for the operator on stderr: plain text, or with JSON logs a log event (so that every
@@ -74,7 +75,12 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         .await
         .map_err(|e| anyhow::anyhow!("{e:?}"))?
     {
-        say(format, &format!("no account exists; create the admin account at http://{addr}/setup?token={token}"));
+        say(
+            format,
+            &format!(
+                "no account exists; create the admin account at http://{addr}/setup?token={token}"
+            ),
+        );
         say(format, &format!("(or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)"));
     }
     let pump = live::spawn_pump(state.clone());
