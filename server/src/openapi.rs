@@ -18,6 +18,7 @@ use utoipa::{Modify, OpenApi};
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
         results::coronal_dcm,
         crate::live::scan_live, crate::live::robot_live,
+        crate::api::recordings::recording_mcap, crate::metrics::metrics,
     ),
     components(schemas(crate::error::ErrorBody, crate::robot::LiveSample)),
     modifiers(&Security),

@@ -2,6 +2,7 @@
 pub mod admin;
 pub mod patients;
 pub mod results;
+pub mod recordings;
 pub mod scans;
 pub mod session;
 
@@ -18,6 +19,7 @@ pub fn router() -> Router<AppState> {
         .merge(patients::router())
         .merge(scans::router())
         .merge(results::router())
+        .merge(recordings::router())
         .merge(crate::live::router())
         .fallback(|| async { ApiError::NotFound("route") })
 }

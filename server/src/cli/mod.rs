@@ -54,7 +54,8 @@ enum Command {
     Apikey(user_cmd::ApiKeyArgs),
     /// Speed of the server during a scan: control tick with and without WebSocket clients, REST latency.
     Bench(bench_cmd::BenchArgs),
-    /// Export a scan's records for other tools (`export dicom --scan ID --out DIR`).
+    /// A scan's records in the formats other tools open (`export dicom --scan ID --out DIR`,
+    /// `export mcap --scan ID --out FILE`).
     Export(export_cmd::ExportArgs),
 }
 
