@@ -69,12 +69,15 @@ export const api = {
   abortScan: (id, reason) => request('POST', `/scans/${id}/abort`, reason ? { reason } : {}),
   transitions: (id) => request('GET', `/scans/${id}/transitions`),
   frames: (id, params) => request('GET', `/scans/${id}/frames` + q(params)),
+  results: (id) => request('GET', `/scans/${id}/results`),
   audit: (params) => request('GET', '/audit' + q(params)),
 };
 
 /** The paths the console can link to directly (downloads, images). */
 export const urls = {
   telemetryCsv: (id) => `/api/v1/scans/${id}/telemetry.csv`,
+  resultFile: (id, name) => `/api/v1/scans/${id}/${name}`,
+  recordingMcap: (id) => `/api/v1/scans/${id}/recording.mcap`,
   framePng: (id, index) => `/api/v1/scans/${id}/frames/${index}`,
   scanLive: (id) => wsUrl(`/api/v1/scans/${id}/live`),
   robotLive: () => wsUrl('/api/v1/robot/live'),

@@ -255,6 +255,9 @@ async function main() {
     await page.waitForURL(/#\/scans\/\d+\/results$/);
     await page.getByRole('heading', { name: `Results of scan #${scanId}` }).waitFor();
     await page.getByRole('cell', { name: 'aborted', exact: true }).first().waitFor();
+    // An aborted scan has no reconstruction, and the page says why.
+    await page.getByText(/No reconstruction: .*abort/i).waitFor();
+    await page.getByRole('link', { name: /Full recording \(MCAP/ }).waitFor();
     await page.waitForTimeout(1500);
     await shot('08-results');
 

@@ -1,20 +1,12 @@
-// A scan's results: its status and figures, the coronal view, downloads and the event log. What the
-// server does not offer yet is said plainly instead of being left out.
-import { api, serverPaths, urls } from '../api.js';
+// A scan's results: its status and figures, the reconstruction (coronal image with the measured
+// curves, or why there is none), downloads, the probe path, and the event log.
+import { api, urls } from '../api.js';
 import { endText } from '../faults.js';
 import { el, errorBanner, fmt, setTitle, stateBadge } from '../ui.js';
 
-/** Result routes of issue 8 the console would show, and what each is. */
-const WANTED = [
-  ['/api/v1/scans/{id}/coronal.png', 'coronal PNG'],
-  ['/api/v1/scans/{id}/annotated.png', 'annotated coronal PNG (curves and angles drawn)'],
-  ['/api/v1/scans/{id}/curves', 'measured curves and angles (JSON)'],
-  ['/api/v1/scans/{id}/volume', 'volume download'],
-];
-
 export async function render(view, { id }, ctx) {
   setTitle(`Results of scan #${id}`);
-  const [scan, paths] = await Promise.all([api.scan(id), serverPaths()]);
+  const scan = await api.scan(id);
   const patient = await api.patient(scan.patient_id).catch(() => null);
   view.append(el('div.row.spread',
     el('h1', `Results of scan #${id} `, stateBadge(scan.state)),
@@ -63,23 +55,25 @@ export async function render(view, { id }, ctx) {
     setTimeout(again, 1500);
   }
 
+  const resultFiles = el('ul#result-files');
   const downloads = el('section.panel', el('h2', 'Downloads'),
+    el('p.small.muted', 'Every download is recorded in the audit trail as an export.'),
     el('ul',
-      el('li', el('a', { href: urls.telemetryCsv(id), download: `scan-${id}-telemetry.csv` }, 'Telemetry (CSV, 50 Hz)'), ' — recorded in the audit trail as an export.'),
-      el('li', el('a', { id: 'coronal-download', href: '#', hidden: true, download: `scan-${id}-coronal.png` }, 'Coronal view of the frame records (PNG, drawn here)'))),
-    el('h3', 'Not offered by the server yet'),
-    el('ul.small.muted', WANTED.map(([p, what]) => el('li', paths.has(p)
-      ? el('a', { href: p.replace('{id}', id) }, what)
-      : `${what}: not available (no ${p.replace('/api/v1', '')} route yet)`))));
+      el('li', el('a', { href: urls.telemetryCsv(id), download: `scan-${id}-telemetry.csv` }, 'Telemetry (CSV, 50 Hz)')),
+      el('li', el('a', { href: urls.recordingMcap(id), download: `scan-${id}.mcap` }, 'Full recording (MCAP: every control tick and the frames; opens in Foxglove)')),
+      el('li', el('a', { id: 'coronal-download', href: '#', hidden: true, download: `scan-${id}-path.png` }, 'Probe path and detections (PNG, drawn here)'))),
+    resultFiles);
 
-  const coronal = el('section.panel', el('h2', 'Coronal view'), el('p.muted', 'Loading the frame records…'));
+  const recon = el('section.panel', el('h2', 'Reconstruction'), el('p.muted', 'Loading…'));
+  const coronal = el('section.panel', el('h2', 'Probe path and detections'), el('p.muted', 'Loading the frame records…'));
   const log = el('section.panel', el('h2', 'Event log'));
   log.append(el('table', el('thead', el('tr', ['When', 'From', 'To', 'Who', 'Why'].map((h) => el('th', { scope: 'col' }, h)))),
     el('tbody', transitions.map((t) => el('tr', el('td', fmt.when(t.at)), el('td', t.from_state || '—'), el('td', t.to_state), el('td', t.actor), el('td', t.reason))))));
   const audit = el('div');
   log.append(el('h3', 'Audit trail'), audit);
 
-  view.append(el('div.grid2', el('div.stack', summary, figs, downloads), el('div.stack', coronal, log)));
+  view.append(el('div.grid2', el('div.stack', summary, recon, figs, downloads), el('div.stack', coronal, log)));
+  loadResults(id, recon, resultFiles, ['created', 'running'].includes(scan.state));
 
   api.audit({ target_kind: 'scan', target_id: id, per_page: 100 }).then((res) => {
     const items = res.items || [];
@@ -103,16 +97,15 @@ async function loadCoronal(id, box) {
       if (frames.length >= res.total || !res.items.length) break;
     }
   } catch (err) {
-    box.replaceChildren(el('h2', 'Coronal view'), errorBanner('The frame records could not be read', err));
+    box.replaceChildren(el('h2', 'Probe path and detections'), errorBanner('The frame records could not be read', err));
     return;
   }
-  box.replaceChildren(el('h2', 'Coronal view'));
+  box.replaceChildren(el('h2', 'Probe path and detections'));
   if (!frames.length) {
     box.append(el('p.not-available', 'Not available: this scan stored no ultrasound frame.'));
     return;
   }
-  box.append(el('p.small.muted', 'The reconstructed coronal image, curves and angles are not served yet. ' +
-    'Drawn here instead, from the frame records: the probe path (grey) and the detected spinous processes (gold: confident, hollow: not), ' +
+  box.append(el('p.small.muted', 'From the frame records: the probe path (grey) and the detected spinous processes (gold: confident, hollow: not), ' +
     'each placed across the back from the probe position and the detection\u2019s lateral offset.'));
   const pts = frames.map((f) => {
     const p = JSON.parse(f.position), q = JSON.parse(f.quaternion);
@@ -161,6 +154,51 @@ async function loadCoronal(id, box) {
       el('img', { src: urls.framePng(id, f.index), alt: `Frame ${f.index} at ${fmt.n(f.t, 1)} s`, loading: 'lazy' })));
   }
   box.append(el('h3', 'Frames'), strip);
+}
+
+/** The reconstruction's status: the annotated coronal image and the curves when ready, what it
+ * waits for while pending (looked at again every 1.5 s for a minute), why there is none if failed. */
+async function loadResults(id, box, files, scanRunning) {
+  let tries = 0;
+  const show = async () => {
+    if (!box.isConnected) return;
+    let r;
+    try {
+      r = await api.results(id);
+    } catch (err) {
+      box.replaceChildren(el('h2', 'Reconstruction'), errorBanner('The results could not be read', err));
+      return;
+    }
+    if (r.status === 'pending') {
+      box.replaceChildren(el('h2', 'Reconstruction'), el('p.not-available', scanRunning
+        ? 'The volume is built while the scan runs; the coronal image and the curves come when it ends.'
+        : 'Finishing the reconstruction…' + (r.reason ? ` (${r.reason})` : '')));
+      if (tries++ < 40) setTimeout(show, 1500);
+      return;
+    }
+    if (r.status === 'failed') {
+      box.replaceChildren(el('h2', 'Reconstruction'), el('p.not-available', `No reconstruction: ${r.reason || 'the scan did not complete its sweep'}.`));
+      return;
+    }
+    const curves = r.curves || [];
+    box.replaceChildren(el('h2', 'Reconstruction'),
+      curves.length
+        ? el('table#curves',
+          el('caption.small.muted', 'Measured on the spinous-process line: the angle between the tangents at the end vertebrae'),
+          el('thead', el('tr', ['Curve', 'Apex', 'Angle', 'Convex side', 'End vertebrae'].map((h) => el('th', { scope: 'col' }, h)))),
+          el('tbody', curves.map((c) => el('tr', el('td', c.kind), el('td', c.apex), el('td', `${fmt.n(c.angle_deg, 1)}°`), el('td', c.side),
+            el('td', `${c.lower_end.level} – ${c.upper_end.level}`)))))
+        : el('p', 'No curve of 5° or more.'),
+      el('img.coronal-image', { src: urls.resultFile(id, 'coronal_annotated.png'), alt: 'Coronal image with the spinous-process line, the end-vertebra tangents and the angles' }),
+      el('p.small.muted', `${r.frames} frames into ${(r.voxels || []).join(' × ')} voxels of ${fmt.n(r.voxel_mm, 1)} mm` +
+        (r.ready_after_end_s != null ? `; ready ${fmt.n(r.ready_after_end_s, 2)} s after the scan ended.` : '.')));
+    files.replaceChildren(
+      el('li', el('a', { href: urls.resultFile(id, 'coronal.png'), download: `scan-${id}-coronal.png` }, 'Coronal image (PNG)')),
+      el('li', el('a', { href: urls.resultFile(id, 'coronal_annotated.png'), download: `scan-${id}-coronal-annotated.png` }, 'Coronal image with the curves (PNG)')),
+      el('li', el('a', { href: urls.resultFile(id, 'coronal.dcm'), download: `scan-${id}-coronal.dcm` }, 'Coronal image (DICOM Secondary Capture)')),
+      el('li', el('a', { href: urls.resultFile(id, 'volume.mha'), download: `scan-${id}-volume.mha` }, 'Volume (MetaImage, opens in 3D Slicer)')));
+  };
+  show();
 }
 
 function flatten(o, prefix = '') {
