@@ -261,6 +261,34 @@ async function main() {
     await page.waitForTimeout(1500);
     await shot('08-results');
 
+    // A short scan that completes (through the API, 4 cm at 10 mm/s): its results page shows the
+    // reconstruction made while it ran, and the annotated coronal image loads.
+    const doneId = await page.evaluate(async (abortedId) => {
+      const call = async (method, path, body) => {
+        const r = await fetch('/api/v1' + path, { method, headers: body ? { 'Content-Type': 'application/json' } : {}, body: body ? JSON.stringify(body) : undefined });
+        const j = await r.json().catch(() => null);
+        if (!r.ok) throw new Error(`${method} ${path}: ${r.status} ${JSON.stringify(j)}`);
+        return j;
+      };
+      const { patient_id } = await call('GET', `/scans/${abortedId}`);
+      const s = await call('POST', '/scans', { patient_id, speed_mm_s: 10, start_mm: 0, length_mm: 40 });
+      await call('POST', `/scans/${s.id}/start`);
+      for (let i = 0; i < 240; i++) {
+        const r = await call('GET', `/scans/${s.id}/results`);
+        if (r.status !== 'pending') return { id: s.id, status: r.status, reason: r.reason };
+        await new Promise((res) => setTimeout(res, 500));
+      }
+      return { id: s.id, status: 'pending after 120 s' };
+    }, scanId);
+    if (doneId.status !== 'ready') fail(`the completed scan's results are ${doneId.status}: ${doneId.reason}`);
+    await page.goto(`${new URL(page.url()).origin}/#/scans/${doneId.id}/results`);
+    await page.getByRole('heading', { name: 'Reconstruction' }).waitFor();
+    await page.locator('img.coronal-image').waitFor();
+    await page.waitForFunction(() => { const i = document.querySelector('img.coronal-image'); return i && i.complete && i.naturalWidth > 0; }, null, { timeout: 20000 });
+    await page.getByRole('link', { name: 'Coronal image (DICOM Secondary Capture)' }).waitFor();
+    log('completed scan: results shown');
+    await shot('08b-results-reconstruction');
+
     // The patient list and search.
     await page.getByRole('link', { name: 'Patients' }).click();
     await page.getByLabel('Search patients').fill('E2E');
