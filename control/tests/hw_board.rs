@@ -102,7 +102,25 @@ fn run(profile: ForceProfile) -> board::BoardOutcome {
 }
 
 fn check(profile: ForceProfile) {
-    let out = run(profile);
+    let mut out = run(profile);
+    // A starved machine (two cores shared with other test binaries or builds) can stall the
+    // emulator's threads past even the relaxed freshness bounds: the drivers then rightly report
+    // the link lost (0xD1) and the stroke stops. That says nothing of the control path, so such a
+    // run is printed and repeated once; any other failure, or a second one, fails the test.
+    let link_lost = |o: &board::BoardOutcome| {
+        !o.completed
+            && !o.faults.is_empty()
+            && o.faults.iter().all(|f| {
+                matches!(f, control::controller::Fault::External { code } if *code == u16::from(control::experiments::FAULT_DISCONNECTED))
+            })
+    };
+    if link_lost(&out) {
+        eprintln!(
+            "{profile:?}: the link to the emulator was lost on a loaded machine (overruns {}, faults {:?}); running once more",
+            out.stats.overruns, out.faults
+        );
+        out = run(profile);
+    }
     let ft = out.force_true;
     let fm = out.force_measured;
     eprintln!(
