@@ -111,7 +111,7 @@ fn check(profile: ForceProfile) {
         !o.completed
             && !o.faults.is_empty()
             && o.faults.iter().all(|f| {
-                matches!(f, control::controller::Fault::External { code } if *code == u16::from(control::experiments::FAULT_DISCONNECTED))
+                matches!(f, control::controller::Fault::External { code } if *code == control::experiments::FAULT_DISCONNECTED)
             })
     };
     if link_lost(&out) {
