@@ -302,13 +302,54 @@ async fn login_and_logout(pool: SqlitePool) {
     )
     .await;
     assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    // An expired session does not authenticate, and the next sign-in purges it.
+    let user_id: i64 = sqlx::query_scalar("SELECT id FROM users WHERE name = 'ada'")
+        .fetch_one(&s.db)
+        .await
+        .expect("user");
+    sqlx::query("INSERT INTO sessions (token_hash, user_id, expires_at) VALUES ('old', ?, 1)")
+        .bind(user_id)
+        .execute(&s.db)
+        .await
+        .expect("an expired session");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/session",
+        Auth::None,
+        Some(json!({"name": "ada", "password": "correct horse battery"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    let left: Vec<String> = sqlx::query_scalar("SELECT token_hash FROM sessions")
+        .fetch_all(&s.db)
+        .await
+        .expect("sessions");
+    assert!(
+        !left.iter().any(|t| t == "old"),
+        "the expired session is left: {left:?}"
+    );
+    let expired: i64 = sqlx::query_scalar("SELECT count(*) FROM sessions WHERE expires_at <= ?")
+        .bind(spinesweep_server::auth::now_unix())
+        .fetch_one(&s.db)
+        .await
+        .expect("count");
+    assert_eq!(expired, 0);
+    assert!(!left.is_empty(), "the new session is there");
     let actions: Vec<String> = sqlx::query_scalar("SELECT action FROM audit ORDER BY id")
         .fetch_all(&s.db)
         .await
         .expect("audit");
     assert_eq!(
         actions,
-        ["setup", "login_failed", "login_failed", "login", "logout"]
+        [
+            "setup",
+            "login_failed",
+            "login_failed",
+            "login",
+            "logout",
+            "login"
+        ]
     );
 }
 

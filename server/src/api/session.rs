@@ -220,6 +220,12 @@ pub async fn me(caller: Caller) -> Json<Me> {
 async fn new_session(state: &AppState, user_id: i64) -> ApiResult<HeaderMap> {
     let token = auth::random_token()?;
     let max_age = (state.cfg.session_hours * 3600.0) as i64;
+    // Expired sessions (they no longer authenticate anyone) are purged at every sign-in, so the
+    // table holds live sessions only and never grows with old ones.
+    sqlx::query("DELETE FROM sessions WHERE expires_at <= ?")
+        .bind(auth::now_unix())
+        .execute(&state.db)
+        .await?;
     sqlx::query("INSERT INTO sessions (token_hash, user_id, expires_at) VALUES (?, ?, ?)")
         .bind(auth::token_hash(&token))
         .bind(user_id)
