@@ -14,8 +14,8 @@ pub mod live;
 pub mod logging;
 pub mod metrics;
 pub mod openapi;
-pub mod results;
 pub mod recording;
+pub mod results;
 pub mod robot;
 
 use axum::routing::get;

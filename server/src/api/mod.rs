@@ -1,8 +1,8 @@
 //! REST under `/api/v1`: one module per resource, each with its own router.
 pub mod admin;
 pub mod patients;
-pub mod results;
 pub mod recordings;
+pub mod results;
 pub mod scans;
 pub mod session;
 
