@@ -205,27 +205,22 @@ pub fn run(
     let capacity = (length_m / setup.guidance.speed_m_per_s * 10.0 * 1.2) as usize + 64;
     let mut frames: Vec<FrameRecord> = Vec::with_capacity(capacity);
     let mut pixels: Vec<u8> = Vec::with_capacity(capacity * frame_size.0 * frame_size.1);
-    let mut recon_error: Option<ReconError> = None;
     let mut last_frame = Instant::now();
     let mut heard = Instant::now();
-    // The volume is finished as soon as the sweep is over (the first frame after it, or the end).
+    // The volume is finished as soon as the sweep is over (the first frame after it, or the end):
+    // the reconstruction, and how long after the last sweep frame it was ready.
     let mut finished: Option<(Result<Reconstruction, ReconError>, f64)> = None;
-    let finish =
-        |recon: &mut Option<Incremental>, error: &mut Option<ReconError>, last: Instant| {
-            recon.take().map(|r| {
-                let out = match error.take() {
-                    Some(e) => Err(e),
-                    None => r.finish(),
-                };
-                (out, last.elapsed().as_secs_f64())
-            })
-        };
+    let finish = |recon: &mut Option<Incremental>, last: Instant| {
+        recon
+            .take()
+            .map(|r| (r.finish(), last.elapsed().as_secs_f64()))
+    };
     let result = loop {
         match service.wait_event(Duration::from_millis(250)) {
             Some(ServiceEvent::Frame(f)) => {
                 heard = Instant::now();
                 if !f.sweep && !frames.is_empty() && finished.is_none() {
-                    finished = finish(&mut recon, &mut recon_error, last_frame);
+                    finished = finish(&mut recon, last_frame);
                 }
                 if f.sweep {
                     last_frame = heard;
@@ -236,10 +231,8 @@ pub fn run(
                         detection: f.detection,
                         true_offset_m: f.true_offset_m,
                     });
-                    if let (Some(r), None) = (recon.as_mut(), &recon_error) {
-                        if let Err(e) = r.add(&f.frame.pose, f.detection, &f.frame.pixels) {
-                            recon_error = Some(e);
-                        }
+                    if let Some(r) = recon.as_mut() {
+                        r.add(&f.frame.pose, f.detection, &f.frame.pixels);
                     }
                 }
                 service.recycle(f.frame);
@@ -258,7 +251,7 @@ pub fn run(
         .shutdown()
         .ok_or_else(|| ScanError::Setup("the real-time thread panicked".into()))?;
     if finished.is_none() {
-        finished = finish(&mut recon, &mut recon_error, last_frame);
+        finished = finish(&mut recon, last_frame);
     }
     let (reconstruction, volume_ready_s) = match finished {
         Some((r, s)) => (Some(r), Some(s)),

@@ -385,6 +385,9 @@ pub struct Incremental {
     frames: Vec<(nalgebra::Isometry3<f64>, crate::detector::Detection)>,
     cfg: ReconConfig,
     compound_s: f64,
+    /// The first frame that could not be compounded: the reconstruction stops there and
+    /// [`Incremental::finish`] reports it.
+    failed: Option<ReconError>,
 }
 
 impl Incremental {
@@ -403,21 +406,27 @@ impl Incremental {
             frames: Vec::with_capacity(2048),
             cfg: *cfg,
             compound_s: 0.0,
+            failed: None,
         })
     }
 
-    /// Compounds one frame.
+    /// Compounds one frame. After a frame that cannot be (wrong size, bad pose), later frames are
+    /// ignored and [`Incremental::finish`] returns that frame's error.
     pub fn add(
         &mut self,
         pose: &nalgebra::Isometry3<f64>,
         detection: crate::detector::Detection,
         pixels: &[u8],
-    ) -> Result<(), ReconError> {
+    ) {
+        if self.failed.is_some() {
+            return;
+        }
         let t0 = std::time::Instant::now();
-        self.rec.add_frame(pose, pixels)?;
-        self.frames.push((*pose, detection));
+        match self.rec.add_frame(pose, pixels) {
+            Ok(()) => self.frames.push((*pose, detection)),
+            Err(e) => self.failed = Some(e),
+        }
         self.compound_s += t0.elapsed().as_secs_f64();
-        Ok(())
     }
 
     /// Frames compounded so far.
@@ -434,6 +443,9 @@ impl Incremental {
     /// The volume, the coronal image and the measurement. `compound_s` is the compounding time
     /// spent while the scan ran; `finish_s` and `total_s` are what is left after the last frame.
     pub fn finish(self) -> Result<Reconstruction, ReconError> {
+        if let Some(e) = self.failed {
+            return Err(e);
+        }
         if self.frames.is_empty() {
             return Err(ReconError::NoFrames);
         }
