@@ -3,78 +3,20 @@
 //! demonstrate --config FILE --duration-s 2` switches the arm to manual mode (xArm mode 2) over the
 //! wire protocol and records. Nobody moves the virtual arm, so the record must show it still, with
 //! the zeroed sensor near zero; the file must be one `learn` reads.
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+#[path = "support/emulator.rs"]
+mod emulator;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace")
-        .to_path_buf()
-}
-
-struct Emulator(Child);
-
-impl Drop for Emulator {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// A loopback port free right now.
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free port")
-}
-
-fn config(dir: &Path, command: u16, report: u16) -> PathBuf {
-    // Freshness bounds relaxed as in control/tests/hw_loop.rs: three processes on two shared cores.
-    let text = format!(
-        "[hardware]\narm = \"xarm\"\narm_address = \"127.0.0.1:{command}\"\nforce_sensor = \"ft300\"\nserial_port = \"{d}/ft300\"\n[hardware.xarm]\nreport_port = {report}\nstale_periods = 10.0\n[hardware.ft300]\nstale_s = 0.2\n",
-        d = dir.display()
-    );
-    let path = dir.join("hardware.toml");
-    std::fs::write(&path, text).expect("write config");
-    path
-}
+use emulator::{config, root, scratch, Emulator, Transport};
+use std::process::Command;
 
 #[test]
 fn a_demonstration_is_recorded_through_the_drivers() {
     let bin = env!("CARGO_BIN_EXE_spinesweep");
     let root = root();
-    let dir = std::env::temp_dir().join(format!("spinesweep-demo-drivers-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("dir");
-    let (command, report, rich) = (free_port(), free_port(), free_port());
-    let cfg = config(&dir, command, report);
-    let emulator = Emulator(
-        Command::new(bin)
-            .current_dir(&root)
-            .args(["emulate", "xarm", "--board", "--duration", "60"])
-            .args(["--command-port", &command.to_string()])
-            .args(["--report-port", &report.to_string()])
-            .args(["--rich-port", &rich.to_string()])
-            .arg("--ft300-pty")
-            .arg(dir.join("ft300"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("start the emulator"),
-    );
-    let t0 = Instant::now();
-    while !(dir.join("ft300").exists()
-        && std::net::TcpStream::connect(("127.0.0.1", report)).is_ok())
-    {
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "the emulator did not come up"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let dir = scratch("demo-drivers");
+    let transport = Transport::tcp();
+    let cfg = config(&dir, &transport);
+    let emulator = Emulator::start(&dir, &transport, 60);
     // Without --duration-s on hardware: a usage error.
     let out = Command::new(bin)
         .current_dir(&root)
