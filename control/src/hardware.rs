@@ -172,6 +172,13 @@ pub struct Truth {
     pub in_contact: bool,
 }
 
+/// A change to the world only a simulator can make (fault-injection tests).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Disturbance {
+    /// The surface the probe touches moved by this much from its place, base frame, m.
+    SurfaceShift(nalgebra::Vector3<f64>),
+}
+
 /// Everything the real-time loop drives: an arm and a force/torque sensor.
 pub trait Hardware: Send {
     fn arm(&mut self) -> &mut dyn Arm;
@@ -179,5 +186,26 @@ pub trait Hardware: Send {
     /// Ground truth, where the backend has it (the simulator); `None` on real hardware.
     fn truth(&self) -> Option<Truth> {
         None
+    }
+    /// Applies a disturbance; `false` if this backend cannot (real hardware). Real-time safe.
+    fn disturb(&mut self, _d: &Disturbance) -> bool {
+        false
+    }
+}
+
+/// A boxed backend is a backend: the service runs on whichever one the configuration names (the
+/// simulator, or the drivers), behind one pointer.
+impl<H: Hardware + ?Sized> Hardware for Box<H> {
+    fn arm(&mut self) -> &mut dyn Arm {
+        (**self).arm()
+    }
+    fn sensor(&mut self) -> &mut dyn ForceSensor {
+        (**self).sensor()
+    }
+    fn truth(&self) -> Option<Truth> {
+        (**self).truth()
+    }
+    fn disturb(&mut self, d: &Disturbance) -> bool {
+        (**self).disturb(d)
     }
 }

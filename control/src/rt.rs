@@ -138,6 +138,9 @@ pub trait Cycle<H: Hardware + ?Sized> {
     fn update(&mut self, t: f64) -> Flow;
     /// Write the command.
     fn write(&mut self, t: f64, hw: &mut H);
+    /// In real time, after a tick that overran its deadline: how many in a row have (the loop
+    /// skips the missed deadlines). The cycle may fault on too many.
+    fn overrun(&mut self, _consecutive: u64) {}
 }
 
 /// Runs the loop on the calling thread until the cycle says stop or `max_ticks` have run.
@@ -159,6 +162,7 @@ pub fn run<H: Hardware + ?Sized, C: Cycle<H>>(
     let period = Duration::from_secs_f64(period_s);
     let start = Instant::now();
     let mut deadline = start;
+    let mut consecutive = 0u64;
     for k in 0..max_ticks {
         let t = k as f64 * period_s;
         let c0 = Instant::now();
@@ -177,11 +181,14 @@ pub fn run<H: Hardware + ?Sized, C: Cycle<H>>(
                 let now = Instant::now();
                 if now > deadline {
                     stats.overruns += 1;
+                    consecutive += 1;
+                    cycle.overrun(consecutive);
                     // Skip the missed deadlines rather than bursting to catch up.
                     while deadline < now {
                         deadline += period;
                     }
                 } else {
+                    consecutive = 0;
                     std::thread::sleep(deadline - now);
                 }
             }

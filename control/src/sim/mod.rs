@@ -361,4 +361,11 @@ impl Hardware for Simulator {
     fn truth(&self) -> Option<Truth> {
         Some(self.plant.truth())
     }
+
+    fn disturb(&mut self, d: &crate::hardware::Disturbance) -> bool {
+        match *d {
+            crate::hardware::Disturbance::SurfaceShift(v) => self.plant.set_surface_shift(v),
+        }
+        true
+    }
 }

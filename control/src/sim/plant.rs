@@ -247,6 +247,8 @@ pub struct Plant {
     manual_compensation: f64,
     torque_command: Option<[f64; MAX_JOINTS]>,
     hand_wrench: Vector6<f64>,
+    /// How far the whole surface is moved, base frame, m (a patient's movement).
+    surface_shift: Vector3<f64>,
     /// The hand holds the arm above the FT300 (its wrench does not pass through the sensor).
     hand_above_sensor: bool,
     probe_pose: Isometry3<f64>,
@@ -402,6 +404,7 @@ impl Plant {
             manual_compensation: pc.manual_friction_compensation,
             torque_command: None,
             hand_wrench: Vector6::zeros(),
+            surface_shift: Vector3::zeros(),
             hand_above_sensor: false,
             probe_pose: Isometry3::identity(),
             faulted: false,
@@ -505,6 +508,17 @@ impl Plant {
         self.hand_wrench = wrench;
     }
 
+    /// Moves the whole surface by `shift` (base frame, m) from its configured place: a patient
+    /// moving under the probe. Real-time safe (a vector is stored; queries translate the point).
+    pub fn set_surface_shift(&mut self, shift: Vector3<f64>) {
+        self.surface_shift = shift;
+    }
+
+    /// How far the surface is moved (see [`Plant::set_surface_shift`]).
+    pub fn surface_shift(&self) -> Vector3<f64> {
+        self.surface_shift
+    }
+
     /// Where the hand holds: on the probe (the default; its wrench passes through the FT300 with the
     /// contact's) or on a handle on the flange, above the sensor, as when demonstrating, so that
     /// the sensor measures the contact alone. The arm's motion is the same either way (all of it is
@@ -557,12 +571,14 @@ impl Plant {
             .frame_jacobian(&self.data, self.probe, &mut self.jac);
         self.probe_pose = self.model.frame_pose(&self.data, self.probe);
         let twist = mul_jac(&self.jac, &self.qd);
-        self.contact.evaluate(
-            self.surface.as_ref(),
-            &self.probe_pose,
-            &twist,
-            &mut self.contact_state,
+        // A moved surface is met as the probe moved the other way (same wrench, same torques
+        // about the probe origin).
+        let met = Isometry3::from_parts(
+            (self.probe_pose.translation.vector - self.surface_shift).into(),
+            self.probe_pose.rotation,
         );
+        self.contact
+            .evaluate(self.surface.as_ref(), &met, &twist, &mut self.contact_state);
     }
 
     /// One linearly-implicit Euler substep from `t = steps · h` (equations in the module docs).
@@ -587,12 +603,14 @@ impl Plant {
         self.jac.copy_from(self.data.jacobian());
         self.probe_pose = *self.data.frame_pose();
         let twist = mul_jac(&self.jac, &self.qd);
-        self.contact.evaluate(
-            self.surface.as_ref(),
-            &self.probe_pose,
-            &twist,
-            &mut self.contact_state,
+        // A moved surface is met as the probe moved the other way (same wrench, same torques
+        // about the probe origin).
+        let met = Isometry3::from_parts(
+            (self.probe_pose.translation.vector - self.surface_shift).into(),
+            self.probe_pose.rotation,
         );
+        self.contact
+            .evaluate(self.surface.as_ref(), &met, &twist, &mut self.contact_state);
         let external = self.contact_state.wrench + self.hand_wrench;
 
         let needs_gravity = !matches!(
