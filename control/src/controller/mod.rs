@@ -130,6 +130,15 @@ pub struct AdmittanceConfig {
     pub stiffness_estimate_n_per_m: f64,
     /// Largest normal speed the admittance may command, m/s.
     pub max_speed_m_per_s: f64,
+    /// The yield reflex (a patient moving toward the probe): when the pressing force is more than
+    /// `yield_margin_n` above its reference, the probe gives way as fast as the force's rate says
+    /// the surface comes (rate over `stiffness_estimate_n_per_m`), plus `yield_gain` per newton of
+    /// the excess, up to `yield_max_speed_m_per_s`, N, m/s/N and m/s.
+    pub yield_margin_n: f64,
+    pub yield_gain_m_per_s_per_n: f64,
+    pub yield_max_speed_m_per_s: f64,
+    /// Gain of the normal velocity loop while yielding (instead of `normal_velocity_gain_per_s`), 1/s.
+    pub yield_accel_gain_per_s: f64,
 }
 
 impl Default for AdmittanceConfig {
@@ -140,6 +149,10 @@ impl Default for AdmittanceConfig {
             ki_m_per_s2_per_n: 0.0,
             stiffness_estimate_n_per_m: 0.0,
             max_speed_m_per_s: 0.02,
+            yield_margin_n: 2.0,
+            yield_gain_m_per_s_per_n: 0.0,
+            yield_max_speed_m_per_s: 0.5,
+            yield_accel_gain_per_s: 60.0,
         }
     }
 }
@@ -277,6 +290,49 @@ pub enum Fault {
     ForceLimit { force_n: f64 },
     /// The hardware reported a fault or the loop was asked to abort (by code).
     External { code: u16 },
+    /// No new force/torque sample for this long, ms (the loop's watchdog).
+    SensorSilent { ms: f64 },
+    /// A force/torque axis read at the sensor's full scale (saturated): its index and value.
+    SensorSaturated { axis: u8, value: f64 },
+    /// No fresh arm state for this long, ms (the loop's watchdog).
+    ArmStale { ms: f64 },
+    /// The operator's console sent no heartbeat for this long, ms.
+    Heartbeat { ms: f64 },
+    /// This many consecutive control periods overran their deadline.
+    Overruns { count: u32 },
+}
+
+impl std::fmt::Display for Fault {
+    /// The cause, with the values that triggered it, for the operator.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Fault::NonFiniteMeasurement => {
+                f.write_str("a joint or force/torque reading was not a finite number")
+            }
+            Fault::QpFailed { status } => write!(f, "the control QP did not solve ({status:?})"),
+            Fault::QpNonFiniteData => f.write_str("the control QP's data was not finite"),
+            Fault::ForceLimit { force_n } => {
+                write!(f, "pressing force {force_n:.1} N above the force cap")
+            }
+            Fault::External { code: 0xAB } => f.write_str("aborted"),
+            Fault::External { code: 0xD1 } => f.write_str("a hardware link broke or timed out"),
+            Fault::External { code: 0xD2 } => f.write_str("a device sent invalid data"),
+            Fault::External { code } => write!(f, "the arm reported error code {code}"),
+            Fault::SensorSilent { ms } => write!(f, "no force/torque sample for {ms:.0} ms"),
+            Fault::SensorSaturated { axis, value } => write!(
+                f,
+                "force/torque axis {} saturated at {value:.1}",
+                ["Fx", "Fy", "Fz", "Mx", "My", "Mz"][(*axis as usize).min(5)]
+            ),
+            Fault::ArmStale { ms } => write!(f, "no fresh arm state for {ms:.0} ms"),
+            Fault::Heartbeat { ms } => {
+                write!(f, "no heartbeat from the operator's console for {ms:.0} ms")
+            }
+            Fault::Overruns { count } => {
+                write!(f, "{count} control periods in a row overran their deadline")
+            }
+        }
+    }
 }
 
 /// The controller's mode.
@@ -341,6 +397,15 @@ pub struct Controller {
     weights: Vec<f64>,
     u_min: Vec<f64>,
     u_max: Vec<f64>,
+    /// The pressing force's rate between the last two samples, N/s, and that sample's seq, time
+    /// and force.
+    force_rate: f64,
+    rate_seq: u64,
+    rate_t: f64,
+    rate_f: f64,
+    /// Fault injection: make the next QP infeasible; the bound to put back after it.
+    infeasible_next: bool,
+    infeasible_restore: Option<f64>,
     q_d: Vec<f64>,
     qd_d: Vec<f64>,
     qdd_d: Vec<f64>,
@@ -553,6 +618,12 @@ impl Controller {
             weights,
             u_min,
             u_max,
+            infeasible_next: false,
+            infeasible_restore: None,
+            force_rate: 0.0,
+            rate_seq: u64::MAX,
+            rate_t: 0.0,
+            rate_f: 0.0,
             q_d: q0.to_vec(),
             qd_d: vec![0.0; n],
             qdd_d: vec![0.0; n],
@@ -622,6 +693,13 @@ impl Controller {
         self.force_integral = 0.0;
         self.admittance_integral = 0.0;
         self.cap_count = 0;
+    }
+
+    /// Fault injection: the next tick's QP is given crossing bounds on the pressing force
+    /// (`f_max + 1 ≤ f_c ≤ f_max`), so that it is infeasible and the solver-failure path runs
+    /// exactly as for a real one (hold, then back off). Never allocates.
+    pub fn inject_infeasible_qp(&mut self) {
+        self.infeasible_next = true;
     }
 
     /// Whether the controller is in its safe state.
@@ -755,6 +833,19 @@ impl Controller {
         self.last_contact_wrench = w_env;
         let f_meas = fc_meas[nc - 1];
         self.last_measured_force = f_meas;
+        // The pressing force's rate, from distinct samples (the yield reflex's estimate of how
+        // fast the surface comes at the probe).
+        if ft.seq != self.rate_seq {
+            let dt_s = ft.t - self.rate_t;
+            self.force_rate = if self.rate_seq != u64::MAX && dt_s > 1e-4 && dt_s < 0.05 {
+                (f_meas - self.rate_f) / dt_s
+            } else {
+                0.0
+            };
+            self.rate_seq = ft.seq;
+            self.rate_t = ft.t;
+            self.rate_f = f_meas;
+        }
         self.fc_meas[..nc].copy_from_slice(&fc_meas[..nc]);
         // The free-direction forces enter Γ as forces on the robot.
         self.fu[..nu].copy_from_slice(&fu[..nu]);
@@ -874,10 +965,27 @@ impl Controller {
                         } else {
                             adm.kp_m_per_s_per_n
                         };
-                        let v_in = (kp * e_f + self.admittance_integral + ff)
+                        let mut v_in = (kp * e_f + self.admittance_integral + ff)
                             .clamp(-adm.max_speed_m_per_s, adm.max_speed_m_per_s);
+                        let excess = -e_f - adm.yield_margin_n;
+                        let mut gain = self.cfg.normal_velocity_gain_per_s;
+                        if excess > 0.0 {
+                            // Give way as fast as the surface comes (the force's rate over the
+                            // contact's stiffness), and more with the excess.
+                            let k_env = adm.stiffness_estimate_n_per_m;
+                            let surface = if k_env > 0.0 {
+                                self.force_rate.max(0.0) / k_env
+                            } else {
+                                0.0
+                            };
+                            v_in =
+                                (v_in.min(0.0) - surface - adm.yield_gain_m_per_s_per_n * excess)
+                                    .max(-adm.yield_max_speed_m_per_s);
+                            // Reach the yield speed within a few ticks.
+                            gain = gain.max(adm.yield_accel_gain_per_s);
+                        }
                         // v_n is outward; the admittance speed is inward.
-                        self.cfg.normal_velocity_gain_per_s * (-v_in - v_n)
+                        gain * (-v_in - v_n)
                     }
                     _ => {
                         // Damp the normal velocity about the one the force reference's rate needs on
@@ -896,6 +1004,12 @@ impl Controller {
             }
         }
 
+        if self.infeasible_next {
+            // Fault injection: this tick's pressing-force bounds cross (f_max + 1 ≤ f ≤ f_max).
+            self.infeasible_next = false;
+            self.infeasible_restore = Some(self.u_min[n + nc - 1]);
+            self.u_min[n + nc - 1] = self.u_max[n + nc - 1] + 1.0;
+        }
         let inputs = QpInputs {
             minv: &self.minv,
             nle: &self.nle_f,
@@ -911,7 +1025,11 @@ impl Controller {
             u_max: &self.u_max,
             mu: self.cfg.friction_mu,
         };
-        match self.qp.solve(&inputs) {
+        let solved = self.qp.solve(&inputs);
+        if let Some(lo) = self.infeasible_restore.take() {
+            self.u_min[n + nc - 1] = lo;
+        }
+        match solved {
             Ok(()) => {}
             Err(QpFailure::Status(status)) => return Err(Fault::QpFailed { status }),
             Err(QpFailure::NonFiniteData) => return Err(Fault::QpNonFiniteData),
