@@ -11,6 +11,7 @@ pub mod guidance;
 pub mod hardware;
 pub mod hw;
 pub mod ik;
+pub mod inject;
 pub mod lfd;
 pub mod model;
 pub mod phantom;

@@ -20,6 +20,44 @@ pub(crate) struct HardwareIo {
     pub command: ArmCommand,
     pub truth: Option<Truth>,
     fault: Option<CycleStatus>,
+    watchdog: Option<Watchdog>,
+    /// A fault the watchdog found, for the next update; and whether it has found one since it was
+    /// last rearmed.
+    watched: Option<Fault>,
+    latched: bool,
+    ft_seq: u64,
+    ft_fresh_t: f64,
+    arm_fresh_t: f64,
+    /// The last statuses the arm and the sensor returned.
+    pub arm_status: CycleStatus,
+    pub sensor_status: CycleStatus,
+}
+
+/// The loop's own checks of what the hardware delivers, whatever the backend (the drivers have
+/// theirs too; the simulator's devices never time out by themselves).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Watchdog {
+    /// No new force/torque sample for longer than this is a fault, s.
+    pub sensor_timeout_s: f64,
+    /// No fresh arm state for longer than this is a fault, s.
+    pub arm_timeout_s: f64,
+    /// A force axis at or above this magnitude is saturated, N; a torque axis, N·m.
+    pub saturation_n: f64,
+    pub saturation_nm: f64,
+}
+
+impl Default for Watchdog {
+    /// The FT300 streams at 100 Hz and the xArm reports at 100 Hz: three periods each. The FT300
+    /// saturates at ±32767 counts (327.67 N, 32.767 N·m); a reading within 2 % of that is taken as
+    /// saturated, since the device's zeroing has been taken off it.
+    fn default() -> Self {
+        Self {
+            sensor_timeout_s: 0.030,
+            arm_timeout_s: 0.030,
+            saturation_n: 321.0,
+            saturation_nm: 32.1,
+        }
+    }
 }
 
 impl HardwareIo {
@@ -30,20 +68,109 @@ impl HardwareIo {
             command: ArmCommand::Hold,
             truth: None,
             fault: None,
+            watchdog: None,
+            watched: None,
+            latched: false,
+            ft_seq: u64::MAX,
+            ft_fresh_t: f64::NAN,
+            arm_fresh_t: f64::NAN,
+            arm_status: CycleStatus::Stale,
+            sensor_status: CycleStatus::Stale,
         }
     }
 
-    /// Reads the arm and the sensor at `t`, remembering a fault.
-    pub fn read<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) {
-        let s = hw.arm().read(t, &mut self.arm);
+    /// Checks every reading against `w` from now on.
+    pub fn with_watchdog(mut self, w: Watchdog) -> Self {
+        self.watchdog = Some(w);
+        self
+    }
+
+    /// A status the hardware did not give but a fault injection says it did.
+    pub fn inject_status(&mut self, s: CycleStatus) {
         if s.is_fault() {
             self.fault = Some(s);
+        }
+    }
+
+    /// The watchdog's view of a reading, after any injected change to it: freshness of the sensor
+    /// sample and the arm state (`arm_ok`: this cycle's arm read was fresh), and saturation.
+    pub fn watch(&mut self, t: f64, arm_ok: bool) {
+        let Some(w) = self.watchdog else { return };
+        // One fault per stop: once one is found the loop is in its safe state for it, and the
+        // clocks go on for the checks before the next scan.
+        let mut found = None;
+        // Every tick, whether or not the sample is new: nothing saturated reaches the controller.
+        for (axis, v) in self.ft.wrench.iter().enumerate() {
+            let limit = if axis < 3 {
+                w.saturation_n
+            } else {
+                w.saturation_nm
+            };
+            if v.abs() >= limit && found.is_none() {
+                found = Some(Fault::SensorSaturated {
+                    axis: axis as u8,
+                    value: *v,
+                });
+            }
+        }
+        if self.ft.seq != self.ft_seq {
+            self.ft_seq = self.ft.seq;
+            self.ft_fresh_t = t;
+        } else if t - self.ft_fresh_t > w.sensor_timeout_s && found.is_none() {
+            found = Some(Fault::SensorSilent {
+                ms: (t - self.ft_fresh_t) * 1e3,
+            });
+        }
+        if arm_ok || self.arm_fresh_t.is_nan() {
+            self.arm_fresh_t = t;
+        } else if t - self.arm_fresh_t > w.arm_timeout_s && found.is_none() {
+            found = Some(Fault::ArmStale {
+                ms: (t - self.arm_fresh_t) * 1e3,
+            });
+        }
+        if !self.latched && self.watched.is_none() {
+            self.watched = found;
+        }
+    }
+
+    /// Why a scan cannot start on this hardware now, if it cannot: the arm or the sensor in
+    /// fault, or the sensor silent.
+    pub fn not_ready(&self, t: f64) -> Option<&'static str> {
+        if self.arm_status.is_fault() {
+            return Some("the arm reports a fault: clear its error and enable it first");
+        }
+        if self.sensor_status.is_fault() {
+            return Some("the force sensor reports a fault");
+        }
+        let timeout = self.watchdog.map_or(f64::INFINITY, |w| w.sensor_timeout_s);
+        if !(t - self.ft_fresh_t <= timeout) {
+            return Some("the force sensor sends no data");
+        }
+        None
+    }
+
+    /// Starts the watchdog's clocks again (after a stop: a new scan does not inherit the silence
+    /// that faulted the last one).
+    pub fn rearm(&mut self, t: f64) {
+        self.arm_fresh_t = t;
+        self.watched = None;
+        self.latched = false;
+    }
+
+    /// Reads the arm and the sensor at `t`, remembering a fault; returns the arm's status.
+    pub fn read<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) -> CycleStatus {
+        let arm = hw.arm().read(t, &mut self.arm);
+        if arm.is_fault() {
+            self.fault = Some(arm);
         }
         let s = hw.sensor().read(t, &mut self.ft);
         if s.is_fault() {
             self.fault = Some(s);
         }
+        self.arm_status = arm;
+        self.sensor_status = s;
         self.truth = hw.truth();
+        arm
     }
 
     /// Writes this period's command, remembering a fault.
@@ -57,6 +184,11 @@ impl HardwareIo {
     /// A hardware fault seen since the last update sends the controller to its safe state and is
     /// returned, for the caller to record.
     pub fn apply_fault(&mut self, controller: &mut Controller, t: f64) -> Option<Fault> {
+        if let Some(f) = self.watched.take() {
+            self.latched = true;
+            self.fault = None;
+            return Some(controller.enter_safe_state(t, f));
+        }
         let status = self.fault.take()?;
         let code = match status {
             CycleStatus::DeviceError(c) => c,

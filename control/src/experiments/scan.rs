@@ -52,6 +52,10 @@ pub struct ScanSetup {
     pub rt_priority: Option<u8>,
     /// Reconstruct while the scan runs, with these settings (`None`: keep the frames only).
     pub reconstruction: Option<(ReconConfig, ProbeCalibration)>,
+    /// Faults to inject (see [`crate::inject`]).
+    pub injections: Vec<crate::inject::Injection>,
+    /// The loop's checks of the hardware's freshness and saturation.
+    pub watchdog: crate::experiments::Watchdog,
 }
 
 impl ScanSetup {
@@ -72,6 +76,8 @@ impl ScanSetup {
             profile: None,
             rt_priority: None,
             reconstruction: None,
+            injections: Vec::new(),
+            watchdog: crate::experiments::Watchdog::default(),
         }
     }
 }
@@ -118,7 +124,9 @@ pub struct ScanOutcome {
     pub force_setpoint_n: f64,
     /// Sweep duration (simulated), s.
     pub duration_s: f64,
+    /// Force against the setpoint: true force on the simulator, measured on the drivers.
     pub force: ErrorFigures,
+    pub force_is_true: bool,
     /// Lateral error of the probe centre from the true spinous-process line, mm.
     pub lateral_mm: ErrorFigures,
     /// Detector on the scan's own frames: lateral error p50/p95 (mm) on frames with a visible
@@ -131,6 +139,12 @@ pub struct ScanOutcome {
     pub faults: Vec<Fault>,
     pub stats: LoopStats,
     pub completed: bool,
+    /// How the scan ended: `completed`, `aborted`, `faulted`, `no_contact`.
+    pub end: &'static str,
+    /// The largest pressing force of the whole scan, every tick (true on the simulator), N.
+    pub peak_force_n: f64,
+    /// What each injected fault did.
+    pub injections: Vec<crate::service::InjectionReport>,
     /// Sweep frames the loop recorded that did not reach this thread (the service drops a frame
     /// rather than wait for a slow reader in real time); always 0 at [`Speed::Max`].
     pub frames_dropped: usize,
@@ -164,6 +178,28 @@ pub fn run(
     phantom: &Phantom,
     setup: ScanSetup,
 ) -> Result<ScanOutcome, ScanError> {
+    run_inner(model, phantom, setup, None)
+}
+
+/// Runs an autonomous scan of `phantom` on the given arm and sensor (the drivers of `[hardware]`,
+/// e.g. against `spinesweep emulate xarm --phantom`): real time and servo only. The probe starts
+/// wherever the arm is. Without ground truth, frames and errors use the model's pose at the
+/// measured joints, and the force figures the measured force ([`ScanOutcome::force_is_true`]).
+pub fn run_on(
+    model: &RobotModel,
+    phantom: &Phantom,
+    setup: ScanSetup,
+    hardware: crate::service::Backend,
+) -> Result<ScanOutcome, ScanError> {
+    run_inner(model, phantom, setup, Some(hardware))
+}
+
+fn run_inner(
+    model: &RobotModel,
+    phantom: &Phantom,
+    setup: ScanSetup,
+    hardware: Option<crate::service::Backend>,
+) -> Result<ScanOutcome, ScanError> {
     let force_n = setup
         .force_n
         .unwrap_or_else(|| force_for_bmi(phantom.bmi()));
@@ -176,7 +212,9 @@ pub fn run(
     cfg.sim = setup.sim.clone();
     cfg.ultrasound = setup.ultrasound;
     cfg.detector = setup.detector;
+    cfg.watchdog = setup.watchdog;
     let mut req = ScanRequest::new(0, force_n);
+    req.injections = setup.injections.clone();
     req.speed_m_per_s = setup.guidance.speed_m_per_s;
     req.start_s_m = setup.start_s_m;
     req.length_m = setup.length_m;
@@ -200,8 +238,11 @@ pub fn run(
         }
         None => None,
     };
-    let service =
-        RobotService::start_with_scan(cfg, req).map_err(|e| ScanError::Setup(e.to_string()))?;
+    let service = match hardware {
+        None => RobotService::start_with_scan(cfg, req),
+        Some(hw) => RobotService::start_with_scan_on(cfg, req, hw),
+    }
+    .map_err(|e| ScanError::Setup(e.to_string()))?;
     let capacity = (length_m / setup.guidance.speed_m_per_s * 10.0 * 1.2) as usize + 64;
     let mut frames: Vec<FrameRecord> = Vec::with_capacity(capacity);
     let mut pixels: Vec<u8> = Vec::with_capacity(capacity * frame_size.0 * frame_size.1);
@@ -290,6 +331,7 @@ pub fn run(
     Ok(ScanOutcome {
         duration_s: result.duration_s,
         force: result.force,
+        force_is_true: result.force_is_true,
         lateral_mm: result.lateral_mm,
         detector_error_p50_mm: q(0.5),
         detector_error_p95_mm: q(0.95),
@@ -297,6 +339,14 @@ pub fn run(
         detector_false_positive_rate: rate(false_pos, gaps),
         faults: result.faults.clone(),
         completed: result.end == ScanEnd::Completed,
+        end: match result.end {
+            ScanEnd::Completed => "completed",
+            ScanEnd::Aborted => "aborted",
+            ScanEnd::Faulted { .. } => "faulted",
+            ScanEnd::NoContact => "no_contact",
+        },
+        peak_force_n: result.peak_force_n,
+        injections: result.injections.clone(),
         force_setpoint_n: result.force_setpoint_n,
         stats,
         frames_dropped: result.frames.len().saturating_sub(frames.len()),

@@ -34,16 +34,22 @@ use crate::controller::{
 };
 use crate::detector::{Detection, DetectorConfig, SpinousDetector};
 use crate::experiments::board::ErrorFigures;
-use crate::experiments::push_bounded;
 use crate::experiments::scan::{FrameRecord, ScanRow};
+use crate::experiments::{push_bounded, Watchdog};
 use crate::guidance::{Guidance, GuidanceConfig};
 use crate::hardware::{Actuation, Hardware};
+use crate::hardware::{CycleStatus, Disturbance, WrenchSample};
+use crate::hw::ft300_proto;
 use crate::hw::slot::{f64_to_word, word_to_f64, SeqSlot, Words};
+use crate::inject::{InjectKind, Injection};
 use crate::lfd::schedule::{GainSchedule, ScheduleInput};
 use crate::model::RobotModel;
 use crate::phantom::{Phantom, ProbePlacement};
 use crate::rt::{self, Cycle, Flow, LoopStats, Speed};
 use crate::sim::{SimConfig, Simulator};
+
+/// The backend the loop runs on: the embedded simulator or the configured drivers.
+pub type Backend = Box<dyn Hardware>;
 use crate::ultrasound::{Frame, UltrasoundConfig, UltrasoundRenderer};
 use imaging::{Acquire, Imaged, Imager, Imaging, ToImager};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
@@ -76,6 +82,12 @@ pub struct ServiceConfig {
     pub telemetry_capacity: usize,
     /// Frame buffers circulating between the loop and the server.
     pub frame_pool: usize,
+    /// The loop's checks of the sensor's and the arm's freshness and of saturation.
+    pub watchdog: Watchdog,
+    /// A scan that asks for the operator's heartbeat faults after this long without one, s.
+    pub heartbeat_timeout_s: f64,
+    /// In real time, this many overruns in a row fault the running scan.
+    pub max_consecutive_overruns: u64,
 }
 
 impl ServiceConfig {
@@ -95,6 +107,9 @@ impl ServiceConfig {
             detector: DetectorConfig::default(),
             telemetry_capacity: 8192,
             frame_pool: 32,
+            watchdog: Watchdog::default(),
+            heartbeat_timeout_s: 2.0,
+            max_consecutive_overruns: 10,
         }
     }
 }
@@ -114,6 +129,11 @@ pub struct ScanRequest {
     pub start_lateral_m: f64,
     /// A learned impedance schedule, read at the scan's progress.
     pub profile: Option<GainSchedule>,
+    /// Whether the scan needs the operator's heartbeat ([`RobotService::heartbeat`]) at least
+    /// every `heartbeat_timeout_s`.
+    pub heartbeat: bool,
+    /// Faults to inject (tests of the safety paths; see [`crate::inject`]).
+    pub injections: Vec<Injection>,
 }
 
 impl ScanRequest {
@@ -126,6 +146,8 @@ impl ScanRequest {
             length_m: None,
             start_lateral_m: 0.0,
             profile: None,
+            heartbeat: false,
+            injections: Vec::new(),
         }
     }
 }
@@ -210,13 +232,24 @@ pub struct Sample {
 pub const FAULT_NON_FINITE: u16 = 0xF1;
 pub const FAULT_QP: u16 = 0xF2;
 pub const FAULT_FORCE_LIMIT: u16 = 0xF3;
+pub const FAULT_SENSOR_SILENT: u16 = 0xF4;
+pub const FAULT_SENSOR_SATURATED: u16 = 0xF5;
+pub const FAULT_ARM_STALE: u16 = 0xF6;
+pub const FAULT_HEARTBEAT: u16 = 0xF7;
+pub const FAULT_OVERRUNS: u16 = 0xF8;
 
-fn fault_code(f: &Fault) -> u16 {
+/// The telemetry code of a fault.
+pub fn fault_code(f: &Fault) -> u16 {
     match f {
         Fault::NonFiniteMeasurement => FAULT_NON_FINITE,
         Fault::QpFailed { .. } | Fault::QpNonFiniteData => FAULT_QP,
         Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
         Fault::External { code } => *code,
+        Fault::SensorSilent { .. } => FAULT_SENSOR_SILENT,
+        Fault::SensorSaturated { .. } => FAULT_SENSOR_SATURATED,
+        Fault::ArmStale { .. } => FAULT_ARM_STALE,
+        Fault::Heartbeat { .. } => FAULT_HEARTBEAT,
+        Fault::Overruns { .. } => FAULT_OVERRUNS,
     }
 }
 
@@ -398,15 +431,43 @@ pub struct ScanResult {
     pub rows: Vec<ScanRow>,
     pub frames: Vec<FrameRecord>,
     pub faults: Vec<Fault>,
-    /// True force against the setpoint and lateral error of the probe from the true line over the
-    /// sweep (simulator only; zeros on hardware).
+    /// Force against the setpoint over the sweep: the true contact force on the simulator, the
+    /// measured one on the drivers (see `force_is_true`).
     pub force: ErrorFigures,
+    pub force_is_true: bool,
+    /// Lateral error of the probe from the phantom's spinous-process line over the sweep, mm: at
+    /// the true probe pose on the simulator, at the model's pose at the measured joints on the
+    /// drivers (meaningful when the arm scans that phantom, as the virtual xArm does).
     pub lateral_mm: ErrorFigures,
     /// Sweep duration, s.
     pub duration_s: f64,
     /// For an abort: wall time from the caller's `abort` to the control thread's first safe-state
     /// command (the back-off begins in that same update), s.
     pub abort_reaction_s: Option<f64>,
+    /// The largest pressing force of the whole scan, every tick: true on the simulator, measured
+    /// on the drivers, N.
+    pub peak_force_n: f64,
+    /// What each injected fault did.
+    pub injections: Vec<InjectionReport>,
+}
+
+/// What an injected fault did.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct InjectionReport {
+    pub kind: InjectKind,
+    /// When it was due, s after the sweep began.
+    pub t_s: f64,
+    pub value: f64,
+    /// Loop time from the fault's onset (for a heartbeat loss: from the moment the heartbeat was
+    /// overdue) to the first tick in the safe state, ms; `None` if the loop did not stop.
+    pub reaction_ms: Option<f64>,
+    /// The largest pressing force from the onset on, N.
+    pub peak_force_n: f64,
+    /// `faulted`, `aborted`, `survived` (the scan went on and ended by itself), `not reached` (the
+    /// scan ended first), `unsupported` (this backend cannot make it), `already stopped`.
+    pub outcome: &'static str,
+    /// The fault the loop raised for it.
+    pub fault: Option<Fault>,
 }
 
 /// What the loop reports besides telemetry.
@@ -443,14 +504,24 @@ pub struct RobotService {
     ring: Arc<TelemetryRing>,
     recorder_progress: Arc<AtomicU64>,
     running: Arc<AtomicBool>,
-    thread: Mutex<Option<std::thread::JoinHandle<(LoopStats, Simulator, ServiceCycle)>>>,
+    heartbeats: Arc<AtomicU64>,
+    thread: Mutex<Option<std::thread::JoinHandle<(LoopStats, Backend, ServiceCycle)>>>,
     imager: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
 impl RobotService {
     /// Starts the loop on the embedded simulator, the probe parked 8 cm above L5.
     pub fn start(cfg: ServiceConfig) -> Result<Self, String> {
-        Self::launch(cfg, None)
+        Self::launch(cfg, None, None)
+    }
+
+    /// Starts the loop on the given arm and sensor (the drivers of `[hardware]`: the real devices
+    /// or their emulators), holding the probe wherever the arm is. Only in real time and servo
+    /// actuation: the xArm has no torque interface and runs on the wall clock. There is no ground
+    /// truth then: frames are rendered, and errors measured, at the probe pose of the model at the
+    /// measured joints, and force figures come from the measured force.
+    pub fn start_on(cfg: ServiceConfig, hardware: Backend) -> Result<Self, String> {
+        Self::launch(cfg, None, Some(hardware))
     }
 
     /// Starts the loop with a scan that begins at its first cycle: a batch run whose every tick,
@@ -458,10 +529,25 @@ impl RobotService {
     /// begins whenever the command arrives, after some ticks of holding).
     pub fn start_with_scan(cfg: ServiceConfig, req: ScanRequest) -> Result<Self, CommandError> {
         let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
-        Self::launch(cfg, Some(Box::new(task))).map_err(CommandError::Invalid)
+        Self::launch(cfg, Some(Box::new(task)), None).map_err(CommandError::Invalid)
     }
 
-    fn launch(cfg: ServiceConfig, task: Option<Box<ScanTask>>) -> Result<Self, String> {
+    /// [`RobotService::start_with_scan`] on the given arm and sensor (see
+    /// [`RobotService::start_on`]).
+    pub fn start_with_scan_on(
+        cfg: ServiceConfig,
+        req: ScanRequest,
+        hardware: Backend,
+    ) -> Result<Self, CommandError> {
+        let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
+        Self::launch(cfg, Some(Box::new(task)), Some(hardware)).map_err(CommandError::Invalid)
+    }
+
+    fn launch(
+        cfg: ServiceConfig,
+        task: Option<Box<ScanTask>>,
+        hardware: Option<Backend>,
+    ) -> Result<Self, String> {
         cfg.guidance.validate()?;
         cfg.ultrasound.validate()?;
         let model = &cfg.model;
@@ -473,22 +559,46 @@ impl RobotService {
             press_m: -PARK_HEIGHT_M,
             ..Default::default()
         });
-        let seed_q = reach
-            .q
-            .first()
-            .cloned()
-            .unwrap_or_else(|| vec![0.0; model.nv()]);
-        let q0 = crate::ik::solve(model, probe, &park, &seed_q)
-            .map_err(|e| format!("park pose unreachable: {e}"))?;
-        let sim = Simulator::new(
-            model,
-            &cfg.sim,
-            Box::new(cfg.phantom.surface().clone()),
-            &q0,
-            cfg.actuation,
-            cfg.seed,
-        )
-        .map_err(|e| e.to_string())?;
+        let (q0, hold, hw): (Vec<f64>, Isometry3<f64>, Backend) = match hardware {
+            None => {
+                let seed_q = reach
+                    .q
+                    .first()
+                    .cloned()
+                    .unwrap_or_else(|| vec![0.0; model.nv()]);
+                let q0 = crate::ik::solve(model, probe, &park, &seed_q)
+                    .map_err(|e| format!("park pose unreachable: {e}"))?;
+                let sim = Simulator::new(
+                    model,
+                    &cfg.sim,
+                    Box::new(cfg.phantom.surface().clone()),
+                    &q0,
+                    cfg.actuation,
+                    cfg.seed,
+                )
+                .map_err(|e| e.to_string())?;
+                (q0, park, Box::new(sim))
+            }
+            Some(mut hw) => {
+                if cfg.speed != Speed::Realtime {
+                    return Err("the drivers run on the wall clock: use speed realtime".into());
+                }
+                if cfg.actuation != Actuation::Servo {
+                    return Err(format!(
+                        "the arm is driven in servo mode; {:?} actuation needs the simulator",
+                        cfg.actuation
+                    ));
+                }
+                hw.arm()
+                    .activate(cfg.actuation)
+                    .map_err(|e| format!("cannot activate the arm: {e}"))?;
+                let q0 = first_state(hw.as_mut(), model.nv())?;
+                let mut data = crate::model::ModelData::new(model);
+                model.forward_kinematics(&mut data, &q0);
+                let here = model.frame_pose(&data, probe);
+                (q0, here, hw)
+            }
+        };
         let mut controller_cfg = cfg.controller.clone();
         if controller_cfg.admittance.stiffness_estimate_n_per_m <= 0.0 {
             controller_cfg.admittance.stiffness_estimate_n_per_m =
@@ -519,10 +629,11 @@ impl RobotService {
         let ring = Arc::new(TelemetryRing::new(cfg.telemetry_capacity));
         let recorder_progress = Arc::new(AtomicU64::new(u64::MAX));
         let running = Arc::new(AtomicBool::new(true));
+        let heartbeats = Arc::new(AtomicU64::new(0));
         let cycle = ServiceCycle {
             controller,
-            io: crate::experiments::HardwareIo::new(model.nv()),
-            hold: park,
+            io: crate::experiments::HardwareIo::new(model.nv()).with_watchdog(cfg.watchdog),
+            hold,
             task,
             commands: cmd_rx,
             acks: ack_tx,
@@ -539,9 +650,12 @@ impl RobotService {
             last_fault: 0,
             last_update_us: 0.0,
             last_tick: None,
+            heartbeats: heartbeats.clone(),
+            max_consecutive_overruns: cfg.max_consecutive_overruns,
+            overran: None,
         };
         let period = cfg.actuation.period_s();
-        let handle = rt::spawn(period, cfg.speed, u64::MAX, cfg.rt_priority, sim, cycle)
+        let handle = rt::spawn(period, cfg.speed, u64::MAX, cfg.rt_priority, hw, cycle)
             .map_err(|e| format!("cannot start the real-time thread: {e}"))?;
         Ok(Self {
             cfg,
@@ -552,6 +666,7 @@ impl RobotService {
             ring,
             recorder_progress,
             running,
+            heartbeats,
             thread: Mutex::new(Some(handle)),
             imager: Mutex::new(Some(imager_thread)),
         })
@@ -597,6 +712,12 @@ impl RobotService {
     }
 
     /// A new reader of the telemetry, starting at the newest sample.
+    /// The operator's console is alive: a scan that needs the heartbeat faults when none has come
+    /// for `heartbeat_timeout_s`. Never blocks.
+    pub fn heartbeat(&self) {
+        self.heartbeats.fetch_add(1, Ordering::AcqRel);
+    }
+
     pub fn subscribe(&self) -> TelemetryCursor {
         let head = self.ring.head.load(Ordering::Acquire);
         TelemetryCursor {
@@ -672,6 +793,20 @@ impl Drop for RobotService {
     }
 }
 
+/// The arm's first state on the drivers: its report thread may need a few periods after activation.
+fn first_state(hw: &mut dyn Hardware, joints: usize) -> Result<Vec<f64>, String> {
+    let mut state = crate::hardware::ArmState::new(joints);
+    let mut last = crate::hardware::CycleStatus::Stale;
+    for _ in 0..100 {
+        last = hw.arm().read(0.0, &mut state);
+        if !last.is_fault() {
+            return Ok(state.q().to_vec());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Err(format!("the arm sent no state within 1 s ({last:?})"))
+}
+
 /// `SyncSender::send` with a deadline (std has none): retries `try_send` until it fits. The slot is
 /// empty in practice (one command in flight, the loop takes it at its next cycle); it is full only
 /// when the loop has stopped taking commands.
@@ -735,6 +870,107 @@ enum Phase {
     },
 }
 
+/// Where the probe is and how hard it presses: the simulator's ground truth, or on the drivers the
+/// model's pose at the measured joints and the measured force.
+#[derive(Debug, Clone, Copy)]
+struct Seen {
+    pose: Isometry3<f64>,
+    force_n: f64,
+    /// Whether `force_n` is the true contact force (the simulator) or the measured one.
+    true_force: bool,
+}
+
+impl Seen {
+    fn of(
+        truth: Option<&crate::hardware::Truth>,
+        last: Option<&crate::controller::TickReport>,
+    ) -> Option<Self> {
+        match (truth, last) {
+            (Some(tr), _) => Some(Self {
+                pose: tr.probe_pose,
+                force_n: tr.contact_normal_force,
+                true_force: true,
+            }),
+            (None, Some(r)) => Some(Self {
+                pose: r.probe_pose,
+                force_n: r.measured_force_n,
+                true_force: false,
+            }),
+            (None, None) => None,
+        }
+    }
+}
+
+/// An injected fault as the loop carries it out.
+struct InjectState {
+    inj: Injection,
+    /// Loop time it began.
+    began: Option<f64>,
+    /// Whether the loop was already stopped then.
+    safe_before: bool,
+    supported: bool,
+    /// Loop time of the first tick in the safe state after it began.
+    detected: Option<f64>,
+    fault: Option<Fault>,
+    peak_n: f64,
+    /// Toward the probe (a surface jump).
+    dir: Vector3<f64>,
+    /// Readings left to spoil (ft-nan).
+    left: u32,
+    /// Where its reaction time counts from, when not from `began` (a heartbeat loss: the moment
+    /// the heartbeat was overdue).
+    origin: Option<f64>,
+}
+
+impl InjectState {
+    fn new(inj: Injection) -> Self {
+        Self {
+            inj,
+            began: None,
+            safe_before: false,
+            supported: true,
+            detected: None,
+            fault: None,
+            peak_n: 0.0,
+            dir: Vector3::zeros(),
+            left: inj.value as u32,
+            origin: None,
+        }
+    }
+
+    /// Whether the fault is under way at `t` (an instant kind: only at its first tick).
+    fn active(&self, t: f64) -> bool {
+        self.began
+            .is_some_and(|b| t - b < self.inj.duration_s().max(1e-9) - 1e-9 || t == b)
+    }
+
+    fn report(&self) -> InjectionReport {
+        let origin = self.origin.or(self.began);
+        let outcome = match (self.began, self.detected) {
+            (None, _) => "not reached",
+            _ if !self.supported => "unsupported",
+            _ if self.safe_before => "already stopped",
+            (Some(_), None) => "survived",
+            (Some(_), Some(_)) => match self.fault {
+                Some(Fault::External { code: ABORT_CODE }) => "aborted",
+                _ => "faulted",
+            },
+        };
+        InjectionReport {
+            kind: self.inj.kind,
+            t_s: self.inj.t_s,
+            value: self.inj.value,
+            reaction_ms: match (origin, self.detected) {
+                (Some(o), Some(d)) if !self.safe_before => Some((d - o) * 1e3),
+                _ => None,
+            },
+            peak_force_n: self.peak_n,
+            outcome,
+            fault: self.fault,
+        }
+    }
+}
+
 /// A scan, built off the real-time thread and run by it.
 struct ScanTask {
     scan_id: i64,
@@ -770,6 +1006,17 @@ struct ScanTask {
     force_ref_n: f64,
     progress: f64,
     abort_reaction_s: Option<f64>,
+    injections: Vec<InjectState>,
+    /// Loop time the sweep began (the injections' clock).
+    sweep_t0: Option<f64>,
+    peak_force_n: f64,
+    /// The operator's heartbeat: needed, its timeout, the count last seen and when it last changed.
+    heartbeat: bool,
+    heartbeat_timeout_s: f64,
+    beats_seen: u64,
+    beat_t: f64,
+    /// The FT300 stream decoder the sensor's samples pass through when CRC errors are injected.
+    ft_stream: Option<Box<ft300_proto::StreamParser>>,
 }
 
 impl ScanTask {
@@ -867,6 +1114,22 @@ impl ScanTask {
             force_ref_n: 0.0,
             progress: 0.0,
             abort_reaction_s: None,
+            ft_stream: req
+                .injections
+                .iter()
+                .any(|i| i.kind == InjectKind::FtCrcBurst)
+                .then(|| Box::new(ft300_proto::StreamParser::new())),
+            heartbeat: req.heartbeat
+                || req
+                    .injections
+                    .iter()
+                    .any(|i| i.kind == InjectKind::HeartbeatLoss),
+            injections: req.injections.into_iter().map(InjectState::new).collect(),
+            sweep_t0: None,
+            peak_force_n: 0.0,
+            heartbeat_timeout_s: cfg.heartbeat_timeout_s,
+            beats_seen: 0,
+            beat_t: f64::NAN,
         })
     }
 
@@ -904,7 +1167,7 @@ impl ScanTask {
     fn acquire(
         &mut self,
         t: f64,
-        truth: Option<&crate::hardware::Truth>,
+        seen: Option<Seen>,
         imager: &SyncSender<ToImager>,
         dropped: &mut u64,
     ) {
@@ -923,13 +1186,13 @@ impl ScanTask {
             return;
         }
         self.next_frame_t += self.frame_period;
-        let Some(truth) = truth else { return };
+        let Some(seen) = seen else { return };
         let req = Acquire {
             scan_id: self.scan_id,
             index: self.frame_index,
             t,
-            pose: truth.probe_pose,
-            force_n: truth.contact_normal_force,
+            pose: seen.pose,
+            force_n: seen.force_n,
             sweep: matches!(self.phase, Some(Phase::Sweep { .. })),
         };
         self.frame_index += 1;
@@ -1062,6 +1325,9 @@ impl ScanTask {
         };
         self.phase = Some(next);
         let sweeping = matches!(next, Phase::Sweep { .. });
+        if sweeping && self.sweep_t0.is_none() {
+            self.sweep_t0 = Some(t);
+        }
         if let Phase::Sweep { s0, .. } = next {
             self.progress = ((self.local_s(&here) - s0) / self.length_m).clamp(0.0, 1.0);
         }
@@ -1147,26 +1413,24 @@ impl ScanTask {
         r
     }
 
-    fn record_row(
-        &mut self,
-        t: f64,
-        truth: Option<&crate::hardware::Truth>,
-        measured: f64,
-        reference: &Reference,
-    ) {
-        let (Some(Phase::Sweep { t0, .. }), Some(truth)) = (self.phase, truth) else {
+    fn record_row(&mut self, t: f64, seen: Option<Seen>, measured: f64, reference: &Reference) {
+        let (Some(Phase::Sweep { t0, .. }), Some(seen)) = (self.phase, seen) else {
             return;
         };
         if t < self.next_row_t || self.rows.len() >= self.rows.capacity() {
             return;
         }
         self.next_row_t = t + ROW_EVERY_S;
-        let p = truth.probe_pose.translation.vector;
+        let p = seen.pose.translation.vector;
         let l = self.phantom.frame().to_local(&p);
         let line_r = self.phantom.lateral_offset_m(l.y);
         self.rows.push(ScanRow {
             t: t - t0,
-            force_true_n: truth.contact_normal_force,
+            force_true_n: if seen.true_force {
+                seen.force_n
+            } else {
+                f64::NAN
+            },
             force_measured_n: measured,
             force_ref_n: self.force_n,
             position: p,
@@ -1180,8 +1444,166 @@ impl ScanTask {
         });
     }
 
+    /// Starts the injections that are due, and spoils this cycle's readings as the active ones
+    /// say (`ft_prev`, `arm_prev`: the readings of the last cycle). Returns whether the arm's
+    /// state counts as fresh.
+    fn inject_reads<H: Hardware + ?Sized>(
+        &mut self,
+        t: f64,
+        hw: &mut H,
+        io: &mut crate::experiments::HardwareIo,
+        prev: (&WrenchSample, &crate::hardware::ArmState),
+        mut arm_ok: bool,
+        seen: Option<Seen>,
+        in_safe: bool,
+    ) -> bool {
+        let (ft_prev, arm_prev) = prev;
+        let fresh_ft = io.ft.seq != ft_prev.seq;
+        let ts = self.sweep_t0.map(|t0| t - t0);
+        let mut crc_burst = false;
+        for st in self.injections.iter_mut() {
+            if st.began.is_none() && ts.is_some_and(|ts| ts + 1e-9 >= st.inj.t_s) {
+                st.began = Some(t);
+                st.safe_before = in_safe;
+                if let Some(seen) = seen {
+                    // Toward the probe: against its axis, which points into the back.
+                    st.dir = -(seen.pose.rotation * Vector3::z());
+                }
+            }
+            let Some(began) = st.began else { continue };
+            let active = st.active(t);
+            match st.inj.kind {
+                InjectKind::SurfaceJump => {
+                    let x = ((t - began) / crate::inject::SURFACE_JUMP_S).clamp(0.0, 1.0);
+                    let shift = st.dir * (st.inj.value / 1000.0) * (x * x * (3.0 - 2.0 * x));
+                    st.supported = hw.disturb(&Disturbance::SurfaceShift(shift));
+                }
+                InjectKind::FtSilent if active => io.ft = *ft_prev,
+                InjectKind::FtCrcBurst if active => crc_burst = true,
+                InjectKind::FtSaturate if active => {
+                    for v in io.ft.wrench.iter_mut().take(3) {
+                        *v = ft300_proto::SATURATED_COUNTS as f64
+                            * ft300_proto::FORCE_N_PER_COUNT
+                            * v.signum();
+                    }
+                }
+                InjectKind::FtNan if fresh_ft && st.left > 0 => {
+                    st.left -= 1;
+                    io.ft.wrench.fill(f64::NAN);
+                }
+                InjectKind::ArmReportStale if active => {
+                    io.arm = *arm_prev;
+                    arm_ok = false;
+                }
+                InjectKind::ArmError => {
+                    // A real arm stays in error until it is cleared.
+                    io.inject_status(CycleStatus::DeviceError(st.inj.value as u16));
+                }
+                _ => {}
+            }
+        }
+        if let (Some(parser), true) = (self.ft_stream.as_mut(), fresh_ft) {
+            // The sample travels as an FT300 stream frame through the driver's decoder; in a
+            // burst its CRC is broken, and the decoder (which resyncs on its own) drops it.
+            let mut w = [0.0; 6];
+            w.copy_from_slice(io.ft.wrench.as_slice());
+            let counts = ft300_proto::wrench_to_counts(&w);
+            let mut frame = [0u8; ft300_proto::STREAM_FRAME_LEN];
+            ft300_proto::encode_stream_frame(&mut frame, &counts);
+            if crc_burst {
+                frame[ft300_proto::STREAM_FRAME_LEN - 1] ^= 0xA5;
+            }
+            let mut decoded = None;
+            for b in frame {
+                if let Some(c) = parser.push(b) {
+                    decoded = Some(c);
+                }
+            }
+            match decoded {
+                Some(c) => {
+                    let w = ft300_proto::counts_to_wrench(&c);
+                    for (dst, src) in io.ft.wrench.iter_mut().zip(w) {
+                        *dst = src;
+                    }
+                }
+                None => io.ft = *ft_prev,
+            }
+        }
+        arm_ok
+    }
+
+    /// The injections that act on the controller or the operator's side, and the heartbeat.
+    /// Returns a fault to raise.
+    fn inject_update(&mut self, t: f64, controller: &mut Controller, beats: u64) -> Option<Fault> {
+        let heartbeat_timeout_s = self.heartbeat_timeout_s;
+        let mut fault = None;
+        let mut feeding = false;
+        for st in self.injections.iter_mut() {
+            match (st.inj.kind, st.began) {
+                (InjectKind::QpInfeasible, Some(b)) if b == t => controller.inject_infeasible_qp(),
+                (InjectKind::Abort, Some(b)) if b == t => {
+                    fault = Some(Fault::External { code: ABORT_CODE })
+                }
+                // Until the loss, the injection stands in for the console.
+                (InjectKind::HeartbeatLoss, None) => feeding = true,
+                _ => {}
+            }
+        }
+        if self.heartbeat {
+            if feeding || beats != self.beats_seen || self.beat_t.is_nan() {
+                self.beats_seen = beats;
+                self.beat_t = t;
+            } else if t - self.beat_t > heartbeat_timeout_s && !controller.in_safe_state() {
+                fault.get_or_insert(Fault::Heartbeat {
+                    ms: (t - self.beat_t) * 1e3,
+                });
+                let due = self.beat_t + heartbeat_timeout_s;
+                for st in self.injections.iter_mut() {
+                    if st.inj.kind == InjectKind::HeartbeatLoss && st.began.is_some() {
+                        st.origin.get_or_insert(due);
+                    }
+                }
+            }
+        }
+        fault
+    }
+
+    /// After the tick: the peak force, and the first safe tick of each injection under way.
+    fn inject_after(&mut self, t: f64, force_n: f64, safe: bool) {
+        if force_n.is_finite() {
+            self.peak_force_n = self.peak_force_n.max(force_n);
+        }
+        for st in self.injections.iter_mut() {
+            if st.began.is_some() {
+                if force_n.is_finite() {
+                    st.peak_n = st.peak_n.max(force_n);
+                }
+                if safe && st.detected.is_none() {
+                    st.detected = Some(t);
+                }
+            }
+        }
+    }
+
+    /// The first fault after an injection began is its fault.
+    fn inject_fault(&mut self, f: Fault) {
+        for st in self.injections.iter_mut() {
+            if st.began.is_some() && st.fault.is_none() && !st.safe_before {
+                st.fault = Some(f);
+            }
+        }
+    }
+
     fn into_result(self: Box<Self>) -> Box<ScanResult> {
-        let force = ErrorFigures::of(self.rows.iter().map(|r| r.force_true_n - r.force_ref_n));
+        // Without ground truth (the drivers) the force error is the measured one.
+        let truth = self.rows.iter().all(|r| r.force_true_n.is_finite());
+        let force = ErrorFigures::of(self.rows.iter().map(|r| {
+            if truth {
+                r.force_true_n - r.force_ref_n
+            } else {
+                r.force_measured_n - r.force_ref_n
+            }
+        }));
         let lateral_mm = ErrorFigures::of(self.rows.iter().map(|r| r.lateral_error_m * 1000.0));
         let me = *self;
         Box::new(ScanResult {
@@ -1193,8 +1615,11 @@ impl ScanTask {
             frames: me.frames,
             faults: me.faults,
             force,
+            force_is_true: truth,
             lateral_mm,
             abort_reaction_s: me.abort_reaction_s,
+            peak_force_n: me.peak_force_n,
+            injections: me.injections.iter().map(InjectState::report).collect(),
         })
     }
 }
@@ -1256,6 +1681,11 @@ struct ServiceCycle {
     last_fault: u16,
     last_update_us: f64,
     last_tick: Option<crate::controller::TickReport>,
+    /// The operator's heartbeats so far ([`RobotService::heartbeat`]).
+    heartbeats: Arc<AtomicU64>,
+    max_consecutive_overruns: u64,
+    /// Overruns in a row past the limit, for the next update.
+    overran: Option<u64>,
 }
 
 impl ServiceCycle {
@@ -1292,12 +1722,16 @@ impl ServiceCycle {
                         .acks
                         .try_send(Err("the last scan's records are not collected"));
                     self.return_task(task);
+                } else if let Some(why) = self.io.not_ready(t) {
+                    let _ = self.acks.try_send(Err(why));
+                    self.return_task(task);
                 } else {
                     if self.controller.in_safe_state() {
                         // The previous scan ended in the safe state with the probe backed off;
                         // a new scan starts from there.
                         self.controller.clear_safe_state();
                     }
+                    self.io.rearm(t);
                     self.task = Some(task);
                     let _ = self.acks.try_send(Ok(()));
                 }
@@ -1330,6 +1764,7 @@ impl ServiceCycle {
     fn record_fault(&mut self, f: Fault) {
         self.last_fault = fault_code(&f);
         if let Some(task) = self.task.as_mut() {
+            task.inject_fault(f);
             push_bounded(&mut task.faults, f);
             task.end.get_or_insert(match f {
                 Fault::External { code: ABORT_CODE } => ScanEnd::Aborted,
@@ -1374,11 +1809,26 @@ impl ServiceCycle {
 impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
     fn read(&mut self, t: f64, hw: &mut H) {
         self.pace();
-        self.io.read(t, hw);
-        let truth = self.io.truth;
+        let ft_prev = self.io.ft;
+        let arm_prev = self.io.arm;
+        let mut arm_ok = self.io.read(t, hw) == CycleStatus::Ok;
+        let seen = Seen::of(self.io.truth.as_ref(), self.last_tick.as_ref());
+        let in_safe = self.controller.in_safe_state();
+        if let Some(task) = self.task.as_mut() {
+            arm_ok = task.inject_reads(
+                t,
+                hw,
+                &mut self.io,
+                (&ft_prev, &arm_prev),
+                arm_ok,
+                seen,
+                in_safe,
+            );
+        }
+        self.io.watch(t, arm_ok);
         self.collect_frames(t);
         if let Some(task) = self.task.as_mut() {
-            task.acquire(t, truth.as_ref(), &self.imager, &mut self.dropped);
+            task.acquire(t, seen, &self.imager, &mut self.dropped);
         }
     }
 
@@ -1388,6 +1838,24 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         }
         self.flush_events();
         if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
+            self.record_fault(f);
+        }
+        if let Some(count) = self.overran.take() {
+            if self.task.is_some() {
+                let f = Fault::Overruns {
+                    count: count.min(u32::MAX as u64) as u32,
+                };
+                let f = self.controller.enter_safe_state(t, f);
+                self.record_fault(f);
+            }
+        }
+        let beats = self.heartbeats.load(Ordering::Acquire);
+        let injected = self
+            .task
+            .as_mut()
+            .and_then(|task| task.inject_update(t, &mut self.controller, beats));
+        if let Some(f) = injected {
+            let f = self.controller.enter_safe_state(t, f);
             self.record_fault(f);
         }
         let pose = self.controller_pose();
@@ -1409,11 +1877,16 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         if let Some(f) = report.fault {
             self.record_fault(f);
         }
-        let truth = self.io.truth;
+        let seen = Seen::of(self.io.truth.as_ref(), Some(&report));
         let mut done = false;
         if let Some(task) = self.task.as_mut() {
             task.last_moment = self.controller.contact_moment();
-            task.record_row(t, truth.as_ref(), report.measured_force_n, &reference);
+            task.inject_after(
+                t,
+                seen.map_or(f64::NAN, |s| s.force_n),
+                report.mode == Mode::Safe,
+            );
+            task.record_row(t, seen, report.measured_force_n, &reference);
             if report.mode == Mode::Safe {
                 if task.end.is_none() {
                     task.end = Some(ScanEnd::Aborted);
@@ -1433,6 +1906,12 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
 
     fn write(&mut self, t: f64, hw: &mut H) {
         self.io.write(t, hw);
+    }
+
+    fn overrun(&mut self, consecutive: u64) {
+        if consecutive > self.max_consecutive_overruns {
+            self.overran = Some(consecutive);
+        }
     }
 }
 

@@ -1,0 +1,213 @@
+//! Faults injected into a scan on purpose, to show that the loop survives each one (issue 10):
+//! `spinesweep scan ... --inject KIND@T_S[:VALUE]`.
+//!
+//! `T_S` is seconds after the sweep began (the probe on the skin at the setpoint). Each kind acts
+//! where the real fault would, so the loop's own detection runs as it would for a real one:
+//!
+//! | kind | value (default) | what happens |
+//! |---|---|---|
+//! | `surface-jump` | mm (10) | the back moves that far toward the probe within 50 ms (simulator only) |
+//! | `ft-silent` | ms (50) | the sensor delivers no new sample |
+//! | `ft-crc-burst` | frames (5) | that many FT300 stream frames arrive with a bad CRC; the stream decoder drops them |
+//! | `ft-saturate` | ms (20) | the sensor's force axes read at full scale |
+//! | `ft-nan` | samples (1) | the sensor's readings are not numbers |
+//! | `arm-report-stale` | ms (50) | the arm's state stops being refreshed |
+//! | `arm-error` | code (22) | the arm reports that error code |
+//! | `qp-infeasible` | — | the next QP is given crossing force bounds |
+//! | `abort` | — | the operator aborts |
+//! | `heartbeat-loss` | — | the operator's console stops sending heartbeats |
+use std::fmt;
+use std::str::FromStr;
+
+/// What is injected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InjectKind {
+    SurfaceJump,
+    FtSilent,
+    FtCrcBurst,
+    FtSaturate,
+    FtNan,
+    ArmReportStale,
+    ArmError,
+    QpInfeasible,
+    Abort,
+    HeartbeatLoss,
+}
+
+const KINDS: [InjectKind; 10] = [
+    InjectKind::SurfaceJump,
+    InjectKind::FtSilent,
+    InjectKind::FtCrcBurst,
+    InjectKind::FtSaturate,
+    InjectKind::FtNan,
+    InjectKind::ArmReportStale,
+    InjectKind::ArmError,
+    InjectKind::QpInfeasible,
+    InjectKind::Abort,
+    InjectKind::HeartbeatLoss,
+];
+
+impl InjectKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            InjectKind::SurfaceJump => "surface-jump",
+            InjectKind::FtSilent => "ft-silent",
+            InjectKind::FtCrcBurst => "ft-crc-burst",
+            InjectKind::FtSaturate => "ft-saturate",
+            InjectKind::FtNan => "ft-nan",
+            InjectKind::ArmReportStale => "arm-report-stale",
+            InjectKind::ArmError => "arm-error",
+            InjectKind::QpInfeasible => "qp-infeasible",
+            InjectKind::Abort => "abort",
+            InjectKind::HeartbeatLoss => "heartbeat-loss",
+        }
+    }
+
+    /// The value's unit, its default, and its allowed range (`None`: the kind takes no value).
+    fn value_spec(self) -> Option<(&'static str, f64, f64, f64)> {
+        match self {
+            InjectKind::SurfaceJump => Some(("mm", 10.0, 0.1, 50.0)),
+            InjectKind::FtSilent => Some(("ms", 50.0, 1.0, 10_000.0)),
+            InjectKind::FtCrcBurst => Some(("frames", 5.0, 1.0, 1000.0)),
+            InjectKind::FtSaturate => Some(("ms", 20.0, 1.0, 10_000.0)),
+            InjectKind::FtNan => Some(("samples", 1.0, 1.0, 1000.0)),
+            InjectKind::ArmReportStale => Some(("ms", 50.0, 1.0, 10_000.0)),
+            InjectKind::ArmError => Some(("code", 22.0, 1.0, 255.0)),
+            InjectKind::QpInfeasible | InjectKind::Abort | InjectKind::HeartbeatLoss => None,
+        }
+    }
+
+    /// Whether the kind needs the simulator (it moves the simulated world, not a reading).
+    pub fn needs_simulator(self) -> bool {
+        self == InjectKind::SurfaceJump
+    }
+}
+
+impl fmt::Display for InjectKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One injected fault: its kind, when (seconds after the sweep began) and its value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Injection {
+    pub kind: InjectKind,
+    pub t_s: f64,
+    /// In the kind's unit (see the module's table); 0 for kinds without a value.
+    pub value: f64,
+}
+
+impl Injection {
+    /// How long the fault lasts once it began, s (0: an instant).
+    pub fn duration_s(&self) -> f64 {
+        match self.kind {
+            InjectKind::SurfaceJump => SURFACE_JUMP_S,
+            InjectKind::FtSilent | InjectKind::FtSaturate | InjectKind::ArmReportStale => {
+                self.value / 1000.0
+            }
+            // The FT300 streams at 100 Hz.
+            InjectKind::FtCrcBurst => self.value * 0.01,
+            _ => 0.0,
+        }
+    }
+}
+
+/// How long a surface jump takes, s.
+pub const SURFACE_JUMP_S: f64 = 0.05;
+
+impl FromStr for Injection {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (kind_s, rest) = s
+            .split_once('@')
+            .ok_or_else(|| format!("'{s}': expected KIND@T_S[:VALUE]"))?;
+        let kind = KINDS
+            .iter()
+            .copied()
+            .find(|k| k.name() == kind_s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = KINDS.iter().map(|k| k.name()).collect();
+                format!("'{kind_s}': unknown kind (one of {})", names.join(", "))
+            })?;
+        let (t_s, value_s) = match rest.split_once(':') {
+            Some((t, v)) => (t, Some(v)),
+            None => (rest, None),
+        };
+        let t_s: f64 = t_s
+            .parse()
+            .map_err(|_| format!("'{s}': time '{t_s}' is not a number of seconds"))?;
+        if !(t_s.is_finite() && (0.0..=3600.0).contains(&t_s)) {
+            return Err(format!("'{s}': time {t_s} s is outside [0, 3600]"));
+        }
+        let value = match (kind.value_spec(), value_s) {
+            (None, None) => 0.0,
+            (None, Some(_)) => return Err(format!("'{s}': {kind} takes no value")),
+            (Some((_, default, _, _)), None) => default,
+            (Some((unit, _, lo, hi)), Some(v)) => {
+                let x: f64 = v
+                    .parse()
+                    .map_err(|_| format!("'{s}': value '{v}' is not a number of {unit}"))?;
+                if !(x.is_finite() && (lo..=hi).contains(&x)) {
+                    return Err(format!("'{s}': {x} {unit} is outside [{lo}, {hi}]"));
+                }
+                if matches!(
+                    kind,
+                    InjectKind::FtCrcBurst | InjectKind::FtNan | InjectKind::ArmError
+                ) && x.fract() != 0.0
+                {
+                    return Err(format!("'{s}': {unit} must be a whole number"));
+                }
+                x
+            }
+        };
+        Ok(Self { kind, t_s, value })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_every_kind_with_its_default() {
+        for k in KINDS {
+            let i: Injection = format!("{}@2.5", k.name()).parse().unwrap();
+            assert_eq!(i.kind, k);
+            assert_eq!(i.t_s, 2.5);
+            assert_eq!(i.value, k.value_spec().map_or(0.0, |v| v.1));
+        }
+        let i: Injection = "surface-jump@3:12.5".parse().unwrap();
+        assert_eq!(
+            (i.kind, i.t_s, i.value),
+            (InjectKind::SurfaceJump, 3.0, 12.5)
+        );
+        assert_eq!(
+            "ft-crc-burst@1:4"
+                .parse::<Injection>()
+                .unwrap()
+                .duration_s(),
+            0.04
+        );
+    }
+
+    #[test]
+    fn refuses_bad_input_with_reason() {
+        for (s, why) in [
+            ("surface-jump", "KIND@T_S"),
+            ("jump@1", "unknown kind"),
+            ("abort@x", "not a number"),
+            ("abort@-1", "outside"),
+            ("abort@1:3", "takes no value"),
+            ("ft-silent@1:0", "outside"),
+            ("ft-crc-burst@1:2.5", "whole number"),
+            ("arm-error@1:300", "outside"),
+            ("ft-nan@1:NaN", "outside"),
+        ] {
+            let e = s.parse::<Injection>().unwrap_err();
+            assert!(e.contains(why), "{s}: {e}");
+        }
+    }
+}
