@@ -143,7 +143,8 @@ impl HardwareIo {
             return Some("the force sensor reports a fault");
         }
         let timeout = self.watchdog.map_or(f64::INFINITY, |w| w.sensor_timeout_s);
-        if !(t - self.ft_fresh_t <= timeout) {
+        let age = t - self.ft_fresh_t;
+        if age.is_nan() || age > timeout {
             return Some("the force sensor sends no data");
         }
         None

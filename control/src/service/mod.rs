@@ -901,6 +901,16 @@ impl Seen {
     }
 }
 
+/// What the injections need of this cycle's reads: the last cycle's readings, whether the arm's
+/// read was fresh, where the probe is, and whether the loop is in its safe state.
+struct Cycled<'a> {
+    ft_prev: &'a WrenchSample,
+    arm_prev: &'a crate::hardware::ArmState,
+    arm_ok: bool,
+    seen: Option<Seen>,
+    in_safe: bool,
+}
+
 /// An injected fault as the loop carries it out.
 struct InjectState {
     inj: Injection,
@@ -1452,12 +1462,15 @@ impl ScanTask {
         t: f64,
         hw: &mut H,
         io: &mut crate::experiments::HardwareIo,
-        prev: (&WrenchSample, &crate::hardware::ArmState),
-        mut arm_ok: bool,
-        seen: Option<Seen>,
-        in_safe: bool,
+        c: Cycled<'_>,
     ) -> bool {
-        let (ft_prev, arm_prev) = prev;
+        let Cycled {
+            ft_prev,
+            arm_prev,
+            mut arm_ok,
+            seen,
+            in_safe,
+        } = c;
         let fresh_ft = io.ft.seq != ft_prev.seq;
         let ts = self.sweep_t0.map(|t0| t - t0);
         let mut crc_burst = false;
@@ -1819,10 +1832,13 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
                 t,
                 hw,
                 &mut self.io,
-                (&ft_prev, &arm_prev),
-                arm_ok,
-                seen,
-                in_safe,
+                Cycled {
+                    ft_prev: &ft_prev,
+                    arm_prev: &arm_prev,
+                    arm_ok,
+                    seen,
+                    in_safe,
+                },
             );
         }
         self.io.watch(t, arm_ok);
