@@ -46,6 +46,10 @@ pub struct ServerConfig {
     /// Serve `/metrics` without authentication (for a scraper on a closed internal network; the
     /// metrics hold no patient data). By default it needs a session or an API key.
     pub metrics_public: bool,
+    /// A scan faults (and the probe backs off) when the operator's console has sent no heartbeat
+    /// for this long, s; 0 turns the check off (only for test set-ups without a console). At
+    /// `speed = "max"` (a simulated clock) it is never applied.
+    pub heartbeat_timeout_s: f64,
     pub force_policy: ForcePolicy,
 }
 
@@ -67,6 +71,7 @@ impl Default for ServerConfig {
             live_frames_per_s: 10.0,
             log_format: "human".into(),
             metrics_public: false,
+            heartbeat_timeout_s: 2.0,
             force_policy: ForcePolicy::default(),
         }
     }
@@ -228,6 +233,9 @@ impl ServerConfig {
         }
         if self.rt_priority > 99 {
             return Err(invalid("rt_priority", "0..=99"));
+        }
+        if !(self.heartbeat_timeout_s == 0.0 || (0.5..=60.0).contains(&self.heartbeat_timeout_s)) {
+            return Err(invalid("heartbeat_timeout_s", "0 (off) or in [0.5, 60] s"));
         }
         if !(self.live_rate_hz > 0.0 && self.live_rate_hz <= 1000.0) {
             return Err(invalid("live_rate_hz", "must be in (0, 1000]"));

@@ -72,18 +72,30 @@ impl LiveHub {
 
 /// Live telemetry (JSON at 50 Hz) and frames (binary PNG at 10 fps) of one scan.
 #[utoipa::path(get, path = "/api/v1/scans/{id}/live", tag = "live", params(("id" = i64, Path)),
-    responses((status = 101, description = "WebSocket: JSON text messages of type `sample`, `frame` (followed by a binary PNG), `ended`, `lagged`"),
+    responses((status = 101, description = "WebSocket: JSON text messages of type `sample`, `frame` (followed by a binary PNG), `ended`, `lagged`. An operator's console sends `{\"type\":\"heartbeat\"}` at least every `heartbeat_timeout_s` while a scan runs, or the scan faults (API keys' heartbeats are ignored)"),
         (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
 pub async fn scan_live(
     State(state): State<AppState>,
-    _: Caller,
+    caller: Caller,
     Path(id): Path<i64>,
     ws: WebSocketUpgrade,
 ) -> ApiResult<Response> {
     scans::load(&state.db, id).await?;
     let rx = state.live.subscribe();
-    Ok(ws.on_upgrade(move |socket| forward(socket, rx, Some(id))))
+    let beats = heartbeats_of(&state, &caller);
+    Ok(ws.on_upgrade(move |socket| forward(socket, rx, Some(id), beats)))
+}
+
+/// Whose heartbeats count: a signed-in user's (the operator at the console), not a tablet's.
+fn heartbeats_of(state: &AppState, caller: &Caller) -> Option<Arc<dyn crate::robot::Robot>> {
+    matches!(caller, Caller::User(_)).then(|| state.robot.clone())
+}
+
+/// Whether a client's text message is a heartbeat.
+fn is_heartbeat(text: &str) -> bool {
+    serde_json::from_str::<serde_json::Value>(text)
+        .is_ok_and(|v| v.get("type").and_then(|t| t.as_str()) == Some("heartbeat"))
 }
 
 /// Live telemetry of the robot whatever it does (idle included).
@@ -93,22 +105,29 @@ pub async fn scan_live(
     security(("session" = []), ("api_key" = [])))]
 pub async fn robot_live(
     State(state): State<AppState>,
-    _: Caller,
+    caller: Caller,
     ws: WebSocketUpgrade,
 ) -> Response {
     let rx = state.live.subscribe();
-    ws.on_upgrade(move |socket| forward(socket, rx, None))
+    let beats = heartbeats_of(&state, &caller);
+    ws.on_upgrade(move |socket| forward(socket, rx, None, beats))
 }
 
 async fn forward(
     mut socket: WebSocket,
     mut rx: broadcast::Receiver<Arc<LiveMsg>>,
     scan: Option<i64>,
+    beats: Option<Arc<dyn crate::robot::Robot>>,
 ) {
     loop {
         tokio::select! {
             incoming = socket.recv() => match incoming {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(Message::Text(t))) => {
+                    if let (Some(robot), true) = (&beats, is_heartbeat(&t)) {
+                        robot.heartbeat();
+                    }
+                }
                 Some(Ok(_)) => {}
             },
             msg = rx.recv() => {

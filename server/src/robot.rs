@@ -20,6 +20,8 @@ pub struct ScanCommand {
     pub length_m: Option<f64>,
     /// A learned gain schedule (the JSON of `spinesweep learn`).
     pub profile_json: Option<String>,
+    /// Whether the scan needs the operator's heartbeat ([`Robot::heartbeat`]).
+    pub heartbeat: bool,
 }
 
 /// Why a command was not carried out.
@@ -131,6 +133,8 @@ pub trait Robot: Send + Sync + 'static {
     fn subscribe(&self) -> Box<dyn SampleCursor>;
     /// The next event, if any; never blocks.
     fn next_event(&self) -> Option<RobotEvent>;
+    /// The operator's console is alive (a scan that needs it faults without it). Never blocks.
+    fn heartbeat(&self) {}
 }
 
 /// No control thread at all: every command is refused. For `serve --no-robot`-like uses and for
@@ -216,15 +220,30 @@ pub mod service {
             _ => control::rt::Speed::Realtime,
         };
         sc.rt_priority = (cfg.rt_priority > 0).then_some(cfg.rt_priority);
+        if cfg.heartbeat_timeout_s > 0.0 {
+            sc.heartbeat_timeout_s = cfg.heartbeat_timeout_s;
+        }
         Ok(sc)
     }
 
-    /// Starts the control thread described by a configuration file's text.
+    /// Starts the control thread described by a configuration file's text: on the embedded
+    /// simulator, or — when `[hardware]` names an arm and a sensor — on their drivers (the real
+    /// xArm and FT300, or their emulators), which needs `speed = "realtime"` and servo actuation.
     pub fn start(
         cfg: &crate::config::ServerConfig,
         config_text: &str,
     ) -> Result<RobotService, String> {
-        RobotService::start(service_config(cfg, config_text)?)
+        let sc = service_config(cfg, config_text)?;
+        let hardware = control::hw::config::HardwareConfig::from_config_file_str(config_text)
+            .map_err(|e| format!("[hardware]: {e}"))?;
+        if hardware.is_simulated() {
+            return RobotService::start(sc);
+        }
+        let hw = hardware
+            .open()
+            .map_err(|e| format!("opening the [hardware] backend: {e}"))?
+            .ok_or_else(|| "[hardware] is the simulator".to_string())?;
+        RobotService::start_on(sc, Box::new(hw))
     }
 
     struct Cursor(TelemetryCursor);
@@ -310,7 +329,12 @@ pub mod service {
             req.start_s_m = cmd.start_s_m;
             req.length_m = cmd.length_m;
             req.profile = profile;
+            req.heartbeat = cmd.heartbeat;
             RobotService::start_scan(self, req, timeout).map_err(command_error)
+        }
+
+        fn heartbeat(&self) {
+            RobotService::heartbeat(self);
         }
 
         fn abort(&self, _reason: &str, timeout: Duration) -> Result<(), RobotError> {
@@ -356,7 +380,7 @@ pub mod service {
                             "aborted on the control thread".to_string(),
                         ),
                         ScanEnd::Faulted { fault } => {
-                            (ScanOutcome::Faulted, format!("fault: {fault:?}"))
+                            (ScanOutcome::Faulted, format!("fault: {fault}"))
                         }
                         ScanEnd::NoContact => (
                             ScanOutcome::Faulted,

@@ -1,4 +1,4 @@
-//! What the across-processes driver tests share: `spinesweep emulate xarm --board --ft300-pty`
+//! What the across-processes driver tests share: `spinesweep emulate xarm --board|--phantom P --ft300-pty`
 //! started as a child process (killed on drop) once its sockets and pty are up, and the
 //! `[hardware]` configuration pointing the drivers at it over loopback TCP or Unix sockets.
 #![allow(dead_code)] // each test binary uses its own part
@@ -78,9 +78,21 @@ impl Emulator {
     /// Starts the board emulator (`duration_s` of life) and waits until its report channel and
     /// its FT300 pty are there.
     pub fn start(dir: &Path, transport: &Transport, duration_s: u32) -> Self {
+        Self::start_facing(dir, transport, duration_s, &["--board"])
+    }
+
+    /// As [`Emulator::start`], with the probe facing `scene` (`--board`, or `--phantom PATH`).
+    pub fn start_facing(
+        dir: &Path,
+        transport: &Transport,
+        duration_s: u32,
+        scene: &[&str],
+    ) -> Self {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_spinesweep"));
         cmd.current_dir(root())
-            .args(["emulate", "xarm", "--board", "--duration"])
+            .args(["emulate", "xarm"])
+            .args(scene)
+            .arg("--duration")
             .arg(duration_s.to_string());
         match transport {
             Transport::Tcp {

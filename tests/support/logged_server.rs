@@ -39,7 +39,7 @@ pub fn write_config(dir: &Path, speed: &str, extra: &str) -> PathBuf {
     let text = format!(
         "[server]\nbind = \"127.0.0.1:0\"\ndata_dir = \"{d}/data\"\nweb_dir = \"{ROOT}/web\"\n\
          phantom = \"{ROOT}/config/phantoms/straight.toml\"\nurdf = \"{ROOT}/config/robots/xarm6.urdf\"\n\
-         speed = \"{speed}\"\nrt_priority = 0\n{extra}\n",
+         speed = \"{speed}\"\nrt_priority = 0\nheartbeat_timeout_s = 0\n{extra}\n",
         d = dir.display()
     );
     std::fs::write(&path, text).expect("config");

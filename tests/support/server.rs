@@ -36,7 +36,7 @@ pub fn write_config_with(dir: &Path, speed: &str, phantom: &str) -> PathBuf {
     let text = format!(
         "[server]\nbind = \"127.0.0.1:0\"\ndata_dir = \"{d}/data\"\nweb_dir = \"{ROOT}/web\"\n\
          phantom = \"{ROOT}/config/phantoms/{phantom}\"\nurdf = \"{ROOT}/config/robots/xarm6.urdf\"\n\
-         speed = \"{speed}\"\nrt_priority = 0\n",
+         speed = \"{speed}\"\nrt_priority = 0\nheartbeat_timeout_s = 0\n",
         d = dir.display()
     );
     std::fs::write(&path, text).expect("config");

@@ -1,5 +1,7 @@
 // The live WebSocket streams: JSON text messages (`sample` at 50 Hz, `frame` followed by its PNG as
-// a binary message, `ended`, `lagged`) with a reconnect when the connection drops.
+// a binary message, `ended`, `lagged`) with a reconnect when the connection drops. While open it
+// sends the operator's heartbeat every 500 ms: a running scan faults (and the probe backs off) when
+// the server has heard none for its heartbeat_timeout_s (2 s by default).
 
 export class LiveSocket {
   constructor(url, handlers) {
@@ -8,6 +10,9 @@ export class LiveSocket {
     this.closed = false;
     this.backoff = 500;
     this.pendingFrame = null;
+    this.beat = setInterval(() => {
+      if (this.ws && this.ws.readyState === WebSocket.OPEN) this.ws.send('{"type":"heartbeat"}');
+    }, 500);
     this.open();
   }
 
@@ -44,6 +49,7 @@ export class LiveSocket {
 
   close() {
     this.closed = true;
+    clearInterval(this.beat);
     if (this.ws) {
       this.ws.onclose = null;
       try { this.ws.close(); } catch { /* already closed */ }

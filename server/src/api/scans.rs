@@ -516,6 +516,8 @@ pub async fn start(
         start_s_m: scan.start_mm / 1000.0,
         length_m: scan.length_mm.map(|l| l / 1000.0),
         profile_json,
+        // A simulated clock has no operator to watch it.
+        heartbeat: state.cfg.heartbeat_timeout_s > 0.0 && state.cfg.speed != "max",
     };
     let robot = state.robot.clone();
     let timeout = Duration::from_millis(state.cfg.command_timeout_ms);

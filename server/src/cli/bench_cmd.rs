@@ -79,6 +79,8 @@ pub fn run(a: BenchArgs) -> Result<(), CliError> {
     cfg.database = dir.join("bench.db");
     cfg.bind = "127.0.0.1:0".into();
     cfg.speed = "realtime".into();
+    // The benchmark's WebSocket clients are not an operator's console.
+    cfg.heartbeat_timeout_s = 0.0;
     cfg.rt_priority = a.rt_priority;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

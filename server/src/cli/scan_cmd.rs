@@ -1,4 +1,6 @@
-//! `spinesweep scan`: a whole autonomous scan of a phantom on the embedded simulator.
+//! `spinesweep scan`: a whole autonomous scan of a phantom on the embedded simulator, or — with a
+//! `--config` whose `[hardware]` names an arm and a sensor — through the drivers (the real devices,
+//! or `spinesweep emulate xarm --phantom ... --ft300-pty ...`).
 use super::{print_json, CliError};
 use anyhow::Context;
 use control::experiments::scan::{self, ScanOutcome, ScanSetup};
@@ -52,15 +54,30 @@ pub struct ScanArgs {
     /// (unknown fields are refused).
     #[arg(long = "recon-config", default_value = "config/default.toml")]
     recon_config: Option<PathBuf>,
+    /// Configuration file: its `[controller]` and `[sim]` tables, and `[hardware]`: with an arm
+    /// and a sensor there the scan runs through the drivers (real time and servo only; the
+    /// ultrasound images are still the synthetic ones, at the model's probe pose).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Robot description.
     #[arg(long, default_value = "config/robots/xarm6.urdf")]
     urdf: PathBuf,
     /// SCHED_FIFO priority of the real-time thread (1–99; 0: the default scheduling policy).
     #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(0..=99))]
     rt_priority: u8,
+    /// Inject a fault, KIND@T_S[:VALUE] with T_S in seconds after the sweep began (repeatable):
+    /// surface-jump (mm, default 10), ft-silent (ms, 50), ft-crc-burst (frames, 5), ft-saturate
+    /// (ms, 20), ft-nan (samples, 1), arm-report-stale (ms, 50), arm-error (code, 22),
+    /// qp-infeasible, abort, heartbeat-loss. The JSON then has `peak_force_n` and `events`.
+    #[arg(long = "inject", value_parser = parse_injection)]
+    inject: Vec<control::inject::Injection>,
     /// Print one JSON object (the only output format).
     #[arg(long)]
     json: bool,
+}
+
+fn parse_injection(s: &str) -> Result<control::inject::Injection, String> {
+    s.parse()
 }
 
 pub fn run(a: ScanArgs) -> Result<(), CliError> {
@@ -95,6 +112,58 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
     let phantom_path = crate::cli::resolve_config_path(&a.phantom);
     let phantom = Phantom::from_file(&phantom_path).map_err(|e| CliError::Usage(e.to_string()))?;
     let mut setup = ScanSetup::new(a.actuation);
+    let mut hardware = control::hw::config::HardwareConfig::default();
+    if let Some(path) = &a.config {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+        let file: super::sim_cmd::SimFile = toml::from_str(&text).map_err(|e| {
+            CliError::Usage(format!("--config {}: {}", path.display(), e.message()))
+        })?;
+        file.sim
+            .validate()
+            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+        setup.controller = file.controller;
+        setup.sim = file.sim;
+        hardware = control::hw::config::HardwareConfig::from_config_file_str(&text)
+            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+    }
+    let on_drivers = !hardware.is_simulated();
+    if let Some(i) = a
+        .inject
+        .iter()
+        .find(|i| on_drivers && i.kind.needs_simulator())
+    {
+        return Err(CliError::Usage(format!(
+            "--inject {}: only the simulator can move the back",
+            i.kind
+        )));
+    }
+    if on_drivers {
+        // The drivers' own freshness bounds, when looser, are the loop's too.
+        let xarm = hardware
+            .xarm_config()
+            .map_err(|e| CliError::Usage(format!("[hardware.xarm]: {e}")))?;
+        setup.watchdog.arm_timeout_s = setup
+            .watchdog
+            .arm_timeout_s
+            .max(xarm.stale_periods * xarm.report_period_s);
+        setup.watchdog.sensor_timeout_s = setup
+            .watchdog
+            .sensor_timeout_s
+            .max(hardware.ft300_config().stale_s);
+    }
+    setup.injections = a.inject.clone();
+    if on_drivers && a.speed != Speed::Realtime {
+        return Err(CliError::Usage(
+            "--speed max: a [hardware] arm and sensor run on the wall clock; use --speed realtime"
+                .into(),
+        ));
+    }
+    if on_drivers && a.actuation != Actuation::Servo {
+        return Err(CliError::Usage(
+            "--actuation torque: the xArm has no torque interface; use --actuation servo".into(),
+        ));
+    }
     setup.speed = a.speed;
     setup.seed = a.seed;
     setup.force_n = a.force;
@@ -123,17 +192,39 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
         ),
     };
     setup.reconstruction = Some((recon_cfg, calib));
-    let mut out = scan::run(&model, &phantom, setup).map_err(|e| CliError::Usage(e.to_string()))?;
-    let recon = out
-        .reconstruction
-        .take()
-        .ok_or_else(|| CliError::Failed(anyhow::anyhow!("the scan made no reconstruction")))?
-        .map_err(|e| CliError::Failed(e.into()))?;
+    let mut out = if on_drivers {
+        let hw = hardware
+            .open()
+            .map_err(|e| CliError::Failed(anyhow::anyhow!("opening the [hardware] backend: {e}")))?
+            .ok_or_else(|| CliError::Failed(anyhow::anyhow!("[hardware] is the simulator")))?;
+        scan::run_on(&model, &phantom, setup, Box::new(hw))
+            .map_err(|e| CliError::Failed(anyhow::anyhow!("{e}")))?
+    } else {
+        scan::run(&model, &phantom, setup).map_err(|e| CliError::Usage(e.to_string()))?
+    };
+    // A scan that stopped early (a fault, an abort) may have too few frames for a volume: that
+    // is reported, not an error of the command.
+    let recon = match out.reconstruction.take() {
+        Some(Ok(r)) => Some(r),
+        Some(Err(e)) if !out.completed => {
+            eprintln!("no reconstruction: the scan ended {} ({e})", out.end);
+            None
+        }
+        None if !out.completed => None,
+        Some(Err(e)) => return Err(CliError::Failed(e.into())),
+        None => {
+            return Err(CliError::Failed(anyhow::anyhow!(
+                "the scan made no reconstruction"
+            )))
+        }
+    };
     let volume_ready_s = out.volume_ready_s.unwrap_or(f64::NAN);
-    eprintln!(
-        "reconstructed {} frames into {:?} voxels while scanning; ready {:.2} s after the last frame",
-        recon.volume.frames, recon.volume.grid.dims, volume_ready_s
-    );
+    if let Some(recon) = &recon {
+        eprintln!(
+            "reconstructed {} frames into {:?} voxels while scanning; ready {:.2} s after the last frame",
+            recon.volume.frames, recon.volume.grid.dims, volume_ready_s
+        );
+    }
     if let Some(dir) = &a.out {
         write_outputs(dir, &out).map_err(CliError::Failed)?;
         let metas: Vec<FrameMeta> = out
@@ -155,7 +246,9 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             &out.pixels,
         )
         .map_err(|e| CliError::Failed(e.into()))?;
-        super::reconstruct_cmd::write_recon_outputs(dir, &recon).map_err(CliError::Failed)?;
+        if let Some(recon) = &recon {
+            super::reconstruct_cmd::write_recon_outputs(dir, recon).map_err(CliError::Failed)?;
+        }
     }
     let s = &out.stats;
     let faults: Vec<serde_json::Value> = out
@@ -169,6 +262,8 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
         "frames": out.frames.len(),
         "force_setpoint_n": out.force_setpoint_n,
         "force": {"rms_n": out.force.rms, "max_abs_n": out.force.max_abs},
+        "force_source": if out.force_is_true { "true" } else { "measured" },
+        "backend": if on_drivers { "drivers" } else { "sim" },
         "lateral": {"rms_mm": out.lateral_mm.rms, "max_mm": out.lateral_mm.max_abs},
         "detector": {
             "error_mm": {"p50": out.detector_error_p50_mm, "p95": out.detector_error_p95_mm},
@@ -184,14 +279,36 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             "realtime_policy": s.realtime_policy,
         },
         "faults": faults,
-        "curves": super::reconstruct_cmd::curves_json(&recon),
+        "curves": recon.as_ref().map(super::reconstruct_cmd::curves_json),
         "truth": super::reconstruct_cmd::truth_json(&phantom),
-        "reconstruction": super::reconstruct_cmd::recon_json(&recon),
+        "reconstruction": recon.as_ref().map(super::reconstruct_cmd::recon_json),
         "volume_ready_s": volume_ready_s,
         "frames_dropped": out.frames_dropped,
         "completed": out.completed,
+        "end": out.end,
+        "peak_force_n": out.peak_force_n,
+        "events": events_json(&out),
         "wall_s": s.wall_s,
     }))
+}
+
+/// `events`: one per injected fault, `{"kind", "t_s", "value", "reaction_ms", "outcome",
+/// "peak_force_n", "fault"}`.
+fn events_json(out: &ScanOutcome) -> serde_json::Value {
+    out.injections
+        .iter()
+        .map(|r| {
+            json!({
+                "kind": r.kind,
+                "t_s": r.t_s,
+                "value": r.value,
+                "reaction_ms": r.reaction_ms,
+                "outcome": r.outcome,
+                "peak_force_n": r.peak_force_n,
+                "fault": r.fault,
+            })
+        })
+        .collect()
 }
 
 fn write_outputs(dir: &Path, out: &ScanOutcome) -> anyhow::Result<()> {

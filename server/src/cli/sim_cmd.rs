@@ -58,9 +58,9 @@ pub struct BoardArgs {
 /// The parts of a configuration file a simulated experiment reads.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
-struct SimFile {
-    controller: control::controller::ControllerConfig,
-    sim: control::sim::SimConfig,
+pub(crate) struct SimFile {
+    pub(crate) controller: control::controller::ControllerConfig,
+    pub(crate) sim: control::sim::SimConfig,
     /// `spinesweep serve`'s table, read (strictly) by `spinesweep_server::config`.
     #[serde(rename = "server")]
     _server: Option<toml::Value>,
