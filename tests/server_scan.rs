@@ -322,6 +322,95 @@ async fn a_scan_running_when_the_server_is_killed_is_interrupted_at_restart_with
 }
 
 /// One WebSocket message, or `None` on close, error or timeout.
+/// Issue 10, requirement 6: a scan started by an operator needs the console's heartbeat. While a
+/// signed-in client sends `{"type":"heartbeat"}` on the scan's live socket the scan runs; once it
+/// stops, the scan faults after `heartbeat_timeout_s` (1 s here) and the probe backs off, with the
+/// cause in the scan's transitions.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_faults_when_the_operators_heartbeat_stops() {
+    use futures_util::SinkExt;
+    use futures_util_lite::next_message;
+    use tokio_tungstenite::tungstenite::Message;
+    let dir = tempdir("e2e-heartbeat");
+    let config = write_config(&dir, "realtime");
+    let text = std::fs::read_to_string(&config).expect("config");
+    std::fs::write(
+        &config,
+        text.replace("heartbeat_timeout_s = 0", "heartbeat_timeout_s = 1"),
+    )
+    .expect("config");
+    let server = start(&config);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+    let id = new_scan(&addr, &cookie, 200.0).await;
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{addr}/api/v1/scans/{id}/live"),
+    )
+    .expect("request");
+    req.headers_mut()
+        .insert("cookie", cookie.parse().expect("header"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req)
+        .await
+        .expect("websocket");
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    // 4 s of heartbeats every 250 ms: four timeouts' worth, and the scan still runs.
+    let beat_until = std::time::Instant::now() + Duration::from_secs(4);
+    while std::time::Instant::now() < beat_until {
+        ws.send(Message::Text(r#"{"type":"heartbeat"}"#.into()))
+            .await
+            .expect("send");
+        let _ = next_message(&mut ws, Duration::from_millis(250)).await;
+    }
+    let (_, scan) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(scan["state"], "running", "with heartbeats: {scan}");
+    // Silence (the socket stays open and is read): faulted within a few seconds.
+    let stopped = std::time::Instant::now();
+    let state = loop {
+        let _ = next_message(&mut ws, Duration::from_millis(100)).await;
+        let (_, scan) = json_call(
+            &addr,
+            "GET",
+            &format!("/api/v1/scans/{id}"),
+            Some(&cookie),
+            None,
+        )
+        .await;
+        if scan["state"] != "running" {
+            break scan["state"].clone();
+        }
+        assert!(
+            stopped.elapsed() < Duration::from_secs(15),
+            "still running without a heartbeat"
+        );
+    };
+    assert_eq!(state, "faulted");
+    let (_, t) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/transitions"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    let text = t.to_string();
+    assert!(text.contains("heartbeat"), "{text}");
+}
+
 mod futures_util_lite {
     use futures_util::StreamExt;
     use std::time::Duration;

@@ -1,11 +1,14 @@
 // What a fault code or a scan's end means for the operator: what happened and what the robot did.
 // Codes are those of control::service (fault_code in telemetry): 0xAB an operator's abort, 0xF1
-// a non-finite measurement, 0xF2 the QP, 0xF3 the force limit, anything else a hardware fault.
+// a non-finite measurement, 0xF2 the QP, 0xF3 the force limit, 0xF4–0xF8 the loop's watchdog
+// (sensor silent, sensor saturated, arm state stale, operator heartbeat, overruns), 0xD1/0xD2 a
+// hardware link lost or invalid data, anything else the arm's own error code. The scan's
+// transitions carry the values that triggered it.
 
 /** What the controller's safe state does (config/default.toml, [controller.safe] defaults). */
 export const SAFE_STATE =
   'The controller went to its safe state: it held the pose, ramped the pressing force to zero over 0.5 s, ' +
-  'backed the probe off 30 mm along its axis at 10 mm/s, and is holding there.';
+  'backed the probe off 20 mm along its axis at 20 mm/s, and is holding there.';
 
 export function faultText(code) {
   switch (code) {
@@ -14,7 +17,14 @@ export function faultText(code) {
     case 0xf1: return 'A joint position, velocity or force reading was not a finite number.';
     case 0xf2: return 'The controller\u2019s optimisation (QP) did not solve this tick.';
     case 0xf3: return 'The measured pressing force went above the configured maximum.';
-    default: return `The hardware reported fault code ${code} (0x${code.toString(16)}).`;
+    case 0xf4: return 'The force sensor sent no new sample for longer than its timeout (30 ms).';
+    case 0xf5: return 'A force/torque axis read at the sensor\u2019s full scale (saturated).';
+    case 0xf6: return 'The arm\u2019s state stopped being refreshed for longer than its timeout.';
+    case 0xf7: return 'The console\u2019s heartbeat stopped: the operator\u2019s screen was closed, frozen or disconnected.';
+    case 0xf8: return 'The control loop missed too many deadlines in a row.';
+    case 0xd1: return 'A hardware link (arm or force sensor) broke or timed out.';
+    case 0xd2: return 'A device sent invalid data.';
+    default: return `The arm reported error code ${code} (0x${code.toString(16)}).`;
   }
 }
 
