@@ -16,7 +16,7 @@
 //! the model's forward kinematics at the measured joints, and the sensed force (the FT300 zeroed in
 //! the air before the demonstration, rotated into the base frame).
 
-use crate::hardware::{Actuation, ArmState, Hardware, WrenchSample};
+use crate::hardware::{Actuation, ArmState, Hardware, Truth, WrenchSample};
 use crate::lfd::demo::Demonstration;
 use crate::model::{ModelData, RobotModel};
 use crate::phantom::{Phantom, ProbePlacement};
@@ -177,9 +177,233 @@ pub struct DemoSummary {
     pub lateral_max_m: f64,
 }
 
-const ZERO_S: f64 = 0.3;
+/// The first part of a demonstration, with the probe in the air and nobody touching it: the
+/// sensor is zeroed on it, s.
+pub const ZERO_S: f64 = 0.3;
 const PRESS_S: f64 = 1.5;
 const DT: f64 = 0.004;
+
+/// Where a demonstration starts: the probe 5 mm above the skin over L5, facing the back.
+pub fn start_pose(phantom: &Phantom) -> nalgebra::Isometry3<f64> {
+    phantom.probe_pose(&ProbePlacement {
+        press_m: -0.005,
+        ..Default::default()
+    })
+}
+
+/// What the simulated expert's hand does at one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HandStep {
+    /// The wrench the hand applies at the probe (world-aligned `[force; torque]`).
+    Wrench(Vector6<f64>),
+    /// The expert has reached the end of the stroke.
+    Done,
+}
+
+/// One demonstration by the simulated expert: what they mean to do along the back (drawn from a
+/// seed) and their hand's grip, from the probe's true pose (the person sees and feels where the
+/// probe is). Time `t` is from the start of the demonstration: still for [`ZERO_S`] (the sensor
+/// is zeroed), pressing for 1.5 s, then up the spine until `length_m`. Never allocates.
+#[derive(Clone)]
+pub struct SimulatedExpert {
+    hand: HandConfig,
+    phantom: Phantom,
+    length: f64,
+    spine: f64,
+    force_n: f64,
+    nominal: UnitQuaternion<f64>,
+    lat: Wander,
+    tilt_x: Wander,
+    tilt_y: Wander,
+    push: Wander,
+    pace: Wander,
+    last: Option<(Vector3<f64>, UnitQuaternion<f64>)>,
+    v: Vector3<f64>,
+    w: Vector3<f64>,
+    s_target: f64,
+    f_sum: f64,
+    f_sq: f64,
+    f_n: usize,
+    lat_max: f64,
+}
+
+impl SimulatedExpert {
+    /// The expert of one demonstration on `phantom`, their wandering drawn from `seed`.
+    pub fn new(phantom: &Phantom, hand: &HandConfig, seed: u64) -> Result<Self, String> {
+        hand.validate()?;
+        let spine = phantom.spine_length_m();
+        let length = if hand.length_m > 0.0 {
+            hand.length_m
+        } else {
+            spine
+        };
+        if length > spine + 1e-9 {
+            return Err(format!(
+                "hand.length_m: {length} m is longer than the phantom's {spine} m spine"
+            ));
+        }
+        let force_n = if hand.force_n > 0.0 {
+            hand.force_n
+        } else {
+            crate::guidance::force_for_bmi(phantom.bmi())
+        };
+        let nominal: UnitQuaternion<f64> =
+            nalgebra::Rotation3::from_matrix_unchecked(phantom.nominal_rotation()).into();
+        let mut rng = Rng::new(seed);
+        Ok(Self {
+            hand: *hand,
+            phantom: phantom.clone(),
+            length,
+            spine,
+            force_n,
+            nominal,
+            lat: Wander::new(&mut rng),
+            tilt_x: Wander::new(&mut rng),
+            tilt_y: Wander::new(&mut rng),
+            push: Wander::new(&mut rng),
+            pace: Wander::new(&mut rng),
+            last: None,
+            v: Vector3::zeros(),
+            w: Vector3::zeros(),
+            s_target: 0.0,
+            f_sum: 0.0,
+            f_sq: 0.0,
+            f_n: 0,
+            lat_max: 0.0,
+        })
+    }
+
+    /// The stroke's length, m.
+    pub fn length_m(&self) -> f64 {
+        self.length
+    }
+
+    /// Whether the expert is moving up the back at `t` (what a demonstration records).
+    pub fn moving(t: f64) -> bool {
+        t >= ZERO_S + PRESS_S
+    }
+
+    /// How long the demonstration may take at most, s (three times the mean pace, and margins).
+    pub fn time_limit_s(&self) -> f64 {
+        ZERO_S + PRESS_S + 3.0 * self.length / self.hand.speed_m_per_s + 10.0
+    }
+
+    /// How far up the spine the expert means the probe to be, m.
+    pub fn s_target_m(&self) -> f64 {
+        self.s_target
+    }
+
+    /// The hand's wrench at `t` (from the demonstration's start), `dt` after the last call, with
+    /// the probe where `truth` says.
+    pub fn step(&mut self, t: f64, dt: f64, truth: &Truth) -> HandStep {
+        let hand = &self.hand;
+        let phantom = &self.phantom;
+        let frame = *phantom.frame();
+        let p = truth.probe_pose.translation.vector;
+        let r = truth.probe_pose.rotation;
+        if let Some((p0, r0)) = self.last {
+            // The hand feels the probe's motion: filtered finite differences.
+            self.v = 0.8 * self.v + 0.2 * (p - p0) / dt;
+            self.w = 0.8 * self.w + 0.2 * (r * r0.inverse()).scaled_axis() / dt;
+        }
+        self.last = Some((p, r));
+        if t < ZERO_S {
+            // In the air, still: the recorder zeroes the sensor on this.
+            return HandStep::Wrench(Vector6::zeros());
+        }
+        // Pace: uneven but never backwards.
+        let pressing = t < ZERO_S + PRESS_S;
+        let ramp = ((t - ZERO_S) / PRESS_S).clamp(0.0, 1.0);
+        let ds = if pressing {
+            0.0
+        } else {
+            hand.speed_m_per_s * (1.0 + hand.pace_jitter * self.pace.at(self.s_target)).max(0.2)
+        };
+        self.s_target += ds * dt;
+        if self.s_target >= self.length {
+            return HandStep::Done;
+        }
+        let s_target = self.s_target;
+        // Bony (thoracic) from about a quarter of the way up: L5–L1 are the lowest five of 17.
+        let b = {
+            let x = ((s_target / self.spine - 5.0 / 17.0) / 0.08 + 0.5).clamp(0.0, 1.0);
+            x * x * (3.0 - 2.0 * x)
+        };
+        let spread = hand.spread_soft_m + (hand.spread_bony_m - hand.spread_soft_m) * b;
+        let tilt = hand.tilt_soft_rad + (hand.tilt_bony_rad - hand.tilt_soft_rad) * b;
+        let line_r = phantom.lateral_offset_m(s_target);
+        let local = frame.to_local(&p);
+        let target = frame.to_world(line_r + spread * self.lat.at(s_target), s_target, local.z);
+        let n = frame.out;
+        let e = target - p;
+        let e_t = e - n * n.dot(&e);
+        let v_target = frame.up * ds;
+        let dv = v_target - self.v;
+        let dv_t = dv - n * n.dot(&dv);
+        let force = (self.force_n + hand.force_spread_n * self.push.at(s_target)).max(1.0)
+            * (ramp * ramp * (3.0 - 2.0 * ramp));
+        let f = hand.grip_stiffness_n_per_m * e_t + hand.grip_damping_n_s_per_m * dv_t
+            - n * force
+            - n * (hand.push_damping_n_s_per_m * n.dot(&self.v));
+        let r_target = self.nominal
+            * UnitQuaternion::from_scaled_axis(Vector3::new(
+                tilt * self.tilt_x.at(s_target),
+                tilt * self.tilt_y.at(s_target),
+                0.0,
+            ));
+        let e_r = (r_target * r.inverse()).scaled_axis();
+        let tau =
+            hand.grip_rot_stiffness_nm_per_rad * e_r - hand.grip_rot_damping_nm_s_per_rad * self.w;
+        if !pressing {
+            let tn = truth.contact_normal_force;
+            self.f_sum += tn;
+            self.f_sq += tn * tn;
+            self.f_n += 1;
+            self.lat_max = self
+                .lat_max
+                .max((local.x - phantom.lateral_offset_m(local.y)).abs());
+        }
+        HandStep::Wrench(Vector6::new(f.x, f.y, f.z, tau.x, tau.y, tau.z))
+    }
+
+    /// Once the stroke is over (or stopped): the hand lifts the probe off the back, `t` s after
+    /// it began to, at 3 cm/s for 1 s, then holds it still; `None` after 1.5 s, when it lets go.
+    pub fn release(&mut self, t: f64, dt: f64, truth: &Truth) -> Option<Vector6<f64>> {
+        if t >= 1.5 {
+            return None;
+        }
+        let p = truth.probe_pose.translation.vector;
+        let r = truth.probe_pose.rotation;
+        if let Some((p0, r0)) = self.last {
+            self.v = 0.8 * self.v + 0.2 * (p - p0) / dt;
+            self.w = 0.8 * self.w + 0.2 * (r * r0.inverse()).scaled_axis() / dt;
+        }
+        self.last = Some((p, r));
+        let out = self.phantom.frame().out;
+        let v_target = if t < 1.0 {
+            out * 0.03
+        } else {
+            Vector3::zeros()
+        };
+        let f = self.hand.grip_damping_n_s_per_m * (v_target - self.v);
+        let tau = -self.hand.grip_rot_damping_nm_s_per_rad * self.w;
+        Some(Vector6::new(f.x, f.y, f.z, tau.x, tau.y, tau.z))
+    }
+
+    /// The figures of the demonstration so far, with its record.
+    pub fn summary(&self, demo: &Demonstration) -> DemoSummary {
+        let mean = self.f_sum / self.f_n.max(1) as f64;
+        DemoSummary {
+            duration_s: demo.t.last().copied().unwrap_or(0.0),
+            samples: demo.len(),
+            force_mean_n: mean,
+            force_std_n: (self.f_sq / self.f_n.max(1) as f64 - mean * mean)
+                .max(0.0)
+                .sqrt(),
+            lateral_max_m: self.lat_max,
+        }
+    }
+}
 
 /// Records `count` demonstrations of `hand` on `phantom`, demonstration `i` from seed `seed + i`.
 pub fn run(
@@ -198,26 +422,9 @@ pub fn run(
         .frame_id("probe")
         .ok_or("the model has no 'probe' frame")?;
     let reach = phantom.reach_report(model, probe)?;
-    let spine = phantom.spine_length_m();
-    let length = if hand.length_m > 0.0 {
-        hand.length_m
-    } else {
-        spine
-    };
-    if length > spine + 1e-9 {
-        return Err(format!(
-            "hand.length_m: {length} m is longer than the phantom's {spine} m spine"
-        ));
-    }
-    let force_n = if hand.force_n > 0.0 {
-        hand.force_n
-    } else {
-        crate::guidance::force_for_bmi(phantom.bmi())
-    };
-    let start = phantom.probe_pose(&ProbePlacement {
-        press_m: -0.005,
-        ..Default::default()
-    });
+    // Checks the length against the spine before anything runs.
+    SimulatedExpert::new(phantom, hand, seed)?;
+    let start = start_pose(phantom);
     let seed_q = reach
         .q
         .first()
@@ -225,25 +432,10 @@ pub fn run(
         .unwrap_or_else(|| vec![0.0; model.nv()]);
     let q0 = crate::ik::solve(model, probe, &start, &seed_q)
         .map_err(|e| format!("start pose unreachable: {e}"))?;
-    let frame = *phantom.frame();
-    let nominal: UnitQuaternion<f64> =
-        nalgebra::Rotation3::from_matrix_unchecked(phantom.nominal_rotation()).into();
-    // Bony (thoracic) from about a quarter of the way up: L5–L1 are the lowest five of 17.
-    let bony = |s: f64| {
-        let x = ((s / spine - 5.0 / 17.0) / 0.08 + 0.5).clamp(0.0, 1.0);
-        x * x * (3.0 - 2.0 * x)
-    };
     let mut demos = Vec::with_capacity(count);
     let mut summaries = Vec::with_capacity(count);
     for i in 0..count {
-        let mut rng = Rng::new(seed.wrapping_add(i as u64));
-        let (lat, tilt_x, tilt_y, push, pace) = (
-            Wander::new(&mut rng),
-            Wander::new(&mut rng),
-            Wander::new(&mut rng),
-            Wander::new(&mut rng),
-            Wander::new(&mut rng),
-        );
+        let mut expert = SimulatedExpert::new(phantom, hand, seed.wrapping_add(i as u64))?;
         let mut sim = Simulator::new(
             model,
             sim_cfg,
@@ -257,16 +449,12 @@ pub fn run(
         // measures the contact alone (holding the probe itself, the sensor would see the hand's
         // push and the skin's reaction cancel).
         sim.set_hand_above_sensor(true);
-        let limit_s = ZERO_S + PRESS_S + 3.0 * length / hand.speed_m_per_s + 10.0;
+        let limit_s = expert.time_limit_s();
         let mut recorder = Recorder::new(
             model,
             hand.sample_period_s,
             (limit_s / hand.sample_period_s) as usize + 8,
         )?;
-        let mut last: Option<(Vector3<f64>, UnitQuaternion<f64>)> = None;
-        let (mut v, mut w) = (Vector3::zeros(), Vector3::zeros());
-        let mut s_target = 0.0;
-        let (mut f_sum, mut f_sq, mut f_n, mut lat_max) = (0.0, 0.0, 0usize, 0.0f64);
         let mut k = 0u64;
         loop {
             let t = k as f64 * DT;
@@ -277,8 +465,7 @@ pub fn run(
                     i + 1
                 ));
             }
-            let moving = t >= ZERO_S + PRESS_S;
-            if !recorder.step(t, &mut sim, moving) {
+            if !recorder.step(t, &mut sim, SimulatedExpert::moving(t)) {
                 return Err(format!(
                     "demonstration {}: {}",
                     i + 1,
@@ -286,76 +473,13 @@ pub fn run(
                 ));
             }
             let truth = sim.truth().ok_or("the simulator has no truth")?;
-            let p = truth.probe_pose.translation.vector;
-            let r = truth.probe_pose.rotation;
-            if let Some((p0, r0)) = last {
-                // The hand feels the probe's motion: filtered finite differences.
-                v = 0.8 * v + 0.2 * (p - p0) / DT;
-                w = 0.8 * w + 0.2 * (r * r0.inverse()).scaled_axis() / DT;
+            match expert.step(t, DT, &truth) {
+                HandStep::Wrench(w) => sim.set_hand_wrench(w),
+                HandStep::Done => break,
             }
-            last = Some((p, r));
-            if t < ZERO_S {
-                // In the air, still: the recorder zeroes the sensor on this.
-                sim.set_hand_wrench(Vector6::zeros());
-                continue;
-            }
-            // Pace: uneven but never backwards.
-            let pressing = t < ZERO_S + PRESS_S;
-            let ramp = ((t - ZERO_S) / PRESS_S).clamp(0.0, 1.0);
-            let ds = if pressing {
-                0.0
-            } else {
-                hand.speed_m_per_s * (1.0 + hand.pace_jitter * pace.at(s_target)).max(0.2)
-            };
-            s_target += ds * DT;
-            if s_target >= length {
-                break;
-            }
-            let b = bony(s_target);
-            let spread = hand.spread_soft_m + (hand.spread_bony_m - hand.spread_soft_m) * b;
-            let tilt = hand.tilt_soft_rad + (hand.tilt_bony_rad - hand.tilt_soft_rad) * b;
-            let line_r = phantom.lateral_offset_m(s_target);
-            let local = frame.to_local(&p);
-            let target = frame.to_world(line_r + spread * lat.at(s_target), s_target, local.z);
-            let n = frame.out;
-            let e = target - p;
-            let e_t = e - n * n.dot(&e);
-            let v_target = frame.up * ds;
-            let dv = v_target - v;
-            let dv_t = dv - n * n.dot(&dv);
-            let force = (force_n + hand.force_spread_n * push.at(s_target)).max(1.0)
-                * (ramp * ramp * (3.0 - 2.0 * ramp));
-            let f = hand.grip_stiffness_n_per_m * e_t + hand.grip_damping_n_s_per_m * dv_t
-                - n * force
-                - n * (hand.push_damping_n_s_per_m * n.dot(&v));
-            let r_target = nominal
-                * UnitQuaternion::from_scaled_axis(Vector3::new(
-                    tilt * tilt_x.at(s_target),
-                    tilt * tilt_y.at(s_target),
-                    0.0,
-                ));
-            let e_r = (r_target * r.inverse()).scaled_axis();
-            let tau =
-                hand.grip_rot_stiffness_nm_per_rad * e_r - hand.grip_rot_damping_nm_s_per_rad * w;
-            sim.set_hand_wrench(Vector6::new(f.x, f.y, f.z, tau.x, tau.y, tau.z));
-            if pressing {
-                continue;
-            }
-            let tn = truth.contact_normal_force;
-            f_sum += tn;
-            f_sq += tn * tn;
-            f_n += 1;
-            lat_max = lat_max.max((local.x - phantom.lateral_offset_m(local.y)).abs());
         }
         let demo = recorder.into_demonstration(format!("demo_{}", i + 1));
-        let mean = f_sum / f_n.max(1) as f64;
-        summaries.push(DemoSummary {
-            duration_s: demo.t.last().copied().unwrap_or(0.0),
-            samples: demo.len(),
-            force_mean_n: mean,
-            force_std_n: (f_sq / f_n.max(1) as f64 - mean * mean).max(0.0).sqrt(),
-            lateral_max_m: lat_max,
-        });
+        summaries.push(expert.summary(&demo));
         demos.push(demo);
     }
     Ok((demos, summaries))
@@ -426,13 +550,47 @@ impl Recorder {
             return false;
         }
         let _ = hw.sensor().read(t, &mut self.sample);
+        self.take(t, recording);
+        true
+    }
+
+    /// As [`step`](Self::step), with the arm and the sensor already read by the caller (the
+    /// robot service's loop): `t` from the start of the demonstration.
+    pub fn observe(&mut self, t: f64, state: &ArmState, sample: &WrenchSample, recording: bool) {
+        self.state = *state;
+        self.sample = *sample;
+        self.take(t, recording);
+    }
+
+    /// Samples recorded so far.
+    pub fn len(&self) -> usize {
+        self.demo.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.demo.len() == 0
+    }
+
+    /// The newest sample's probe position (m) and sensed force (N, base frame), if any.
+    pub fn last_sample(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let p = *self.demo.position.last()?;
+        let f = self
+            .demo
+            .force
+            .as_ref()
+            .and_then(|f| f.last().copied())
+            .unwrap_or_else(Vector3::zeros);
+        Some((p, f))
+    }
+
+    fn take(&mut self, t: f64, recording: bool) {
         if t < ZERO_S {
             self.bias += self.sample.wrench;
             self.bias_n += 1;
-            return true;
+            return;
         }
         if !recording || t + 1e-9 < self.next || self.demo.len() >= self.capacity {
-            return true;
+            return;
         }
         self.next = t + self.period;
         let t0 = *self.t0.get_or_insert(t);
@@ -453,7 +611,6 @@ impl Recorder {
             pose.rotation.to_rotation_matrix().into_inner(),
             Some(sensed),
         );
-        true
     }
 
     pub fn into_demonstration(self, name: impl Into<String>) -> Demonstration {
