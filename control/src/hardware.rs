@@ -172,12 +172,27 @@ pub struct Truth {
     pub in_contact: bool,
 }
 
+/// A simulated person's hand on the arm's handle, for demonstrations in manual mode (a real arm is
+/// moved by a real hand, and has none of this).
+pub trait Hand {
+    /// The wrench the hand applies at the probe, `[force; torque]` world-aligned, N and N·m, from
+    /// now on. Real-time: must not block, allocate or panic.
+    fn set_wrench(&mut self, wrench: Vector6<f64>);
+    /// Whether the hand holds the handle above the force/torque sensor (the sensor then measures
+    /// the contact alone) or the probe below it.
+    fn hold_above_sensor(&mut self, above: bool);
+}
+
 /// Everything the real-time loop drives: an arm and a force/torque sensor.
 pub trait Hardware: Send {
     fn arm(&mut self) -> &mut dyn Arm;
     fn sensor(&mut self) -> &mut dyn ForceSensor;
     /// Ground truth, where the backend has it (the simulator); `None` on real hardware.
     fn truth(&self) -> Option<Truth> {
+        None
+    }
+    /// A simulated hand, where the backend has one (the simulator); `None` on real hardware.
+    fn hand(&mut self) -> Option<&mut dyn Hand> {
         None
     }
 }

@@ -8,8 +8,8 @@ use control::model::RobotModel;
 use control::phantom::Phantom;
 use control::rt::Speed;
 use control::service::{
-    Activity, CommandError, RobotService, ScanEnd, ScanRequest, ScanResult, ServiceConfig,
-    ServiceEvent, ABORT_CODE,
+    Activity, CommandError, DemoEnd, DemoRequest, DemoResult, RobotService, ScanEnd, ScanRequest,
+    ScanResult, ServiceConfig, ServiceEvent, ABORT_CODE,
 };
 use std::time::{Duration, Instant};
 
@@ -69,6 +69,7 @@ fn run_until_finished(
                 );
                 return (r, frames, samples);
             }
+            Some(ServiceEvent::DemoFinished(_)) => panic!("no demonstration was started"),
             None => {}
         }
     }
@@ -279,6 +280,7 @@ fn abort_reaction_on_the_wall_clock() {
             match svc.wait_event(Duration::from_secs(10)) {
                 Some(ServiceEvent::ScanFinished(r)) => break r,
                 Some(ServiceEvent::Frame(f)) => svc.recycle(f.frame),
+                Some(ServiceEvent::DemoFinished(_)) => panic!("no demonstration was started"),
                 None => panic!("the aborted scan did not end"),
             }
         };
@@ -288,4 +290,156 @@ fn abort_reaction_on_the_wall_clock() {
     reactions.sort_by(f64::total_cmp);
     eprintln!("abort reaction on the wall clock, ms (5 aborts, sorted): {reactions:.2?}");
     assert!(reactions[4] < 100.0, "{reactions:?}");
+}
+
+/// Waits for the demonstration's end, draining telemetry into `samples`.
+fn demo_finished(
+    svc: &RobotService,
+    rec: &mut control::service::TelemetryCursor,
+    samples: &mut Vec<control::service::Sample>,
+) -> Box<DemoResult> {
+    let start = Instant::now();
+    loop {
+        assert!(start.elapsed() < Duration::from_secs(120), "no end");
+        samples.extend(rec.by_ref());
+        match svc.wait_event(Duration::from_millis(5)) {
+            Some(ServiceEvent::DemoFinished(r)) => {
+                samples.extend(rec.by_ref());
+                return r;
+            }
+            Some(ServiceEvent::Frame(f)) => svc.recycle(f.frame),
+            Some(ServiceEvent::ScanFinished(_)) => panic!("no scan was started"),
+            None => {}
+        }
+    }
+}
+
+/// A demonstration through the service loop: the probe is brought to the start, the arm goes to
+/// manual mode, the simulated expert's hand guides it up the back while it is recorded, lifts it
+/// off, and the arm goes back to servo holding there; a scan refused meanwhile runs afterwards. A
+/// second demonstration stopped early keeps what it recorded.
+#[test]
+fn a_demonstration_is_recorded_in_manual_mode_through_the_service() {
+    use control::experiments::demonstrate::HandConfig;
+    let svc = service(Actuation::Servo);
+    let mut rec = svc.recorder();
+    let hand = HandConfig {
+        length_m: 0.05,
+        ..HandConfig::default()
+    };
+    svc.start_demonstration(DemoRequest::new(1, Some((hand, 3))), ACK)
+        .expect("accepted");
+    assert_eq!(
+        svc.start_scan(ScanRequest::new(9, 10.0), ACK),
+        Err(CommandError::Refused("a demonstration is being recorded"))
+    );
+    assert_eq!(
+        svc.start_demonstration(DemoRequest::new(2, Some((hand, 4))), ACK),
+        Err(CommandError::Refused("a demonstration is being recorded"))
+    );
+    let mut samples = Vec::new();
+    let r = demo_finished(&svc, &mut rec, &mut samples);
+    assert_eq!(r.demo_id, 1);
+    assert_eq!(r.end, DemoEnd::Completed);
+    let d = &r.demonstration;
+    // 5 cm at about 10 mm/s, every 0.05 s.
+    assert!((70..=140).contains(&d.len()), "{} samples", d.len());
+    let summary = r.summary.expect("the expert's figures");
+    assert!(
+        (summary.force_mean_n - 10.0).abs() < 2.0,
+        "true force {:.2} N (the straight phantom's BMI setpoint is 10 N)",
+        summary.force_mean_n
+    );
+    assert!(summary.lateral_max_m < 0.01, "{summary:?}");
+    let rise = d.position.last().expect("last").z - d.position[0].z;
+    assert!((0.035..0.06).contains(&rise), "rose {rise} m");
+    let sensed: f64 = d
+        .force
+        .as_ref()
+        .expect("force")
+        .iter()
+        .map(|f| f.norm())
+        .sum::<f64>()
+        / d.len() as f64;
+    assert!(
+        (sensed - summary.force_mean_n).abs() < 1.5,
+        "sensed {sensed} N"
+    );
+    let manual = samples
+        .iter()
+        .filter(|s| s.activity == Activity::Demonstrate)
+        .count();
+    assert!(manual > 1000, "{manual} samples in manual mode");
+    assert!(samples.iter().all(|s| s.fault_code == 0), "no fault");
+    // Back in servo, holding where the hand left the probe (lifted off the back).
+    std::thread::sleep(Duration::from_millis(300));
+    let held: Vec<_> = rec.by_ref().collect();
+    assert!(held
+        .iter()
+        .all(|s| s.activity == Activity::Idle && s.fault_code == 0));
+    let (a, b) = (held.first().expect("held"), held.last().expect("held"));
+    let drift = (0..3)
+        .map(|i| (a.position[i] - b.position[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(drift < 0.002, "the held probe drifted {drift} m");
+    assert!(b.force_measured_n.abs() < 1.0, "{b:?}");
+    eprintln!(
+        "demonstration: {} samples, rose {:.1} mm, true force {:.2} ± {:.2} N, sensed {sensed:.2} N, \
+         lateral max {:.2} mm, {manual} ticks in manual mode, held drift {:.3} mm",
+        d.len(),
+        rise * 1e3,
+        summary.force_mean_n,
+        summary.force_std_n,
+        summary.lateral_max_m * 1e3,
+        drift * 1e3
+    );
+
+    // A scan runs after it.
+    let mut req = ScanRequest::new(10, 10.0);
+    req.length_m = Some(0.03);
+    req.speed_m_per_s = 0.01;
+    svc.start_scan(req, ACK)
+        .expect("a scan after the demonstration");
+    let (r, _, _) = run_until_finished(&svc, &mut rec, Duration::from_secs(120), |_| false);
+    assert_eq!(r.end, ScanEnd::Completed, "{:?}", r.faults);
+
+    // Stopped after 1 s of stroke: what was recorded is kept.
+    let hand = HandConfig {
+        length_m: 0.2,
+        ..HandConfig::default()
+    };
+    svc.start_demonstration(DemoRequest::new(2, Some((hand, 5))), ACK)
+        .expect("accepted");
+    let mut samples = Vec::new();
+    let mut from = None;
+    loop {
+        samples.extend(rec.by_ref());
+        let t = samples
+            .iter()
+            .rev()
+            .find(|s| s.activity == Activity::Demonstrate)
+            .map(|s| s.t);
+        if let Some(t) = t {
+            if t - *from.get_or_insert(t) > 2.8 {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    svc.stop_demonstration(ACK).expect("stopped");
+    let r = demo_finished(&svc, &mut rec, &mut samples);
+    assert_eq!(r.end, DemoEnd::Stopped);
+    let n = r.demonstration.len();
+    // 2.8 s of manual mode less 1.8 s of zeroing and pressing: about 1 s of stroke.
+    eprintln!(
+        "stopped demonstration: {n} samples, reached {:?} m",
+        r.reached_m
+    );
+    assert!((15..=40).contains(&n), "{n} samples");
+    assert!(r.reached_m.expect("reached") < 0.05, "{:?}", r.reached_m);
+    assert_eq!(
+        svc.stop_demonstration(ACK),
+        Err(CommandError::Refused("no demonstration is being recorded"))
+    );
 }

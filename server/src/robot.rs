@@ -262,6 +262,7 @@ pub mod service {
             Activity::Sweep => "sweep",
             Activity::Lift => "lift",
             Activity::Safe => "safe",
+            Activity::Demonstrate => "demonstrate",
         }
     }
 
@@ -380,6 +381,8 @@ pub mod service {
                         figures,
                     }))
                 }
+                // The server records no demonstration yet.
+                ServiceEvent::DemoFinished(_) => None,
             }
         }
     }

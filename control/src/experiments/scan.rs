@@ -238,6 +238,8 @@ pub fn run(
                 service.recycle(f.frame);
             }
             Some(ServiceEvent::ScanFinished(r)) => break r,
+            // No demonstration runs beside a scan.
+            Some(ServiceEvent::DemoFinished(_)) => {}
             None if heard.elapsed() > SILENCE_LIMIT => {
                 return Err(ScanError::Setup(format!(
                     "the control loop sent nothing for {} s",

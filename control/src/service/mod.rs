@@ -52,7 +52,11 @@ use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryR
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+mod demo;
 mod imaging;
+
+use demo::DemoTask;
+pub use demo::{DemoEnd, DemoRequest, DemoResult};
 
 /// Fault code of an operator's abort (`Fault::External { code }`).
 pub const ABORT_CODE: u16 = 0xAB;
@@ -160,6 +164,8 @@ pub enum Activity {
     Lift,
     /// The controller's safe state: force ramped down, probe backed off, holding.
     Safe,
+    /// A demonstration: the arm in manual mode, moved by hand and recorded.
+    Demonstrate,
 }
 
 impl Activity {
@@ -168,10 +174,20 @@ impl Activity {
     }
     fn from_code(c: u64) -> Self {
         use Activity::*;
-        [Idle, Transit, Zeroing, Approach, Settle, Sweep, Lift, Safe]
-            .get(c as usize)
-            .copied()
-            .unwrap_or(Safe)
+        [
+            Idle,
+            Transit,
+            Zeroing,
+            Approach,
+            Settle,
+            Sweep,
+            Lift,
+            Safe,
+            Demonstrate,
+        ]
+        .get(c as usize)
+        .copied()
+        .unwrap_or(Safe)
     }
 }
 
@@ -413,6 +429,7 @@ pub struct ScanResult {
 pub enum ServiceEvent {
     Frame(FrameMsg),
     ScanFinished(Box<ScanResult>),
+    DemoFinished(Box<DemoResult>),
 }
 
 /// What travels from the loop to the handle: a finished (or refused) scan goes back as the task
@@ -422,10 +439,14 @@ enum Internal {
     Frame(FrameMsg),
     Finished(Box<ScanTask>),
     Refused(Box<ScanTask>),
+    DemoFinished(Box<DemoTask>),
+    DemoRefused(Box<DemoTask>),
 }
 
 enum Command {
     StartScan(Box<ScanTask>),
+    StartDemo(Box<DemoTask>),
+    StopDemo,
     /// When the caller sent it, for the reaction time.
     Abort(std::time::Instant),
     Shutdown,
@@ -524,6 +545,8 @@ impl RobotService {
             io: crate::experiments::HardwareIo::new(model.nv()),
             hold: park,
             task,
+            demo: None,
+            pending_demo: None,
             commands: cmd_rx,
             acks: ack_tx,
             events: ev_tx,
@@ -589,6 +612,23 @@ impl RobotService {
         self.send(Command::StartScan(Box::new(task)), timeout)
     }
 
+    /// Builds a demonstration (on the caller's thread) and hands it to the loop, which starts it at
+    /// its next cycle if neither a scan nor another demonstration is running.
+    pub fn start_demonstration(
+        &self,
+        req: DemoRequest,
+        timeout: Duration,
+    ) -> Result<(), CommandError> {
+        let task = DemoTask::new(&self.cfg, req).map_err(CommandError::Invalid)?;
+        self.send(Command::StartDemo(Box::new(task)), timeout)
+    }
+
+    /// Stops the demonstration being recorded: what was recorded is kept, the hand lifts the
+    /// probe off, and a [`ServiceEvent::DemoFinished`] follows. Without one it is refused.
+    pub fn stop_demonstration(&self, timeout: Duration) -> Result<(), CommandError> {
+        self.send(Command::StopDemo, timeout)
+    }
+
     /// Aborts the running scan: the controller enters its safe state (force ramped to zero, probe
     /// backed off along its axis). Acknowledged once the loop has applied it. Without a scan it is
     /// refused.
@@ -625,7 +665,11 @@ impl RobotService {
                 Internal::Finished(task) => {
                     return Some(ServiceEvent::ScanFinished(task.into_result()))
                 }
+                Internal::DemoFinished(task) => {
+                    return Some(ServiceEvent::DemoFinished(task.into_result()))
+                }
                 Internal::Refused(task) => drop(task),
+                Internal::DemoRefused(task) => drop(task),
             }
         }
     }
@@ -641,7 +685,11 @@ impl RobotService {
                 Internal::Finished(task) => {
                     return Some(ServiceEvent::ScanFinished(task.into_result()))
                 }
+                Internal::DemoFinished(task) => {
+                    return Some(ServiceEvent::DemoFinished(task.into_result()))
+                }
                 Internal::Refused(task) => drop(task),
+                Internal::DemoRefused(task) => drop(task),
             }
         }
     }
@@ -1238,6 +1286,10 @@ struct ServiceCycle {
     /// Where the probe is held between scans.
     hold: Isometry3<f64>,
     task: Option<Box<ScanTask>>,
+    /// The demonstration being recorded, and one that ended waiting for room in the event
+    /// channel.
+    demo: Option<Box<DemoTask>>,
+    pending_demo: Option<Box<DemoTask>>,
     commands: Receiver<Command>,
     acks: SyncSender<Ack>,
     events: SyncSender<Internal>,
@@ -1283,7 +1335,10 @@ impl ServiceCycle {
         };
         match cmd {
             Command::StartScan(task) => {
-                if self.task.is_some() {
+                if self.demo.is_some() || self.pending_demo.is_some() {
+                    let _ = self.acks.try_send(Err("a demonstration is being recorded"));
+                    self.return_task(task);
+                } else if self.task.is_some() {
                     let _ = self.acks.try_send(Err("a scan is running"));
                     // Hand the refused task back to be freed off this thread.
                     self.return_task(task);
@@ -1315,6 +1370,43 @@ impl ServiceCycle {
                 }
                 None => {
                     let _ = self.acks.try_send(Err("no scan is running"));
+                }
+            },
+            Command::StartDemo(demo) => {
+                let why = if self.task.is_some() {
+                    Some("a scan is running")
+                } else if self.pending_result.is_some() {
+                    Some("the last scan's records are not collected")
+                } else if self.demo.is_some() {
+                    Some("a demonstration is being recorded")
+                } else if self.pending_demo.is_some() {
+                    Some("the last demonstration's record is not collected")
+                } else {
+                    None
+                };
+                match why {
+                    Some(why) => {
+                        let _ = self.acks.try_send(Err(why));
+                        let _ = self.events.try_send(Internal::DemoRefused(demo));
+                    }
+                    None => {
+                        if self.controller.in_safe_state() {
+                            self.controller.clear_safe_state();
+                        }
+                        self.demo = Some(demo);
+                        let _ = self.acks.try_send(Ok(()));
+                    }
+                }
+            }
+            Command::StopDemo => match self.demo.as_mut() {
+                Some(demo) => {
+                    demo.stop(t);
+                    let _ = self.acks.try_send(Ok(()));
+                }
+                None => {
+                    let _ = self
+                        .acks
+                        .try_send(Err("no demonstration is being recorded"));
                 }
             },
             Command::Shutdown => {
@@ -1359,6 +1451,15 @@ impl ServiceCycle {
     }
 
     fn flush_events(&mut self) {
+        if let Some(demo) = self.pending_demo.take() {
+            match self.events.try_send(Internal::DemoFinished(demo)) {
+                Ok(()) => {}
+                Err(std::sync::mpsc::TrySendError::Full(Internal::DemoFinished(demo))) => {
+                    self.pending_demo = Some(demo)
+                }
+                Err(_) => {}
+            }
+        }
         if let Some(task) = self.pending_result.take() {
             match self.events.try_send(Internal::Finished(task)) {
                 Ok(()) => {}
@@ -1389,13 +1490,25 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         self.flush_events();
         if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
             self.record_fault(f);
+            if let Some(demo) = self.demo.as_mut() {
+                demo.fail(t, "a hardware fault");
+            }
         }
         let pose = self.controller_pose();
         let measured = self.last_tick.map_or(0.0, |r| r.measured_force_n);
-        let reference = match self.task.as_mut() {
-            Some(task) => task.reference(t, &pose, measured, &self.controller),
-            None => Reference::hold(&self.hold),
+        let reference = match (self.task.as_mut(), self.demo.as_mut()) {
+            (Some(task), _) => task.reference(t, &pose, measured, &self.controller),
+            (None, Some(demo)) if demo.controlled() => demo.transit_reference(t, &pose),
+            _ => Reference::hold(&self.hold),
         };
+        if let Some(demo) = self.demo.as_mut().filter(|d| !d.controlled()) {
+            // Manual mode: the arm is moved by hand, the controller commands nothing.
+            demo.manual_update(t, &self.io);
+            self.io.command = crate::hardware::ArmCommand::Hold;
+            let (pose, force) = (demo.pose, demo.force_n);
+            self.publish_demo(t, &pose, force);
+            return Flow::Continue;
+        }
         let u0 = std::time::Instant::now();
         let report = self.controller.tick(
             t,
@@ -1432,7 +1545,15 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
     }
 
     fn write(&mut self, t: f64, hw: &mut H) {
+        if let Some(demo) = self.demo.as_mut() {
+            if !demo.apply(hw) {
+                demo.fail(t, "the arm refused manual mode, or has no simulated hand");
+            }
+        }
         self.io.write(t, hw);
+        if self.demo.as_ref().is_some_and(|d| d.over()) {
+            self.finish_demo();
+        }
     }
 }
 
@@ -1485,6 +1606,49 @@ impl ServiceCycle {
         }
     }
 
+    /// The demonstration is over and the arm back in the service's actuation: the controller
+    /// starts again from the measured state and holds where the hand left the probe.
+    fn finish_demo(&mut self) {
+        let Some(demo) = self.demo.take() else { return };
+        if demo.manual {
+            self.hold = demo.pose;
+            self.last_tick = None;
+            self.controller.clear_safe_state();
+        } else {
+            self.hold = self.controller_pose();
+        }
+        self.pending_demo = Some(demo);
+    }
+
+    /// Telemetry while the arm is in manual mode: the pose by forward kinematics at the measured
+    /// joints, the sensed force's magnitude.
+    fn publish_demo(&mut self, t: f64, pose: &Isometry3<f64>, force_n: f64) {
+        let q = pose.rotation;
+        let mut qa = [0.0; 6];
+        let n = self.io.arm.q().len().min(6);
+        qa[..n].copy_from_slice(&self.io.arm.q()[..n]);
+        let sample = Sample {
+            seq: self.seq,
+            t,
+            scan_id: None,
+            activity: Activity::Demonstrate,
+            fault_code: self.last_fault,
+            q: qa,
+            position: pose.translation.vector.into(),
+            quaternion: [q.w, q.i, q.j, q.k],
+            force_measured_n: force_n,
+            force_ref_n: 0.0,
+            force_true_n: self.io.truth.map_or(f64::NAN, |tr| tr.contact_normal_force),
+            lateral_offset_m: 0.0,
+            progress: 0.0,
+            eta_s: 0.0,
+            update_us: 0.0,
+            dropped: self.dropped,
+        };
+        self.ring.push(&sample);
+        self.seq += 1;
+    }
+
     fn publish(&mut self, t: f64, report: &crate::controller::TickReport) {
         let pose = report.probe_pose;
         let q = pose.rotation;
@@ -1507,6 +1671,8 @@ impl ServiceCycle {
                 None,
                 if report.mode == Mode::Safe {
                     Activity::Safe
+                } else if let Some(demo) = self.demo.as_ref() {
+                    demo.activity()
                 } else {
                     Activity::Idle
                 },

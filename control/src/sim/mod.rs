@@ -20,7 +20,7 @@ pub use contact::{
 pub use ft300::{DistalTool, Ft300, Ft300Config};
 pub use plant::{Plant, PlantConfig};
 
-use crate::hardware::{Actuation, Arm, ForceSensor, Hardware, Truth};
+use crate::hardware::{Actuation, Arm, ForceSensor, Hand, Hardware, Truth};
 use crate::model::{ModelError, RobotModel};
 use crate::rng::Rng;
 use nalgebra::Vector6;
@@ -360,5 +360,19 @@ impl Hardware for Simulator {
 
     fn truth(&self) -> Option<Truth> {
         Some(self.plant.truth())
+    }
+
+    fn hand(&mut self) -> Option<&mut dyn Hand> {
+        Some(self)
+    }
+}
+
+impl Hand for Simulator {
+    fn set_wrench(&mut self, wrench: Vector6<f64>) {
+        self.plant.set_hand_wrench(wrench);
+    }
+
+    fn hold_above_sensor(&mut self, above: bool) {
+        self.plant.set_hand_above_sensor(above);
     }
 }
