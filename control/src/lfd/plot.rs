@@ -263,3 +263,97 @@ pub fn stiffness_svg(l: &Learned) -> String {
     s.push_str("</svg>\n");
     s
 }
+
+/// One quantity's figure as data, for a client that draws it (the console): the aligned
+/// demonstrations and the GMR mean with its standard deviation, per component of `ξ`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ChannelData {
+    pub unit: &'static str,
+    /// Times of the aligned demonstrations (the common time base), s; at most `points` of them.
+    pub d: Vec<f64>,
+    /// Per demonstration, per component (x, y, z), its values at `d`.
+    pub demos: Vec<[Vec<f64>; 3]>,
+    /// The GMR's grid, s, and its mean and standard deviation per component there.
+    pub gmr_d: Vec<f64>,
+    pub gmr_mean: [Vec<f64>; 3],
+    pub gmr_sd: [Vec<f64>; 3],
+}
+
+/// The stiffness along the back as data: the diagonals of `K_u^P` and `K_R^P` (base frame,
+/// 1/s²) against the distance travelled by the GMR mean position, mm.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StiffnessData {
+    pub distance_mm: Vec<f64>,
+    pub ku_p: [Vec<f64>; 3],
+    pub kr_p: [Vec<f64>; 3],
+}
+
+/// What [`channel_svg`] and [`stiffness_svg`] draw, as data: the four quantities (keyed by
+/// [`Channel::name`]) and the stiffness, each curve at most `points` long.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PlotData {
+    pub position: ChannelData,
+    pub velocity: ChannelData,
+    pub orientation: ChannelData,
+    pub angular_velocity: ChannelData,
+    pub stiffness: StiffnessData,
+}
+
+/// The figures' data of a learned profile.
+pub fn plot_data(l: &Learned, points: usize) -> PlotData {
+    let points = points.max(2);
+    let p = &l.prepared;
+    let n = p.d.len();
+    let step = n.div_ceil(points).max(1);
+    let picks: Vec<usize> = (0..n).step_by(step).collect();
+    let channel = |c: Channel| {
+        let gmr = match c {
+            Channel::Position => &l.schedule.position,
+            Channel::Velocity => &l.schedule.velocity,
+            Channel::Orientation => &l.schedule.orientation,
+            Channel::AngularVelocity => &l.schedule.angular_velocity,
+        };
+        let grid = super::schedule::grid(p.d_range(), points);
+        let reg: Vec<_> = grid.iter().map(|&d| gmr.at(d)).collect();
+        ChannelData {
+            unit: c.unit(),
+            d: picks.iter().map(|&i| p.d[i]).collect(),
+            demos: p
+                .aligned
+                .iter()
+                .map(|f| {
+                    let x = f.channel(c);
+                    std::array::from_fn(|j| picks.iter().map(|&i| x[i][j]).collect())
+                })
+                .collect(),
+            gmr_mean: std::array::from_fn(|j| reg.iter().map(|r| r.mean[j]).collect()),
+            gmr_sd: std::array::from_fn(|j| {
+                reg.iter().map(|r| r.cov[(j, j)].max(0.0).sqrt()).collect()
+            }),
+            gmr_d: grid,
+        }
+    };
+    let sch = &l.schedule;
+    let grid = super::schedule::grid(sch.d_range, points);
+    let mut distance_mm = Vec::with_capacity(grid.len());
+    let mut acc = 0.0;
+    let mut last = sch.position.at(grid[0]).mean;
+    for &d in &grid {
+        let m = sch.position.at(d).mean;
+        acc += (m - last).norm();
+        last = m;
+        distance_mm.push(acc * 1e3);
+    }
+    let gains: Vec<_> = grid.iter().map(|&d| sch.gains_at(d)).collect();
+    PlotData {
+        position: channel(Channel::Position),
+        velocity: channel(Channel::Velocity),
+        orientation: channel(Channel::Orientation),
+        angular_velocity: channel(Channel::AngularVelocity),
+        stiffness: StiffnessData {
+            distance_mm,
+            ku_p: std::array::from_fn(|j| gains.iter().map(|g| g.ku_p[(j, j)]).collect()),
+            kr_p: std::array::from_fn(|j| gains.iter().map(|g| g.kr_p[(j, j)]).collect()),
+        },
+    }
+}
