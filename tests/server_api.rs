@@ -1153,6 +1153,11 @@ async fn openapi_unknown_routes_and_static_files(pool: SqlitePool) {
         "/api/v1/setup",
         "/api/v1/session",
         "/api/v1/scans/{id}/live",
+        "/api/v1/demonstrations",
+        "/api/v1/demonstrations/{id}/stop",
+        "/api/v1/demonstrations/{id}/samples.csv",
+        "/api/v1/profiles",
+        "/api/v1/profiles/{id}",
         "/healthz",
     ] {
         assert!(paths.contains_key(p), "{p} described");
@@ -1162,4 +1167,367 @@ async fn openapi_unknown_routes_and_static_files(pool: SqlitePool) {
     assert_error(&r, StatusCode::NOT_FOUND, "not_found");
     let r = call(&s, Method::GET, "/README.md", Auth::None, None).await;
     assert_eq!(r.status, StatusCode::OK, "web/ served at /");
+}
+
+/// Stores a recorded demonstration directly (the control thread's part is in server_scan.rs): the
+/// CSV of one of the synthetic demonstrations `spinesweep learn --synthetic` uses.
+async fn stored_demonstration(s: &AppState, csv: &str, rows: usize, state: &str) -> i64 {
+    sqlx::query(
+        "INSERT INTO demonstrations (state, length_mm, speed_mm_s, force_n, seed, samples, csv,
+            recorded_by) VALUES (?, 100, 10, 10, 1, ?, ?, 'user:ada')",
+    )
+    .bind(state)
+    .bind(rows as i64)
+    .bind(csv)
+    .execute(&s.db)
+    .await
+    .expect("insert")
+    .last_insert_rowid()
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn demonstrations_and_profiles_validate_refuse_and_learn(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    let o = operator(&s, &a).await;
+
+    // Recording needs the control thread: refused, and nothing is left behind but the audit row.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/demonstrations",
+        Auth::Cookie(&o),
+        Some(json!({"length_mm": 60})),
+    )
+    .await;
+    assert_error(&r, StatusCode::SERVICE_UNAVAILABLE, "unavailable");
+    let rows: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM demonstrations")
+        .fetch_one(&s.db)
+        .await
+        .expect("count");
+    assert_eq!(rows, 0, "a refused recording leaves no record");
+    let refused: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM audit WHERE action = 'record_refused' AND actor_name = 'olga'",
+    )
+    .fetch_one(&s.db)
+    .await
+    .expect("audit");
+    assert_eq!(refused, 1);
+    // Field errors name the fields.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/demonstrations",
+        Auth::Cookie(&o),
+        Some(json!({"length_mm": 0, "speed_mm_s": 80, "force_n": 30, "patient_id": 99})),
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    for field in ["length_mm", "speed_mm_s", "force_n", "patient_id"] {
+        assert!(r.body["error"]["fields"][field].is_string(), "{}", r.text);
+    }
+    // Not during a scan, and no scan starts during a recording.
+    let pid = new_patient(&s, &a, "P-1", 170.0, 60.0).await;
+    let scan = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid})),
+    )
+    .await
+    .body["id"]
+        .as_i64()
+        .expect("scan");
+    sqlx::query("UPDATE scans SET state = 'running' WHERE id = ?")
+        .bind(scan)
+        .execute(&s.db)
+        .await
+        .expect("running");
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/demonstrations",
+        Auth::Cookie(&o),
+        Some(json!({})),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    assert!(
+        r.body["error"]["message"]
+            .as_str()
+            .expect("m")
+            .contains(&format!("scan {scan} is running")),
+        "{}",
+        r.text
+    );
+    sqlx::query("UPDATE scans SET state = 'aborted' WHERE id = ?")
+        .bind(scan)
+        .execute(&s.db)
+        .await
+        .expect("aborted");
+
+    // Five synthetic demonstrations; one still being recorded.
+    let synth = control::lfd::synth::synthesize(&control::lfd::synth::SynthConfig::default(), 3);
+    let mut ids = Vec::new();
+    for d in &synth[..4] {
+        ids.push(stored_demonstration(&s, &d.to_csv(), d.len(), "recorded").await);
+    }
+    let recording = stored_demonstration(&s, &synth[4].to_csv(), 0, "recording").await;
+    let scan2 = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid})),
+    )
+    .await
+    .body["id"]
+        .as_i64()
+        .expect("scan");
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/scans/{scan2}/start"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    assert!(r
+        .text
+        .contains(&format!("demonstration {recording} is being recorded")));
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/demonstrations/{recording}/samples.csv"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+
+    // The list and one CSV.
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/demonstrations?state=recorded",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    assert_eq!(r.body["total"], 4);
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/demonstrations?state=bogus",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/demonstrations/{}/samples.csv", ids[0]),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK);
+    let back = control::lfd::demo::Demonstration::from_csv("back", &r.text).expect("parses");
+    assert_eq!(back.len(), synth[0].len());
+
+    // Learning: each bad request is refused, naming why, and stores nothing.
+    let learn = |name: &str, ids: Vec<i64>| json!({"name": name, "demonstration_ids": ids});
+    for (body, field, why) in [
+        (learn("p", vec![ids[0]]), "demonstration_ids", "at least 2"),
+        (
+            learn("p", vec![ids[0], ids[0]]),
+            "demonstration_ids",
+            "listed twice",
+        ),
+        (
+            learn("p", vec![ids[0], 9999, 9998]),
+            "demonstration_ids",
+            "no such demonstration: 9998, 9999",
+        ),
+        (
+            learn("p", vec![ids[0], recording]),
+            "demonstration_ids",
+            "not recorded",
+        ),
+        (learn(" ", vec![ids[0], ids[1]]), "name", "1–64"),
+    ] {
+        let r = call(
+            &s,
+            Method::POST,
+            "/api/v1/profiles",
+            Auth::Cookie(&o),
+            Some(body),
+        )
+        .await;
+        assert_error(&r, StatusCode::UNPROCESSABLE_ENTITY, "validation");
+        let msg = r.body["error"]["fields"][field].as_str().unwrap_or("");
+        assert!(msg.contains(why), "{field}: {}", r.text);
+    }
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/profiles",
+        Auth::Cookie(&o),
+        Some(json!({"name": "lumbar-soft", "demonstration_ids": ids, "k": 3})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let profile = r.body["id"].as_i64().expect("id");
+    assert_eq!(r.body["demonstration_ids"], json!(ids));
+    assert_eq!(r.body["learned_by"], "user:olga");
+    for g in [
+        "position_gmm",
+        "velocity_gmm",
+        "orientation_gmm",
+        "angular_velocity_gmm",
+    ] {
+        let m = &r.body[g];
+        assert_eq!(m["priors"].as_array().expect("priors").len(), 3, "{g}");
+        assert_eq!(m["means"][0].as_array().expect("mean").len(), 4, "{g}");
+        assert_eq!(m["covariances"][0][0].as_array().expect("cov").len(), 4);
+    }
+    let schedule = r.body["schedule"].as_array().expect("schedule");
+    assert_eq!(
+        schedule.len(),
+        control::lfd::LearnConfig::default().schedule.samples
+    );
+    assert!(schedule[0]["ku_p"][0][0].as_f64().expect("k") > 0.0);
+    let plots = &r.body["plots"];
+    assert_eq!(
+        plots["position"]["demos"].as_array().expect("demos").len(),
+        4
+    );
+    assert_eq!(
+        plots["stiffness"]["ku_p"][1].as_array().expect("k").len(),
+        plots["stiffness"]["distance_mm"]
+            .as_array()
+            .expect("d")
+            .len()
+    );
+    // Its name is taken now: 409, and still one profile.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/profiles",
+        Auth::Cookie(&a),
+        Some(json!({"name": "lumbar-soft", "demonstration_ids": [ids[0], ids[1]]})),
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    let r = call(&s, Method::GET, "/api/v1/profiles", Auth::Cookie(&a), None).await;
+    assert_eq!(r.body["total"], 1, "{}", r.text);
+    assert_eq!(r.body["items"][0]["k"], 3);
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/profiles/4242",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let learned: (String, String) = sqlx::query_as(
+        "SELECT actor_name, detail FROM audit WHERE action = 'learn' AND target_id = ?",
+    )
+    .bind(profile)
+    .fetch_one(&s.db)
+    .await
+    .expect("audit");
+    assert_eq!(learned.0, "olga");
+    assert!(learned.1.contains("demonstration_ids"), "{}", learned.1);
+    // A scan can be created with it.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/scans",
+        Auth::Cookie(&o),
+        Some(json!({"patient_id": pid, "profile_id": profile})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    assert_eq!(r.body["profile_id"], profile);
+
+    // Stop: unknown is 404, not recording is 409.
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/demonstrations/4242/stop",
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let r = call(
+        &s,
+        Method::POST,
+        &format!("/api/v1/demonstrations/{}/stop", ids[0]),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+
+    // A tablet's key reads them, and writes none.
+    let key = call(
+        &s,
+        Method::POST,
+        "/api/v1/api-keys",
+        Auth::Cookie(&a),
+        Some(json!({"name": "tablet-1"})),
+    )
+    .await
+    .body["key"]
+        .as_str()
+        .expect("key")
+        .to_string();
+    for uri in [
+        "/api/v1/demonstrations".to_string(),
+        format!("/api/v1/demonstrations/{}", ids[0]),
+        format!("/api/v1/demonstrations/{}/samples.csv", ids[0]),
+        "/api/v1/profiles".to_string(),
+        format!("/api/v1/profiles/{profile}"),
+    ] {
+        let r = call(&s, Method::GET, &uri, Auth::Bearer(&key), None).await;
+        assert_eq!(r.status, StatusCode::OK, "{uri}: {}", r.text);
+    }
+    for (uri, body) in [
+        ("/api/v1/demonstrations".to_string(), json!({})),
+        (
+            format!("/api/v1/demonstrations/{recording}/stop"),
+            json!({}),
+        ),
+        (
+            "/api/v1/profiles".to_string(),
+            json!({"name": "tablet", "demonstration_ids": ids}),
+        ),
+    ] {
+        let r = call(&s, Method::POST, &uri, Auth::Bearer(&key), Some(body)).await;
+        assert_error(&r, StatusCode::FORBIDDEN, "forbidden");
+    }
+    let r = call(&s, Method::GET, "/api/v1/profiles", Auth::None, None).await;
+    assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+
+    // A recording left by a killed server is interrupted at the next start.
+    let ids_int = spinesweep_server::db::interrupt_recording_demonstrations(&s.db)
+        .await
+        .expect("interrupt");
+    assert_eq!(ids_int, [recording]);
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/demonstrations/{recording}"),
+        Auth::Cookie(&o),
+        None,
+    )
+    .await;
+    assert_eq!(r.body["state"], "interrupted", "{}", r.text);
 }

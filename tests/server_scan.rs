@@ -321,6 +321,304 @@ async fn a_scan_running_when_the_server_is_killed_is_interrupted_at_restart_with
     assert_eq!(s, 409, "an interrupted scan stays interrupted: {again}");
 }
 
+/// Polls a demonstration until it is no longer `recording`.
+async fn demonstration_ended(addr: &str, cookie: &str, id: i64) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(180);
+    loop {
+        let (s, d) = json_call(
+            addr,
+            "GET",
+            &format!("/api/v1/demonstrations/{id}"),
+            Some(cookie),
+            None,
+        )
+        .await;
+        assert_eq!(s, 200, "{d}");
+        if d["state"] != "recording" {
+            return d;
+        }
+        assert!(Instant::now() < deadline, "still recording: {d}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Issue 8's demonstrations and profiles on the real control thread at `--speed max`: the
+/// simulated expert's stroke recorded in manual mode through the service loop, a second one stopped
+/// early, their CSVs, a profile learned from them and a scan that uses it; a recording refused
+/// during the scan and a scan refused during a recording.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demonstrations_recorded_in_manual_mode_teach_a_profile_a_scan_uses() {
+    use futures_util_lite::next_message;
+    let dir = tempdir("e2e-demos");
+    let config = write_config(&dir, "max");
+    let server = start(&config);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+    let t0 = Instant::now();
+
+    // A whole stroke of 60 mm at 10 mm/s.
+    let (s, d1) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/demonstrations",
+        Some(&cookie),
+        Some(json!({"length_mm": 60.0, "speed_mm_s": 10.0, "force_n": 8.0})),
+    )
+    .await;
+    assert_eq!(s, 202, "{d1}");
+    assert_eq!(d1["state"], "recording");
+    let id1 = d1["id"].as_i64().expect("id");
+    // One at a time, and no scan meanwhile.
+    let (s, again) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/demonstrations",
+        Some(&cookie),
+        Some(json!({})),
+    )
+    .await;
+    assert_eq!(s, 409, "{again}");
+    let scan = new_scan(&addr, &cookie, 40.0).await;
+    let (s, refused) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{scan}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "{refused}");
+    let d1 = demonstration_ended(&addr, &cookie, id1).await;
+    assert_eq!(d1["state"], "recorded", "{d1}");
+    assert_eq!(d1["outcome"], "completed", "{d1}");
+    let reached = d1["figures"]["reached_mm"].as_f64().expect("reached");
+    assert!(reached > 59.0, "{d1}");
+    // 6 s of stroke at 10 mm/s give about 120 samples at 0.05 s (the pace is uneven).
+    let n1 = d1["samples"].as_i64().expect("samples");
+    assert!((80..=200).contains(&n1), "{n1} samples: {d1}");
+    let force = d1["figures"]["force_true_mean_n"].as_f64().expect("force");
+    assert!((force - 8.0).abs() < 2.0, "true force {force} N: {d1}");
+    let recorded_s = t0.elapsed().as_secs_f64();
+
+    // The second is stopped by the operator once 2 s of manual mode have gone by (of a 100 mm
+    // stroke that needs 10 s): what was recorded is kept.
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{addr}/api/v1/robot/live"),
+    )
+    .expect("request");
+    req.headers_mut()
+        .insert("cookie", cookie.parse().expect("header"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req)
+        .await
+        .expect("websocket");
+    let (s, d2) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/demonstrations",
+        Some(&cookie),
+        Some(json!({"length_mm": 100.0, "seed": 7})),
+    )
+    .await;
+    assert_eq!(s, 202, "{d2}");
+    let id2 = d2["id"].as_i64().expect("id");
+    let mut manual_from = None;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        assert!(Instant::now() < deadline, "no manual mode seen");
+        let Some(tokio_tungstenite::tungstenite::Message::Text(t)) =
+            next_message(&mut ws, Duration::from_secs(30)).await
+        else {
+            continue;
+        };
+        let v: Value = serde_json::from_str(&t).expect("json");
+        if v["type"] != "sample" || v["activity"] != "demonstrate" {
+            continue;
+        }
+        let t = v["t"].as_f64().expect("t");
+        let from = *manual_from.get_or_insert(t);
+        if t - from >= 4.0 {
+            break;
+        }
+    }
+    drop(ws);
+    let (s, stopped) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/demonstrations/{id2}/stop"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert!(s == 200 || s == 202, "{s}: {stopped}");
+    let d2 = demonstration_ended(&addr, &cookie, id2).await;
+    assert_eq!(d2["state"], "recorded", "{d2}");
+    assert_eq!(d2["outcome"], "stopped", "{d2}");
+    let n2 = d2["samples"].as_i64().expect("samples");
+    // 4 s of manual mode less 1.8 s of zeroing and pressing: about 2.2 s of stroke, 44 samples
+    // (the stop lands a few live samples late).
+    assert!((30..=80).contains(&n2), "{n2} samples: {d2}");
+    let reached = d2["figures"]["reached_mm"].as_f64().expect("reached");
+    assert!(reached > 10.0 && reached < 60.0, "{d2}");
+    let (s, again) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/demonstrations/{id2}/stop"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "{again}");
+
+    // The list and the CSVs: one row per sample, ten columns.
+    let (_, list) = json_call(&addr, "GET", "/api/v1/demonstrations", Some(&cookie), None).await;
+    assert_eq!(list["total"], 2, "{list}");
+    assert_eq!(list["items"][0]["id"], id2, "newest first");
+    for (id, n) in [(id1, n1), (id2, n2)] {
+        let (s, headers, csv) = http(
+            &addr,
+            "GET",
+            &format!("/api/v1/demonstrations/{id}/samples.csv"),
+            Some(&cookie),
+            None,
+        )
+        .await;
+        assert_eq!(s, 200);
+        assert!(headers
+            .iter()
+            .any(|(k, v)| k == "content-type" && v == "text/csv"));
+        let text = String::from_utf8(csv).expect("utf-8");
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some("t,x,y,z,rx,ry,rz,fx,fy,fz"));
+        let rows: Vec<Vec<f64>> = lines
+            .map(|l| l.split(',').map(|x| x.parse().expect("number")).collect())
+            .collect();
+        assert_eq!(rows.len() as i64, n, "demonstration {id}");
+        assert!(rows.iter().all(|r| r.len() == 10));
+        // Up the back (base +z for this phantom) by about the stroke, pressing.
+        let rise = rows.last().expect("last")[3] - rows[0][3];
+        assert!(rise > 0.01, "demonstration {id} rose {rise} m");
+        let mean_f: f64 = rows
+            .iter()
+            .map(|r| (r[7] * r[7] + r[8] * r[8] + r[9] * r[9]).sqrt())
+            .sum::<f64>()
+            / rows.len() as f64;
+        assert!(mean_f > 4.0, "demonstration {id}: sensed {mean_f} N");
+    }
+
+    // A profile from both, then a scan with it.
+    let (s, p) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/profiles",
+        Some(&cookie),
+        Some(json!({"name": "two-strokes", "demonstration_ids": [id1, id2], "k": 3})),
+    )
+    .await;
+    assert_eq!(s, 201, "{p}");
+    let profile = p["id"].as_i64().expect("id");
+    let (_, p) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/profiles/{profile}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    for g in [
+        "position_gmm",
+        "velocity_gmm",
+        "orientation_gmm",
+        "angular_velocity_gmm",
+    ] {
+        assert_eq!(p[g]["priors"].as_array().expect("priors").len(), 3, "{g}");
+    }
+    assert!(p["schedule"].as_array().expect("schedule").len() > 10);
+    let (s, sc) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/scans",
+        Some(&cookie),
+        Some(
+            json!({"patient_id": 1, "speed_mm_s": 10.0, "length_mm": 40.0,
+                    "profile_id": profile}),
+        ),
+    )
+    .await;
+    assert_eq!(s, 201, "{sc}");
+    let with_profile = sc["id"].as_i64().expect("id");
+    let (s, started) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{with_profile}/start"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{started}");
+    let (s, refused) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/demonstrations",
+        Some(&cookie),
+        Some(json!({})),
+    )
+    .await;
+    assert_eq!(s, 409, "no recording during a scan: {refused}");
+    let deadline = Instant::now() + Duration::from_secs(180);
+    let done = loop {
+        let (_, sc) = json_call(
+            &addr,
+            "GET",
+            &format!("/api/v1/scans/{with_profile}"),
+            Some(&cookie),
+            None,
+        )
+        .await;
+        if sc["state"] != "running" {
+            break sc;
+        }
+        assert!(Instant::now() < deadline, "{sc}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!(done["state"], "completed", "{done}");
+    let f = &done["result"]["force_true_error_n"];
+    eprintln!(
+        "demonstrations: first recorded in {recorded_s:.1} s wall ({n1} samples), second {n2} \
+         samples; scan with the profile: force error {f}, lateral {}",
+        done["result"]["lateral_error_mm"]
+    );
+    assert!(f["rms"].as_f64().expect("rms") < 1.0, "{done}");
+    // The refused recordings left nothing behind.
+    let (_, list) = json_call(&addr, "GET", "/api/v1/demonstrations", Some(&cookie), None).await;
+    assert_eq!(list["total"], 2, "{list}");
+    // Who recorded and who learned.
+    let (_, audit) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/audit?target_kind=impedance_profile&target_id={profile}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(audit["items"][0]["action"], "learn", "{audit}");
+    assert_eq!(audit["items"][0]["actor_name"], "ada", "{audit}");
+    let (_, audit) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/audit?target_kind=demonstration&target_id={id2}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    let actions: Vec<&str> = audit["items"]
+        .as_array()
+        .expect("items")
+        .iter()
+        .map(|x| x["action"].as_str().expect("a"))
+        .collect();
+    assert_eq!(actions, ["export", "finish", "stop", "record"], "{audit}");
+}
+
 /// One WebSocket message, or `None` on close, error or timeout.
 mod futures_util_lite {
     use futures_util::StreamExt;

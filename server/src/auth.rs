@@ -202,9 +202,9 @@ impl FromRequestParts<AppState> for Operator {
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
         match caller_of(parts, state).await? {
             Caller::User(u) => Ok(Operator(u)),
-            Caller::ApiKey { .. } => Err(ApiError::Forbidden(
-                "API keys have read-only access to scans, frames and results".into(),
-            )),
+            Caller::ApiKey { .. } => {
+                Err(ApiError::Forbidden("API keys have read-only access".into()))
+            }
         }
     }
 }

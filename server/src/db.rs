@@ -29,6 +29,39 @@ pub async fn open(path: &Path) -> Result<SqlitePool, sqlx::Error> {
     Ok(pool)
 }
 
+/// Marks every demonstration still `recording` as `interrupted` (its record went with the
+/// process), with an audit row each. Returns their ids.
+pub async fn interrupt_recording_demonstrations(
+    pool: &SqlitePool,
+) -> Result<Vec<i64>, sqlx::Error> {
+    let ids: Vec<i64> =
+        sqlx::query_scalar("SELECT id FROM demonstrations WHERE state = 'recording'")
+            .fetch_all(pool)
+            .await?;
+    for &id in &ids {
+        let mut tx = pool.begin().await?;
+        sqlx::query(
+            "UPDATE demonstrations SET state = 'interrupted',
+                reason = 'the server stopped while it was being recorded',
+                ended_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?",
+        )
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        crate::audit::record(
+            &mut *tx,
+            &crate::audit::Actor::system(),
+            "interrupt",
+            "demonstration",
+            Some(id),
+            None,
+        )
+        .await?;
+        tx.commit().await?;
+    }
+    Ok(ids)
+}
+
 /// Marks every scan still `running` as `interrupted` (the process that ran it is gone), with a
 /// transition and an audit row each. Returns their ids.
 pub async fn interrupt_running_scans(pool: &SqlitePool) -> Result<Vec<i64>, sqlx::Error> {

@@ -40,6 +40,8 @@ pub struct AppState {
     pub scan_control: Arc<tokio::sync::Mutex<()>>,
     /// The scans' reconstruction (disabled unless `serve` starts it).
     pub results: results::Results,
+    /// How impedance profiles are learned (the `[learning]` table of the configuration file).
+    pub learn: Arc<control::lfd::LearnConfig>,
 }
 
 impl AppState {
@@ -53,6 +55,7 @@ impl AppState {
             setup_token_hash: Arc::new(Mutex::new(None)),
             scan_control: Arc::new(tokio::sync::Mutex::new(())),
             results: results::Results::disabled(),
+            learn: Arc::new(control::lfd::LearnConfig::default()),
         }
     }
 

@@ -196,6 +196,7 @@ async fn pump(state: AppState) {
                         match &mut e {
                             RobotEvent::Frame(f) => results.on_frame(f),
                             RobotEvent::Ended(end) => results.on_end(end),
+                            RobotEvent::DemoEnded(_) => {}
                         }
                         v.push(e)
                     }
@@ -222,6 +223,11 @@ async fn pump(state: AppState) {
                     }
                 }
                 RobotEvent::Ended(e) => ends.push(e),
+                RobotEvent::DemoEnded(d) => {
+                    if let Err(err) = crate::api::demonstrations::record_end(&state, d).await {
+                        tracing::error!(error = %err, "recording a demonstration's end");
+                    }
+                }
             }
         }
         if !rows.is_empty()

@@ -1,11 +1,11 @@
 //! The OpenAPI 3.1 description, generated from the handlers' annotations.
-use crate::api::{admin, patients, results, scans, session};
+use crate::api::{admin, demonstrations, patients, profiles, results, scans, session};
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "spinesweep", description = "Robotic ultrasound scanning of the spine: patients, force setpoints, scans, live streams."),
+    info(title = "spinesweep", description = "Robotic ultrasound scanning of the spine: patients, force setpoints, scans, live streams, demonstrations and impedance profiles."),
     paths(
         crate::healthz,
         session::setup_status, session::setup, session::login, session::logout, session::me,
@@ -17,6 +17,9 @@ use utoipa::{Modify, OpenApi};
         scans::telemetry_csv, scans::frames, scans::frame_png,
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
         results::coronal_dcm,
+        demonstrations::record, demonstrations::stop, demonstrations::list, demonstrations::fetch,
+        demonstrations::samples_csv,
+        profiles::learn, profiles::list, profiles::fetch,
         crate::live::scan_live, crate::live::robot_live,
         crate::api::recordings::recording_mcap, crate::metrics::metrics,
     ),

@@ -22,6 +22,47 @@ pub struct ScanCommand {
     pub profile_json: Option<String>,
 }
 
+/// What a demonstration should do: on the simulator, the simulated expert's stroke from L5 up the
+/// spine (what they mean to do drawn from `seed`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoCommand {
+    pub demo_id: i64,
+    /// Length of the stroke, m.
+    pub length_m: f64,
+    /// Mean pace, m/s.
+    pub speed_m_per_s: f64,
+    /// Mean pressing force, N.
+    pub force_n: f64,
+    pub seed: u64,
+    /// The longest recording, s.
+    pub max_duration_s: f64,
+}
+
+/// How a demonstration ended on the control thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DemoOutcome {
+    /// The stroke was completed (or the longest recording reached).
+    Completed,
+    /// The operator stopped it; what was recorded is kept.
+    Stopped,
+    Faulted,
+}
+
+/// A demonstration's end, with its record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoEnded {
+    pub demo_id: i64,
+    pub outcome: DemoOutcome,
+    pub reason: String,
+    /// The record as CSV (`t,x,y,z,rx,ry,rz,fx,fy,fz`, the format `spinesweep learn` reads).
+    pub csv: String,
+    pub samples: usize,
+    pub duration_s: f64,
+    /// Figures of the simulated expert (true force, lateral distance from the line), JSON.
+    pub figures: serde_json::Value,
+}
+
 /// Why a command was not carried out.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RobotError {
@@ -114,6 +155,7 @@ pub struct LiveFrame {
 pub enum RobotEvent {
     Ended(ScanEnded),
     Frame(LiveFrame),
+    DemoEnded(DemoEnded),
 }
 
 /// A reader of the telemetry stream; `next` never blocks.
@@ -127,6 +169,11 @@ pub trait Robot: Send + Sync + 'static {
     fn start_scan(&self, cmd: &ScanCommand, timeout: Duration) -> Result<(), RobotError>;
     /// Aborts the running scan (the probe backs off); blocks at most `timeout`.
     fn abort(&self, reason: &str, timeout: Duration) -> Result<(), RobotError>;
+    /// Starts recording a demonstration (the arm in manual mode); blocks at most `timeout`.
+    fn start_demonstration(&self, cmd: &DemoCommand, timeout: Duration) -> Result<(), RobotError>;
+    /// Stops the demonstration being recorded (what was recorded is kept); blocks at most
+    /// `timeout`.
+    fn stop_demonstration(&self, timeout: Duration) -> Result<(), RobotError>;
     /// A new reader of the telemetry, from now on.
     fn subscribe(&self) -> Box<dyn SampleCursor>;
     /// The next event, if any; never blocks.
@@ -153,6 +200,12 @@ impl Robot for Offline {
     fn abort(&self, _: &str, _: Duration) -> Result<(), RobotError> {
         Err(RobotError::Stopped)
     }
+    fn start_demonstration(&self, _: &DemoCommand, _: Duration) -> Result<(), RobotError> {
+        Err(RobotError::Stopped)
+    }
+    fn stop_demonstration(&self, _: Duration) -> Result<(), RobotError> {
+        Err(RobotError::Stopped)
+    }
     fn subscribe(&self) -> Box<dyn SampleCursor> {
         Box::new(NoSamples)
     }
@@ -165,8 +218,8 @@ impl Robot for Offline {
 pub mod service {
     use super::*;
     use control::service::{
-        Activity, CommandError, RobotService, ScanEnd, ScanRequest, ServiceConfig, ServiceEvent,
-        TelemetryCursor,
+        Activity, CommandError, DemoEnd, DemoRequest, RobotService, ScanEnd, ScanRequest,
+        ServiceConfig, ServiceEvent, TelemetryCursor,
     };
 
     /// The `[controller]` and `[sim]` tables of the configuration file, each read strictly by its
@@ -318,6 +371,27 @@ pub mod service {
             RobotService::abort(self, timeout).map_err(command_error)
         }
 
+        fn start_demonstration(
+            &self,
+            cmd: &DemoCommand,
+            timeout: Duration,
+        ) -> Result<(), RobotError> {
+            // The embedded simulator's arm is guided by the simulated expert.
+            let hand = control::experiments::demonstrate::HandConfig {
+                length_m: cmd.length_m,
+                speed_m_per_s: cmd.speed_m_per_s,
+                force_n: cmd.force_n,
+                ..Default::default()
+            };
+            let mut req = DemoRequest::new(cmd.demo_id, Some((hand, cmd.seed)));
+            req.max_duration_s = cmd.max_duration_s;
+            RobotService::start_demonstration(self, req, timeout).map_err(command_error)
+        }
+
+        fn stop_demonstration(&self, timeout: Duration) -> Result<(), RobotError> {
+            RobotService::stop_demonstration(self, timeout).map_err(command_error)
+        }
+
         fn subscribe(&self) -> Box<dyn SampleCursor> {
             // The recording reader: at a simulated clock the loop waits for it, so nothing is lost.
             Box::new(Cursor(self.recorder()))
@@ -381,8 +455,37 @@ pub mod service {
                         figures,
                     }))
                 }
-                // The server records no demonstration yet.
-                ServiceEvent::DemoFinished(_) => None,
+                ServiceEvent::DemoFinished(r) => {
+                    let (outcome, reason) = match r.end {
+                        DemoEnd::Completed => (
+                            DemoOutcome::Completed,
+                            "the demonstration completed".to_string(),
+                        ),
+                        DemoEnd::Stopped => {
+                            (DemoOutcome::Stopped, "stopped by the operator".to_string())
+                        }
+                        DemoEnd::Faulted { why } => (DemoOutcome::Faulted, why.to_string()),
+                    };
+                    let d = &r.demonstration;
+                    let figures = match &r.summary {
+                        Some(s) => serde_json::json!({
+                            "force_true_mean_n": s.force_mean_n,
+                            "force_true_std_n": s.force_std_n,
+                            "lateral_max_mm": s.lateral_max_m * 1e3,
+                            "reached_mm": r.reached_m.map(|m| m * 1e3),
+                        }),
+                        None => serde_json::json!({}),
+                    };
+                    Some(RobotEvent::DemoEnded(DemoEnded {
+                        demo_id: r.demo_id,
+                        outcome,
+                        reason,
+                        csv: d.to_csv(),
+                        samples: d.len(),
+                        duration_s: d.t.last().copied().unwrap_or(0.0),
+                        figures,
+                    }))
+                }
             }
         }
     }

@@ -1,6 +1,8 @@
 //! REST under `/api/v1`: one module per resource, each with its own router.
 pub mod admin;
+pub mod demonstrations;
 pub mod patients;
+pub mod profiles;
 pub mod recordings;
 pub mod results;
 pub mod scans;
@@ -20,6 +22,8 @@ pub fn router() -> Router<AppState> {
         .merge(scans::router())
         .merge(results::router())
         .merge(recordings::router())
+        .merge(demonstrations::router())
+        .merge(profiles::router())
         .merge(crate::live::router())
         .fallback(|| async { ApiError::NotFound("route") })
 }

@@ -500,6 +500,15 @@ pub async fn start(
     if let Some(other) = running {
         return Err(ApiError::Conflict(format!("scan {other} is running")));
     }
+    let recording: Option<i64> =
+        sqlx::query_scalar("SELECT id FROM demonstrations WHERE state = 'recording' LIMIT 1")
+            .fetch_optional(&state.db)
+            .await?;
+    if let Some(demo) = recording {
+        return Err(ApiError::Conflict(format!(
+            "demonstration {demo} is being recorded"
+        )));
+    }
     let profile_json: Option<String> = match scan.profile_id {
         Some(pid) => {
             sqlx::query_scalar("SELECT schedule FROM impedance_profiles WHERE id = ?")

@@ -64,10 +64,21 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
             "scan was running when the server stopped: marked interrupted"
         );
     }
+    for id in db::interrupt_recording_demonstrations(&pool).await? {
+        tracing::warn!(
+            demonstration = id,
+            "demonstration was being recorded when the server stopped: marked interrupted"
+        );
+    }
     let robot = super::serve_robot::start(&cfg, &config_path).map_err(anyhow::Error::msg)?;
     let mut state = AppState::new(pool.clone(), cfg.clone(), robot);
     let config_text = std::fs::read_to_string(&config_path)
         .with_context(|| format!("reading {}", config_path.display()))?;
+    state.learn = std::sync::Arc::new(
+        learning_config(&config_text)
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{}: [learning]", config_path.display()))?,
+    );
     state.results = spinesweep_server::results::Results::start(&cfg, &config_text, pool)
         .await
         .map_err(anyhow::Error::msg)
@@ -98,6 +109,22 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         .context("serving")?;
     pump.abort();
     Ok(())
+}
+
+/// The `[learning]` table (`min_demos`, `[learning.em]`, `[learning.dtw]`, `[learning.schedule]`,
+/// as `spinesweep learn --config` reads them), read strictly; the defaults without one.
+fn learning_config(config_text: &str) -> Result<control::lfd::LearnConfig, String> {
+    #[derive(serde::Deserialize)]
+    struct Tables {
+        learning: Option<toml::Value>,
+    }
+    let t: Tables = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
+    match t.learning {
+        None => Ok(Default::default()),
+        Some(v) => v
+            .try_into()
+            .map_err(|e: toml::de::Error| e.message().to_string()),
+    }
 }
 
 async fn shutdown_signal() {
