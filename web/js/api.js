@@ -71,6 +71,14 @@ export const api = {
   frames: (id, params) => request('GET', `/scans/${id}/frames` + q(params)),
   results: (id) => request('GET', `/scans/${id}/results`),
   audit: (params) => request('GET', '/audit' + q(params)),
+
+  demonstrations: (params) => request('GET', '/demonstrations' + q(params)),
+  demonstration: (id) => request('GET', `/demonstrations/${id}`),
+  recordDemonstration: (d) => request('POST', '/demonstrations', d),
+  stopDemonstration: (id) => request('POST', `/demonstrations/${id}/stop`),
+  profiles: (params) => request('GET', '/profiles' + q(params)),
+  profile: (id) => request('GET', `/profiles/${id}`),
+  learnProfile: (p) => request('POST', '/profiles', p),
 };
 
 /** The paths the console can link to directly (downloads, images). */
@@ -79,6 +87,7 @@ export const urls = {
   resultFile: (id, name) => `/api/v1/scans/${id}/${name}`,
   recordingMcap: (id) => `/api/v1/scans/${id}/recording.mcap`,
   framePng: (id, index) => `/api/v1/scans/${id}/frames/${index}`,
+  demonstrationCsv: (id) => `/api/v1/demonstrations/${id}/samples.csv`,
   scanLive: (id) => wsUrl(`/api/v1/scans/${id}/live`),
   robotLive: () => wsUrl('/api/v1/robot/live'),
 };

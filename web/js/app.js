@@ -12,8 +12,9 @@ const routes = [
   [/^\/scans$/, () => import('./pages/scans.js'), { nav: 'scans' }],
   [/^\/scans\/(\d+)$/, () => import('./pages/scan.js'), { nav: 'scans', params: (m) => ({ id: Number(m[1]) }) }],
   [/^\/scans\/(\d+)\/results$/, () => import('./pages/results.js'), { nav: 'scans', params: (m) => ({ id: Number(m[1]) }) }],
-  [/^\/demonstrations$/, () => import('./pages/learning.js'), { nav: 'demonstrations', params: () => ({ what: 'demonstrations' }) }],
-  [/^\/profiles$/, () => import('./pages/learning.js'), { nav: 'profiles', params: () => ({ what: 'profiles' }) }],
+  [/^\/demonstrations$/, () => import('./pages/demonstrations.js'), { nav: 'demonstrations' }],
+  [/^\/profiles$/, () => import('./pages/profiles.js'), { nav: 'profiles', params: () => ({ id: null }) }],
+  [/^\/profiles\/(\d+)$/, () => import('./pages/profiles.js'), { nav: 'profiles', params: (m) => ({ id: Number(m[1]) }) }],
 ];
 
 const SIGNED_IN = 'spinesweep.signed-in';

@@ -5,7 +5,8 @@
 // max speed, completes the first-run setup from the printed link, logs out and in, registers a
 // patient, creates and starts a scan after the checklist, sees the force plot update and the 3D view
 // render (its pixels sampled), aborts with Esc, sees the scan marked aborted (page and API), opens
-// the results; fails on any console error. Screenshots go to target/console-e2e/ (SPINESWEEP_E2E_OUT).
+// the results; records two demonstrations (one stopped), learns a profile from them, sees its
+// figures drawn and creates a scan with it; fails on any console error. Screenshots go to target/console-e2e/ (SPINESWEEP_E2E_OUT).
 import { spawn } from 'node:child_process';
 import { mkdirSync, mkdtempSync, readFileSync, rmSync, writeFileSync, existsSync } from 'node:fs';
 import { tmpdir } from 'node:os';
@@ -293,9 +294,92 @@ async function main() {
     await page.getByRole('link', { name: 'Patients' }).click();
     await page.getByLabel('Search patients').fill('E2E');
     await page.getByRole('link', { name: 'E2E-001' }).waitFor();
+
+    // Demonstrations (issue 9): one recorded whole from the keyboard (Enter in the form), a second
+    // stopped once the arm has been in manual mode for 4 s (Stop has the focus; Enter), both listed.
     await page.getByRole('link', { name: 'Demonstrations' }).click();
-    await page.getByRole('heading', { name: 'Demonstrations' }).waitFor();
-    await shot('09-demonstrations');
+    await page.getByRole('heading', { name: 'Demonstrations', level: 1 }).waitFor();
+    await page.getByLabel('Length (mm)').fill('60');
+    await page.getByLabel('Length (mm)').press('Enter');
+    await page.locator('#record-ended').filter({ hasText: 'recorded' }).waitFor({ timeout: 120000 });
+    log('demonstration 1:', await page.locator('#record-ended').textContent());
+    await page.getByLabel('Length (mm)').fill('300');
+    await page.getByLabel('Pace (mm/s)').fill('2');
+    await page.getByLabel('Seed').fill('7');
+    await page.keyboard.press('Tab');
+    const recFocus = await page.evaluate(() => { const a = document.activeElement, st = getComputedStyle(a); return { id: a.id, outline: st.outlineStyle, width: parseFloat(st.outlineWidth) }; });
+    if (recFocus.id !== 'record') fail(`Tab after the seed focused #${recFocus.id}, not Record`);
+    if (recFocus.outline === 'none' || !(recFocus.width >= 2)) fail(`the focused Record button shows no focus ring: ${JSON.stringify(recFocus)}`);
+    await page.keyboard.press('Enter');
+    await page.locator('#live-activity').filter({ hasText: /manual mode for ([4-9]|\d\d)/ }).waitFor({ timeout: 120000 });
+    if ((await page.evaluate(() => document.activeElement.id)) !== 'stop') fail('Stop does not have the focus while recording');
+    await shot('09-demonstration-recording');
+    await page.keyboard.press('Enter');
+    await page.locator('#record-ended').filter({ hasText: 'stopped' }).waitFor({ timeout: 30000 });
+    log('demonstration 2:', await page.locator('#record-ended').textContent());
+    const demos = await page.evaluate(async () => (await (await fetch('/api/v1/demonstrations')).json()).items);
+    if (demos.length !== 2 || demos.some((d) => d.state !== 'recorded')) fail(`demonstrations: ${JSON.stringify(demos.map((d) => [d.id, d.state, d.samples]))}`);
+    const [second, first] = demos;
+    if (second.outcome !== 'stopped' || second.samples < 10) fail(`the stopped demonstration: ${JSON.stringify(second)}`);
+    await page.getByRole('link', { name: 'CSV' }).first().waitFor();
+
+    // Learn a profile from both (the checkboxes ticked by keyboard).
+    await page.getByLabel(`Use demonstration #${first.id}`).focus();
+    await page.keyboard.press('Space');
+    await page.getByLabel(`Use demonstration #${second.id}`).focus();
+    await page.keyboard.press('Space');
+    await page.locator('#chosen').filter({ hasText: `#${first.id}` }).waitFor();
+    await page.getByLabel('Profile name').fill('e2e-two-strokes');
+    await page.getByLabel('Components per mixture').fill('3');
+    await shot('10-demonstrations');
+    await page.getByLabel('Components per mixture').press('Enter');
+    await page.waitForURL(/#\/profiles\/\d+$/, { timeout: 60000 });
+    await page.getByRole('heading', { name: 'Profile e2e-two-strokes' }).waitFor();
+    await page.locator('#stiffness svg.figure').nth(1).waitFor();
+    const figs = await page.evaluate(() => ({
+      position: document.querySelectorAll('#channel-position svg.figure').length,
+      demoLines: document.querySelectorAll('#channel-position polyline.demo').length,
+      bands: document.querySelectorAll('#channel-position polygon.band').length,
+      ellipses: document.querySelectorAll('#channel-position polygon.ellipse').length,
+      means: [...document.querySelectorAll('#channel-position polyline.gmr-mean')].map((l) => l.getAttribute('points').split(' ').length),
+      stiffness: [...document.querySelectorAll('#stiffness svg.figure')].map((s) => s.querySelectorAll('polyline').length),
+      hscroll: document.documentElement.scrollWidth > innerWidth,
+    }));
+    log('profile figures:', JSON.stringify(figs));
+    if (figs.position !== 3 || figs.demoLines !== 6 || figs.bands !== 3 || figs.ellipses !== 9 || figs.means.some((n) => n < 50)) fail(`the position figure is incomplete: ${JSON.stringify(figs)}`);
+    if (figs.stiffness.length !== 2 || figs.stiffness.some((n) => n !== 3)) fail(`the stiffness figure is incomplete: ${JSON.stringify(figs)}`);
+    if (figs.hscroll) fail('at 1280×800 the profile page scrolls sideways');
+    await shot('11-profile');
+    await page.locator('#channel-orientation summary').focus();
+    await page.keyboard.press('Enter');
+    await page.locator('#channel-orientation svg.figure').nth(2).waitFor();
+    await page.setViewportSize({ width: 800, height: 1180 });
+    await page.waitForTimeout(300);
+    if (await page.evaluate(() => document.documentElement.scrollWidth > innerWidth)) fail('at tablet width the profile page scrolls sideways');
+    await shot('12-profile-tablet');
+    await page.getByRole('link', { name: 'Demonstrations' }).click();
+    await page.locator('#demo-list table').waitFor();
+    if (await page.evaluate(() => document.documentElement.scrollWidth > innerWidth)) fail('at tablet width the demonstrations page scrolls sideways');
+    await shot('13-demonstrations-tablet');
+    await page.setViewportSize({ width: 1280, height: 800 });
+    // A scan can be created with it from a patient's page.
+    await page.getByRole('link', { name: 'Patients' }).click();
+    await page.getByRole('link', { name: 'E2E-001' }).click();
+    await page.locator('select[name="profile_id"] option', { hasText: 'e2e-two-strokes' }).waitFor({ state: 'attached' });
+    const option = (await page.locator('select[name="profile_id"] option').allTextContents()).find((t) => t.startsWith('e2e-two-strokes'));
+    await page.getByLabel('Impedance profile').selectOption({ label: option });
+    await page.getByLabel('Length (mm)').fill('41');
+    await page.getByLabel('Speed (mm/s)').fill('10');
+    await page.locator('#new-scan').getByRole('button', { name: 'Create scan' }).click();
+    await page.waitForURL(/#\/scans\/\d+$/);
+    const withProfile = await page.evaluate(async () => {
+      const id = Number(location.hash.match(/scans\/(\d+)/)[1]);
+      const s = await (await fetch(`/api/v1/scans/${id}`)).json();
+      const profiles = (await (await fetch('/api/v1/profiles')).json()).items;
+      return { scan: s.profile_id, profile: profiles[0].id };
+    });
+    if (withProfile.scan !== withProfile.profile) fail(`the scan was created with profile ${withProfile.scan}, not ${withProfile.profile}`);
+    log('a scan created with the learned profile');
 
     if (problems.length) fail('the page reported problems:\n  ' + problems.join('\n  '));
     log('passed');

@@ -120,6 +120,10 @@ export async function render(view, { id }, ctx) {
     const speed = el('input', { name: 'speed_mm_s', type: 'number', step: '0.5', min: '0.5', max: '10', value: '3' });
     const start = el('input', { name: 'start_mm', type: 'number', step: '5', min: '0', max: '400', value: '0' });
     const length = el('input', { name: 'length_mm', type: 'number', step: '5', min: '1', max: '400', placeholder: 'to T1' });
+    const profile = el('select', { name: 'profile_id' }, el('option', { value: '' }, 'none (the configured gains)'));
+    api.profiles({ per_page: 200 }).then((res) => {
+      for (const p of res.items) profile.append(el('option', { value: String(p.id) }, `${p.name} (#${p.id})`));
+    }).catch(() => { /* the scan can still be created without one */ });
     const m = el('div', { 'aria-live': 'assertive' });
     const btn = el('button.primary', { type: 'submit' }, 'Create scan');
     const overrideNote = el('div.small', { 'aria-live': 'polite' });
@@ -160,7 +164,8 @@ export async function render(view, { id }, ctx) {
         reasonField,
         field('Speed (mm/s)', speed, 'Up the spine, at most 10.'),
         field('Start above L5 (mm)', start),
-        field('Length (mm)', length, 'Empty: to T1.')),
+        field('Length (mm)', length, 'Empty: to T1.'),
+        field('Impedance profile', profile, 'Learned from demonstrations.')),
       btn);
     f.addEventListener('submit', async (e) => {
       e.preventDefault();
@@ -170,6 +175,7 @@ export async function render(view, { id }, ctx) {
       if (setpointInput.value !== '') body.force_n = Number(setpointInput.value);
       if (reason.value.trim()) body.override_reason = reason.value.trim();
       if (length.value !== '') body.length_mm = Number(length.value);
+      if (profile.value !== '') body.profile_id = Number(profile.value);
       btn.disabled = true;
       try {
         const s = await api.createScan(body);
