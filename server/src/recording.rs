@@ -899,7 +899,7 @@ mod schemas {
             "description": "Scan phase and the guidance's filtered lateral offset of the spinous process",
             "properties": {
                 "timestamp": time(),
-                "activity": {"type": "string", "enum": ["idle", "transit", "zeroing", "approach", "settle", "sweep", "lift", "safe"]},
+                "activity": {"type": "string", "enum": ["idle", "transit", "zeroing", "approach", "settle", "sweep", "lift", "safe", "demonstrate"]},
                 "lateral_offset_m": {"type": ["number", "null"]},
                 "progress": {"type": ["number", "null"], "minimum": 0, "maximum": 1},
                 "eta_s": {"type": ["number", "null"]},

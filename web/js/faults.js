@@ -43,4 +43,5 @@ export const ACTIVITY = {
   sweep: 'sweeping up the spine',
   lift: 'lifting off',
   safe: 'safe state (force ramped down, probe backed off)',
+  demonstrate: 'manual mode: a demonstration is being recorded',
 };

@@ -103,7 +103,8 @@ pub async fn list_users(State(state): State<AppState>, _: Admin) -> ApiResult<Js
     Ok(Json(rows))
 }
 
-/// Creates an API key for a tablet (read-only access to scans, frames and results).
+/// Creates an API key for a tablet (read-only access to scans, frames, results, demonstrations and
+/// profiles).
 #[utoipa::path(post, path = "/api/v1/api-keys", tag = "admin", request_body = NewApiKey,
     responses((status = 201, body = CreatedApiKey), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody), (status = 409, body = crate::error::ErrorBody),
