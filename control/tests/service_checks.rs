@@ -82,7 +82,7 @@ fn consecutive_overruns_fault_the_scan() {
         match svc.wait_event(Duration::from_millis(200)) {
             Some(ServiceEvent::ScanFinished(r)) => break r,
             Some(ServiceEvent::Frame(f)) => svc.recycle(f.frame),
-            None => assert!(t0.elapsed() < Duration::from_secs(60), "no end"),
+            Some(_) | None => assert!(t0.elapsed() < Duration::from_secs(60), "no end"),
         }
     };
     let stats = svc.shutdown().expect("stats");
