@@ -286,12 +286,15 @@ pub mod service {
         cfg: &crate::config::ServerConfig,
         config_text: &str,
     ) -> Result<RobotService, String> {
-        let sc = service_config(cfg, config_text)?;
+        let mut sc = service_config(cfg, config_text)?;
         let hardware = control::hw::config::HardwareConfig::from_config_file_str(config_text)
             .map_err(|e| format!("[hardware]: {e}"))?;
         if hardware.is_simulated() {
             return RobotService::start(sc);
         }
+        sc.watchdog = hardware
+            .loop_watchdog(sc.watchdog)
+            .map_err(|e| format!("[hardware]: {e}"))?;
         let hw = hardware
             .open()
             .map_err(|e| format!("opening the [hardware] backend: {e}"))?

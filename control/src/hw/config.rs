@@ -131,6 +131,21 @@ impl HardwareConfig {
         Ok(())
     }
 
+    /// The loop's watchdog on these drivers: `base`, loosened to the drivers' own freshness bounds
+    /// where those are looser (the drivers fault first otherwise, with the same cause).
+    pub fn loop_watchdog(
+        &self,
+        base: crate::experiments::Watchdog,
+    ) -> Result<crate::experiments::Watchdog, HardwareConfigError> {
+        let xarm = self.xarm_config()?;
+        let mut w = base;
+        w.arm_timeout_s = w
+            .arm_timeout_s
+            .max(xarm.stale_periods * xarm.report_period_s);
+        w.sensor_timeout_s = w.sensor_timeout_s.max(self.ft300_config().stale_s);
+        Ok(w)
+    }
+
     /// The xArm driver's settings with `arm_address` applied.
     pub fn xarm_config(&self) -> Result<XArmConfig, HardwareConfigError> {
         let mut c = self.xarm.clone();

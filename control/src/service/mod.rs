@@ -1870,7 +1870,10 @@ impl ServiceCycle {
         self.last_fault = fault_code(&f);
         if let Some(task) = self.task.as_mut() {
             task.inject_fault(f);
-            push_bounded(&mut task.faults, f);
+            // A device that stays down reports the same fault every cycle: it is recorded once.
+            if task.faults.last() != Some(&f) {
+                push_bounded(&mut task.faults, f);
+            }
             task.end.get_or_insert(match f {
                 Fault::External { code: ABORT_CODE } => ScanEnd::Aborted,
                 _ => ScanEnd::Faulted { fault: f },

@@ -139,18 +139,9 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
         )));
     }
     if on_drivers {
-        // The drivers' own freshness bounds, when looser, are the loop's too.
-        let xarm = hardware
-            .xarm_config()
-            .map_err(|e| CliError::Usage(format!("[hardware.xarm]: {e}")))?;
-        setup.watchdog.arm_timeout_s = setup
-            .watchdog
-            .arm_timeout_s
-            .max(xarm.stale_periods * xarm.report_period_s);
-        setup.watchdog.sensor_timeout_s = setup
-            .watchdog
-            .sensor_timeout_s
-            .max(hardware.ft300_config().stale_s);
+        setup.watchdog = hardware
+            .loop_watchdog(setup.watchdog)
+            .map_err(|e| CliError::Usage(format!("[hardware]: {e}")))?;
     }
     setup.injections = a.inject.clone();
     if on_drivers && a.speed != Speed::Realtime {
