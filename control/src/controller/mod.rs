@@ -56,6 +56,7 @@ pub struct ControllerConfig {
     /// the applied torque and the sensed contact wrench, and adds it to `c + g`.
     pub disturbance_observer_hz: f64,
     pub safe: SafeConfig,
+    pub limits: LimitsConfig,
 }
 
 impl Default for ControllerConfig {
@@ -75,6 +76,7 @@ impl Default for ControllerConfig {
             friction_compensation: FrictionCompensation::default(),
             disturbance_observer_hz: 80.0,
             safe: SafeConfig::default(),
+            limits: LimitsConfig::default(),
         }
     }
 }
@@ -200,6 +202,157 @@ impl Default for SafeConfig {
     }
 }
 
+/// Where targets may be sent (`[controller.limits]`). No servo target closer than
+/// `joint_margin_rad` to a joint's position limit, or placing the probe origin outside the
+/// workspace box (base frame), is ever written: such a target faults ([`Fault::JointLimit`],
+/// [`Fault::Workspace`]) and the controller goes to its safe state instead. In torque actuation,
+/// where there is no position target, the measured state is held to the same limits.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// Distance kept from every joint's position limit (rad; m for a prismatic joint).
+    pub joint_margin_rad: f64,
+    /// Lower corner of the box the probe origin must stay in, base frame, m.
+    pub workspace_min_m: [f64; 3],
+    /// Upper corner of that box, m.
+    pub workspace_max_m: [f64; 3],
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self {
+            joint_margin_rad: 0.05,
+            workspace_min_m: WORKSPACE_MIN_M,
+            workspace_max_m: WORKSPACE_MAX_M,
+        }
+    }
+}
+
+/// The default workspace box: in front of the arm, around the shipped phantoms' backs (skin near
+/// `x = 0.55 m`, L5 at `z = 0.05 m` to T1 at `z = 0.45 m`, the probe parked 80 mm off the skin)
+/// and the board experiment's board (`x = 0.45 m`, `z` 0.15–0.45 m).
+pub const WORKSPACE_MIN_M: [f64; 3] = [0.30, -0.20, -0.05];
+pub const WORKSPACE_MAX_M: [f64; 3] = [0.70, 0.20, 0.55];
+
+/// The largest force cap the configuration may set, N (issue 10: `f_cap` never above 25 N).
+pub const FORCE_CAP_MAX_N: f64 = 25.0;
+
+impl LimitsConfig {
+    fn validate(&self) -> Result<(), String> {
+        if !(0.0..=0.5).contains(&self.joint_margin_rad) {
+            return Err(format!(
+                "limits.joint_margin_rad: {} is outside [0, 0.5] rad",
+                self.joint_margin_rad
+            ));
+        }
+        for k in 0..3 {
+            let (lo, hi) = (self.workspace_min_m[k], self.workspace_max_m[k]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(format!(
+                    "limits.workspace_min_m[{k}] ({lo}) must be finite and below \
+                     limits.workspace_max_m[{k}] ({hi})"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Only the `[controller]` table of a whole configuration file.
+#[derive(Debug, Default, Deserialize)]
+struct FileWithController {
+    #[serde(default)]
+    controller: Option<toml::Value>,
+}
+
+/// The first number in a TOML value that is not finite, by its dotted path.
+fn non_finite(v: &toml::Value, path: &mut String) -> bool {
+    match v {
+        toml::Value::Float(x) => !x.is_finite(),
+        toml::Value::Array(a) => a.iter().enumerate().any(|(i, x)| {
+            let len = path.len();
+            path.push_str(&format!("[{i}]"));
+            let bad = non_finite(x, path);
+            if !bad {
+                path.truncate(len);
+            }
+            bad
+        }),
+        toml::Value::Table(t) => t.iter().any(|(k, x)| {
+            let len = path.len();
+            if !path.is_empty() {
+                path.push('.');
+            }
+            path.push_str(k);
+            let bad = non_finite(x, path);
+            if !bad {
+                path.truncate(len);
+            }
+            bad
+        }),
+        _ => false,
+    }
+}
+
+impl ControllerConfig {
+    /// Reads the `[controller]` table of a whole configuration file strictly (unknown fields are
+    /// refused, naming them; defaults when there is no table; other tables are left to their
+    /// owners) and validates it.
+    pub fn from_config_file_str(text: &str) -> Result<Self, String> {
+        let file: FileWithController = toml::from_str(text).map_err(|e| e.message().to_string())?;
+        let cfg = match file.controller {
+            None => Self::default(),
+            Some(v) => {
+                let t = toml::to_string(&v).map_err(|e| e.to_string())?;
+                toml::from_str::<Self>(&t).map_err(|e| format!("[controller]: {}", e.message()))?
+            }
+        };
+        cfg.validate().map_err(|e| format!("[controller]: {e}"))?;
+        Ok(cfg)
+    }
+
+    /// The checks that need no model: every number finite, the force bounds (`force_max_n` ≤
+    /// `safe.force_cap_n` ≤ 25 N), the safe state's motion and the limits. [`Controller::new`]
+    /// runs them too.
+    pub fn validate(&self) -> Result<(), String> {
+        let v = toml::Value::try_from(self).map_err(|e| e.to_string())?;
+        let mut path = String::new();
+        if non_finite(&v, &mut path) {
+            return Err(format!("{path}: not a finite number"));
+        }
+        if !(self.force_max_n > 0.0 && self.force_max_n.is_finite()) {
+            return Err("force_max_n must be positive".into());
+        }
+        let sc = &self.safe;
+        if !(sc.force_cap_n > 0.0 && sc.force_cap_n <= FORCE_CAP_MAX_N) {
+            return Err(format!(
+                "safe.force_cap_n: {} N is outside (0, {FORCE_CAP_MAX_N}] N",
+                sc.force_cap_n
+            ));
+        }
+        if self.force_max_n > sc.force_cap_n {
+            return Err(format!(
+                "force_max_n ({} N) must not exceed safe.force_cap_n ({} N)",
+                self.force_max_n, sc.force_cap_n
+            ));
+        }
+        if !(sc.retract_speed_m_per_s > 0.0 && sc.retract_speed_m_per_s <= 0.05) {
+            return Err(format!(
+                "safe.retract_speed_m_per_s: {} is outside (0, 0.05] m/s",
+                sc.retract_speed_m_per_s
+            ));
+        }
+        if !((0.0..=0.1).contains(&sc.retract_distance_m) && (0.0..=5.0).contains(&sc.force_ramp_s))
+        {
+            return Err(
+                "safe.retract_distance_m must be in [0, 0.1] m and safe.force_ramp_s in [0, 5] s"
+                    .into(),
+            );
+        }
+        self.limits.validate()
+    }
+}
+
 /// Gains in the form the outer loop uses (probe-frame matrices).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TaskGains {
@@ -277,6 +430,21 @@ pub enum Fault {
     ForceLimit { force_n: f64 },
     /// The hardware reported a fault or the loop was asked to abort (by code).
     External { code: u16 },
+    /// A servo target for `joint` (0-based) was `q_rad`, beyond `bound_rad`, its position limit
+    /// less `limits.joint_margin_rad` (torque actuation: the measured position). Not sent.
+    JointLimit {
+        joint: u8,
+        q_rad: f64,
+        bound_rad: f64,
+    },
+    /// A servo target put the probe origin at `position_m` along base `axis` (0 = x, 1 = y,
+    /// 2 = z), beyond `bound_m`, the face of the workspace box (torque actuation: the measured
+    /// pose). Not sent.
+    Workspace {
+        axis: u8,
+        position_m: f64,
+        bound_m: f64,
+    },
 }
 
 /// The controller's mode.
@@ -314,12 +482,19 @@ struct SafeState {
     /// The disturbance observer's estimate at the fault, kept as a feed-forward: without it the
     /// plant's model error (heavier payload, link masses) pushes the probe back into the patient.
     tau_dist: [f64; MAX_JOINTS],
+    /// The back-off reached a limit (servo): the arm holds its last target from then on, and the
+    /// fault has been reported.
+    limited: bool,
 }
 
 /// The two-loop controller. Build once; call [`tick`](Self::tick) every period.
 pub struct Controller {
     model: RobotModel,
     data: ModelData,
+    /// Forward kinematics of a servo target before it is sent (kept apart from `data`).
+    target_data: ModelData,
+    /// Per joint, the range a target must stay in: position limits less the margin.
+    joint_bounds: [(f64, f64); MAX_JOINTS],
     probe: FrameId,
     /// `R_probe_in_sensorᵀ`, fixed by the tool: `R_sensor = R_probe · this`.
     sensor_from_probe_rot: Matrix3<f64>,
@@ -429,37 +604,7 @@ impl Controller {
                 )));
             }
         }
-        if cfg.force_max_n.is_nan() || cfg.force_max_n <= 0.0 {
-            return Err(ControllerError::Config(
-                "force_max_n must be positive".into(),
-            ));
-        }
-        let sc = &cfg.safe;
-        if !(sc.force_cap_n > 0.0 && sc.force_cap_n <= 25.0) {
-            return Err(ControllerError::Config(format!(
-                "safe.force_cap_n: {} N is outside (0, 25] N",
-                sc.force_cap_n
-            )));
-        }
-        if cfg.force_max_n > sc.force_cap_n {
-            return Err(ControllerError::Config(format!(
-                "force_max_n ({} N) must not exceed safe.force_cap_n ({} N)",
-                cfg.force_max_n, sc.force_cap_n
-            )));
-        }
-        if !(sc.retract_speed_m_per_s > 0.0 && sc.retract_speed_m_per_s <= 0.05) {
-            return Err(ControllerError::Config(format!(
-                "safe.retract_speed_m_per_s: {} is outside (0, 0.05] m/s",
-                sc.retract_speed_m_per_s
-            )));
-        }
-        if !((0.0..=0.1).contains(&sc.retract_distance_m) && (0.0..=5.0).contains(&sc.force_ramp_s))
-        {
-            return Err(ControllerError::Config(
-                "safe.retract_distance_m must be in [0, 0.1] m and safe.force_ramp_s in [0, 5] s"
-                    .into(),
-            ));
-        }
+        cfg.validate().map_err(ControllerError::Config)?;
         let nc = cfg.contact.nc();
         let m = n + nc;
         let mut contact = ContactMaps::new(cfg.contact, n);
@@ -491,7 +636,20 @@ impl Controller {
             u_min[n + c] = if normal { 0.0 } else { -cfg.force_max_n };
             u_max[n + c] = cfg.force_max_n;
         }
+        let mut joint_bounds = [(f64::NEG_INFINITY, f64::INFINITY); MAX_JOINTS];
+        let margin = cfg.limits.joint_margin_rad;
+        for (b, j) in joint_bounds.iter_mut().zip(model.joints()) {
+            let (lo, hi) = (j.lower + margin, j.upper - margin);
+            if !(lo < hi) {
+                return Err(ControllerError::Config(format!(
+                    "joint '{}': limits [{}, {}] leave nothing inside limits.joint_margin_rad",
+                    j.name, j.lower, j.upper
+                )));
+            }
+            *b = (lo, hi);
+        }
         let mut data = ModelData::new(&model);
+        let target_data = ModelData::new(&model);
         let zeros = vec![0.0; n];
         model.compute_all(&mut data, q0, &zeros, probe);
         let pose = *data.frame_pose();
@@ -533,6 +691,8 @@ impl Controller {
             gains,
             model,
             data,
+            target_data,
+            joint_bounds,
             probe,
             sensor_from_probe_rot: probe_in_sensor
                 .rotation
@@ -643,6 +803,7 @@ impl Controller {
                 force_at_fault_n: self.last_measured_force.max(0.0),
                 immediate: matches!(fault, Fault::ForceLimit { .. }),
                 tau_dist,
+                limited: false,
             });
         }
         fault
@@ -740,6 +901,11 @@ impl Controller {
         self.last_pose = pose;
         let r = pose.rotation.to_rotation_matrix().into_inner();
         let p = pose.translation.vector;
+        if self.actuation != Actuation::Servo {
+            // No position target to check: the measured state is held to the limits instead.
+            self.check_joints(q)?;
+            self.check_workspace(&p)?;
+        }
         self.contact
             .update(&r, self.data.jacobian(), self.data.jdot_qdot(), qd);
 
@@ -920,14 +1086,18 @@ impl Controller {
         let commanded_force_n = u[n + nc - 1];
         match self.actuation {
             Actuation::Servo => {
-                // Integrate the QP's joint accelerations into the commanded state.
+                // Integrate the QP's joint accelerations into the next target; it becomes the
+                // commanded state only once it is known to be inside the limits.
+                let mut q_out = [0.0; MAX_JOINTS];
+                let mut qd_out = [0.0; MAX_JOINTS];
                 for i in 0..n {
                     let qdd = self.qp.task_value(i);
-                    self.qd_cmd[i] += qdd * dt;
-                    self.q_cmd[i] += self.qd_cmd[i] * dt;
+                    qd_out[i] = self.qd_cmd[i] + qdd * dt;
+                    q_out[i] = self.q_cmd[i] + qd_out[i] * dt;
                 }
-                let mut q_out = [0.0; MAX_JOINTS];
-                q_out[..n].copy_from_slice(&self.q_cmd[..n]);
+                self.check_target(&q_out[..n])?;
+                self.q_cmd = q_out;
+                self.qd_cmd = qd_out;
                 *command = ArmCommand::Servo { n, q: q_out };
             }
             _ => {
@@ -1100,17 +1270,41 @@ impl Controller {
                 self.dls_solve(&twist, &mut y);
                 let dt = self.period_s;
                 let jac = self.data.jacobian();
+                let mut q_out = [0.0; MAX_JOINTS];
+                let mut qd_out = [0.0; MAX_JOINTS];
                 for j in 0..n {
                     let mut s = 0.0;
                     for k in 0..6 {
                         s += jac[(k, j)] * y[k];
                     }
-                    self.qd_cmd[j] = s;
-                    self.q_cmd[j] += s * dt;
+                    qd_out[j] = s;
+                    q_out[j] = self.q_cmd[j] + s * dt;
                 }
-                let mut q_out = [0.0; MAX_JOINTS];
-                q_out[..n].copy_from_slice(&self.q_cmd[..n]);
-                *command = ArmCommand::Servo { n, q: q_out };
+                if safe.limited {
+                    self.qd_cmd = [0.0; MAX_JOINTS];
+                    *command = ArmCommand::Hold;
+                } else {
+                    match self.check_target(&q_out[..n]) {
+                        Ok(()) => {
+                            self.q_cmd = q_out;
+                            self.qd_cmd = qd_out;
+                            *command = ArmCommand::Servo { n, q: q_out };
+                        }
+                        Err(f) => {
+                            // The back-off itself would leave the limits: stop where the last
+                            // target put the arm, and say why.
+                            self.qd_cmd = [0.0; MAX_JOINTS];
+                            *command = ArmCommand::Hold;
+                            if let Some(s) = self.safe.as_mut() {
+                                s.limited = true;
+                            }
+                            return TickReport {
+                                fault: Some(fault.unwrap_or(f)),
+                                ..report(pose)
+                            };
+                        }
+                    }
+                }
             }
             _ => {
                 // Cartesian impedance about the target, a feed-forward of the ramped pressing force,
@@ -1143,6 +1337,50 @@ impl Controller {
             }
         }
         report(pose)
+    }
+
+    /// Whether a servo target may be sent: finite, every joint inside its limits less the margin,
+    /// and the probe origin at that target inside the workspace box.
+    fn check_target(&mut self, q: &[f64]) -> Result<(), Fault> {
+        if !q.iter().all(|v| v.is_finite()) {
+            return Err(Fault::QpNonFiniteData);
+        }
+        self.check_joints(q)?;
+        self.model.forward_kinematics(&mut self.target_data, q);
+        let p = self
+            .model
+            .frame_pose(&self.target_data, self.probe)
+            .translation
+            .vector;
+        self.check_workspace(&p)
+    }
+
+    fn check_joints(&self, q: &[f64]) -> Result<(), Fault> {
+        for (j, (&v, &(lo, hi))) in q.iter().zip(&self.joint_bounds).enumerate() {
+            if !(v >= lo && v <= hi) {
+                return Err(Fault::JointLimit {
+                    joint: j as u8,
+                    q_rad: v,
+                    bound_rad: if v < lo { lo } else { hi },
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn check_workspace(&self, p: &Vector3<f64>) -> Result<(), Fault> {
+        let l = &self.cfg.limits;
+        for k in 0..3 {
+            let (lo, hi) = (l.workspace_min_m[k], l.workspace_max_m[k]);
+            if !(p[k] >= lo && p[k] <= hi) {
+                return Err(Fault::Workspace {
+                    axis: k as u8,
+                    position_m: p[k],
+                    bound_m: if p[k] < lo { lo } else { hi },
+                });
+            }
+        }
+        Ok(())
     }
 
     /// `y = (J Jᵀ + λ² I)⁻¹ x` with the current Jacobian.

@@ -210,12 +210,14 @@ pub struct Sample {
 pub const FAULT_NON_FINITE: u16 = 0xF1;
 pub const FAULT_QP: u16 = 0xF2;
 pub const FAULT_FORCE_LIMIT: u16 = 0xF3;
+pub const FAULT_LIMITS: u16 = 0xF4;
 
 fn fault_code(f: &Fault) -> u16 {
     match f {
         Fault::NonFiniteMeasurement => FAULT_NON_FINITE,
         Fault::QpFailed { .. } | Fault::QpNonFiniteData => FAULT_QP,
         Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
+        Fault::JointLimit { .. } | Fault::Workspace { .. } => FAULT_LIMITS,
         Fault::External { code } => *code,
     }
 }
