@@ -169,27 +169,29 @@ pub mod service {
         TelemetryCursor,
     };
 
-    /// The `[controller]` and `[sim]` tables of the configuration file, each read strictly by its
-    /// own type; other tables are left to their owners.
+    /// The `[sim]` table of the configuration file; other tables are left to their owners.
     #[derive(Debug, Default, serde::Deserialize)]
-    struct ControlTables {
-        #[serde(default)]
-        controller: Option<toml::Value>,
+    struct SimTable {
         #[serde(default)]
         sim: Option<toml::Value>,
     }
 
-    fn table<T: serde::de::DeserializeOwned + Default>(
-        v: Option<toml::Value>,
-        name: &str,
-    ) -> Result<T, String> {
-        match v {
-            None => Ok(T::default()),
+    /// The `[controller]` and `[sim]` tables of a configuration file's text, each read strictly by
+    /// its own type and validated (defaults for a missing table).
+    pub fn control_config(
+        config_text: &str,
+    ) -> Result<(control::controller::ControllerConfig, control::sim::SimConfig), String> {
+        let controller = control::controller::ControllerConfig::from_config_file_str(config_text)?;
+        let t: SimTable = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
+        let sim = match t.sim {
+            None => control::sim::SimConfig::default(),
             Some(v) => {
                 let text = toml::to_string(&v).map_err(|e| e.to_string())?;
-                toml::from_str(&text).map_err(|e| format!("[{name}]: {}", e.message()))
+                toml::from_str(&text).map_err(|e| format!("[sim]: {}", e.message()))?
             }
-        }
+        };
+        sim.validate().map_err(|e| format!("[sim]: {e}"))?;
+        Ok((controller, sim))
     }
 
     /// Builds the service configuration from the `[server]` table (URDF, phantom, actuation,
@@ -198,6 +200,7 @@ pub mod service {
         cfg: &crate::config::ServerConfig,
         config_text: &str,
     ) -> Result<ServiceConfig, String> {
+        let (controller, sim) = control_config(config_text)?;
         let model = control::model::RobotModel::from_urdf_file(&cfg.urdf)
             .map_err(|e| format!("{}: {e}", cfg.urdf.display()))?;
         let phantom = control::phantom::Phantom::from_file(&cfg.phantom)
@@ -206,11 +209,9 @@ pub mod service {
             "torque" => control::hardware::Actuation::Torque,
             _ => control::hardware::Actuation::Servo,
         };
-        let tables: ControlTables = toml::from_str(config_text).map_err(|e| e.to_string())?;
         let mut sc = ServiceConfig::new(model, phantom, actuation);
-        sc.controller = table(tables.controller, "controller")?;
-        sc.sim = table::<control::sim::SimConfig>(tables.sim, "sim")?;
-        sc.sim.validate().map_err(|e| e.to_string())?;
+        sc.controller = controller;
+        sc.sim = sim;
         sc.speed = match cfg.speed.as_str() {
             "max" => control::rt::Speed::Max,
             _ => control::rt::Speed::Realtime,

@@ -108,6 +108,9 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
         file.sim
             .validate()
             .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+        file.controller.validate().map_err(|e| {
+            CliError::Usage(format!("--config {}: [controller]: {e}", path.display()))
+        })?;
         setup.controller = file.controller;
         setup.sim = file.sim;
         hardware = control::hw::config::HardwareConfig::from_config_file_str(&text)
