@@ -1158,8 +1158,65 @@ async fn openapi_unknown_routes_and_static_files(pool: SqlitePool) {
         assert!(paths.contains_key(p), "{p} described");
     }
     assert!(r.body["components"]["securitySchemes"]["api_key"].is_object());
+    // Each operation has its own id (schemathesis found `list`, `create` and `fetch` twice each:
+    // patients' and scans'), and documents the 400 its extractors answer to what does not parse.
+    let mut ids = std::collections::BTreeMap::new();
+    for (p, item) in paths {
+        for (method, op) in item.as_object().expect("path item") {
+            let id = op["operationId"].as_str().expect("an operationId");
+            if let Some(other) = ids.insert(id.to_string(), format!("{method} {p}")) {
+                panic!("operationId {id} of both {other} and {method} {p}");
+            }
+            if op.get("parameters").is_some() || op.get("requestBody").is_some() {
+                assert!(op["responses"]["400"].is_object(), "{method} {p}: no 400");
+            }
+        }
+    }
+    assert_eq!(ids["list_scans"], "get /api/v1/scans");
+    let paging = &paths["/api/v1/patients"]["get"]["parameters"];
+    let per_page = paging
+        .as_array()
+        .and_then(|a| a.iter().find(|x| x["name"] == "per_page"))
+        .expect("per_page");
+    assert_eq!(per_page["schema"]["maximum"], 200, "{per_page}");
+    let a = admin(&s).await;
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/patients/9223372036854775808",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::BAD_REQUEST, "{}", r.text);
     let r = call(&s, Method::GET, "/api/v1/nothing-here", Auth::None, None).await;
     assert_error(&r, StatusCode::NOT_FOUND, "not_found");
     let r = call(&s, Method::GET, "/README.md", Auth::None, None).await;
     assert_eq!(r.status, StatusCode::OK, "web/ served at /");
+}
+
+/// Found by schemathesis (`tests/server_schemathesis.rs`): the offset `(page − 1) · per_page`
+/// overflowed for a page near `i64::MAX` — a panic in a debug build (the connection dropped
+/// without a response), a wrapped negative offset that SQLite reads as 0 (the first page) in a
+/// release build. A page past the last representable row is past the end: empty, like any other.
+#[sqlx::test(migrations = "../migrations")]
+async fn a_page_far_past_the_end_is_empty(pool: SqlitePool) {
+    let s = state(pool);
+    let a = admin(&s).await;
+    new_patient(&s, &a, "P-1", 170.0, 65.0).await;
+    for (uri, page) in [
+        ("/api/v1/patients?page=361402628027313792", 361402628027313792i64),
+        ("/api/v1/patients?page=9223372036854775807&per_page=200", i64::MAX),
+        ("/api/v1/scans?page=361402628027313792", 361402628027313792),
+        ("/api/v1/audit?page=9223372036854775807&per_page=7", i64::MAX),
+    ] {
+        let r = call(&s, Method::GET, uri, Auth::Cookie(&a), None).await;
+        assert_eq!(r.status, StatusCode::OK, "{uri}: {}", r.text);
+        assert_eq!(r.body["page"], page, "{uri}");
+        assert_eq!(r.body["items"].as_array().map(Vec::len), Some(0), "{uri}: {}", r.text);
+    }
+    let r = call(&s, Method::GET, "/api/v1/patients", Auth::Cookie(&a), None).await;
+    assert_eq!(r.body["items"].as_array().map(Vec::len), Some(1), "{}", r.text);
+    let r = call(&s, Method::GET, "/api/v1/audit", Auth::Cookie(&a), None).await;
+    assert!(r.body["total"].as_i64() > Some(0), "{}", r.text);
 }

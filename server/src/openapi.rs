@@ -41,6 +41,51 @@ impl Modify for Security {
             "api_key",
             SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
         );
+        document_bad_request(api);
+    }
+}
+
+/// Every operation with a parameter or a body answers 400 to one that does not parse (a path
+/// segment that is not an `i64`, a malformed query or JSON body: the extractors' rejections, in
+/// the API's error shape), and a WebSocket route to a request that is not an upgrade (plain text).
+/// The handlers' annotations leave it out; schemathesis found it undocumented on every one.
+fn document_bad_request(api: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+    for (path, item) in api.paths.paths.iter_mut() {
+        let websocket = path.ends_with("/live");
+        for op in [
+            &mut item.get,
+            &mut item.put,
+            &mut item.post,
+            &mut item.delete,
+            &mut item.patch,
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if !(websocket || op.parameters.is_some() || op.request_body.is_some()) {
+                continue;
+            }
+            let response = if websocket {
+                ResponseBuilder::new()
+                    .description("Not a WebSocket upgrade request.")
+                    .build()
+            } else {
+                ResponseBuilder::new()
+                    .description("A path, query or body that does not parse.")
+                    .content(
+                        "application/json",
+                        ContentBuilder::new()
+                            .schema(Some(Ref::from_schema_name("ErrorBody")))
+                            .build(),
+                    )
+                    .build()
+            };
+            op.responses
+                .responses
+                .entry("400".to_string())
+                .or_insert(response.into());
+        }
     }
 }
 

@@ -61,7 +61,9 @@ pub struct AuditFilter {
     /// `scan`, `patient`, `user`, `api_key`.
     pub target_kind: Option<String>,
     pub target_id: Option<i64>,
+    #[param(minimum = 1)]
     pub page: Option<i64>,
+    #[param(minimum = 1, maximum = 200)]
     pub per_page: Option<i64>,
 }
 

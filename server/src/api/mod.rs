@@ -50,7 +50,9 @@ pub struct Query<T>(pub T);
 #[derive(Debug, Clone, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct Paging {
+    #[param(minimum = 1)]
     pub page: Option<i64>,
+    #[param(minimum = 1, maximum = 200)]
     pub per_page: Option<i64>,
 }
 
@@ -67,7 +69,10 @@ impl Paging {
             "must be in 1..=200",
         );
         f.finish()?;
-        Ok((per_page, (page - 1) * per_page, page, per_page))
+        // A page past the last representable row is past the end, and empty like any other page
+        // past the end (the multiplication overflowed: a panic in a debug build, a wrapped and
+        // negative offset that SQLite reads as 0, i.e. the first page, in a release build).
+        Ok((per_page, (page - 1).saturating_mul(per_page), page, per_page))
     }
 }
 

@@ -65,7 +65,9 @@ pub struct Patient {
 pub struct PatientSearch {
     /// Part of the pseudonym or the name.
     pub q: Option<String>,
+    #[param(minimum = 1)]
     pub page: Option<i64>,
+    #[param(minimum = 1, maximum = 200)]
     pub per_page: Option<i64>,
 }
 
@@ -183,7 +185,7 @@ fn unique_violation(e: sqlx::Error, pseudonym: &str) -> ApiError {
 }
 
 /// Registers a patient.
-#[utoipa::path(post, path = "/api/v1/patients", tag = "patients", request_body = PatientInput,
+#[utoipa::path(post, path = "/api/v1/patients", tag = "patients", operation_id = "create_patient", request_body = PatientInput,
     responses((status = 201, body = Patient), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody), (status = 409, body = crate::error::ErrorBody),
         (status = 422, body = crate::error::ErrorBody)))]
@@ -224,7 +226,7 @@ fn sex_str(s: Sex) -> &'static str {
 }
 
 /// Lists patients, newest first, optionally matching `q` in the pseudonym or the name.
-#[utoipa::path(get, path = "/api/v1/patients", tag = "patients", params(PatientSearch),
+#[utoipa::path(get, path = "/api/v1/patients", tag = "patients", operation_id = "list_patients", params(PatientSearch),
     responses((status = 200, body = Page<Patient>), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody), (status = 422, body = crate::error::ErrorBody)))]
 pub async fn list(
@@ -265,7 +267,7 @@ pub async fn list(
 }
 
 /// One patient.
-#[utoipa::path(get, path = "/api/v1/patients/{id}", tag = "patients", params(("id" = i64, Path)),
+#[utoipa::path(get, path = "/api/v1/patients/{id}", tag = "patients", operation_id = "fetch_patient", params(("id" = i64, Path)),
     responses((status = 200, body = Patient), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)))]
 pub async fn fetch(

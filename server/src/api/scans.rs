@@ -224,7 +224,9 @@ pub struct Transition {
 pub struct ScanFilter {
     pub patient_id: Option<i64>,
     pub state: Option<ScanState>,
+    #[param(minimum = 1)]
     pub page: Option<i64>,
+    #[param(minimum = 1, maximum = 200)]
     pub per_page: Option<i64>,
 }
 
@@ -282,7 +284,7 @@ pub async fn load(db: &sqlx::SqlitePool, id: i64) -> ApiResult<Scan> {
 }
 
 /// Creates a scan for a patient (nothing moves until it is started).
-#[utoipa::path(post, path = "/api/v1/scans", tag = "scans", request_body = NewScan,
+#[utoipa::path(post, path = "/api/v1/scans", tag = "scans", operation_id = "create_scan", request_body = NewScan,
     responses((status = 201, body = Scan), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody), (status = 422, body = crate::error::ErrorBody)))]
 pub async fn create(
@@ -392,7 +394,7 @@ pub async fn create(
 }
 
 /// Lists scans, newest first.
-#[utoipa::path(get, path = "/api/v1/scans", tag = "scans", params(ScanFilter),
+#[utoipa::path(get, path = "/api/v1/scans", tag = "scans", operation_id = "list_scans", params(ScanFilter),
     responses((status = 200, body = Page<Scan>), (status = 401, body = crate::error::ErrorBody),
         (status = 422, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
@@ -435,7 +437,7 @@ pub async fn list(
 }
 
 /// One scan (its status).
-#[utoipa::path(get, path = "/api/v1/scans/{id}", tag = "scans", params(("id" = i64, Path)),
+#[utoipa::path(get, path = "/api/v1/scans/{id}", tag = "scans", operation_id = "fetch_scan", params(("id" = i64, Path)),
     responses((status = 200, body = Scan), (status = 401, body = crate::error::ErrorBody),
         (status = 404, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
