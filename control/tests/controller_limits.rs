@@ -9,7 +9,9 @@
 //! (c) torque: no position target, so the measured state is held to the box: the fault comes on the
 //!     first tick the measured probe is outside, and the safe state follows;
 //! (d) the configuration: the force cap `f_cap` (default 20 N, at most 25 N), the limits' shapes,
-//!     non-finite numbers, unknown fields — each refused at load, naming the field.
+//!     non-finite numbers, unknown fields — each refused at load, naming the field;
+//! (e) the default box holds every shipped phantom's scan poses (park, the line ±20 mm, pressed)
+//!     and the board stroke with 2 cm to spare, so normal runs never meet it.
 use control::controller::{
     Controller, ControllerConfig, Fault, LimitsConfig, Mode, Reference, FORCE_CAP_MAX_N,
 };
@@ -355,4 +357,40 @@ fn a_joint_margin_that_swallows_a_joint_range_is_refused() {
         .err()
         .expect("refused");
     assert!(e.to_string().contains("joint_margin_rad"), "{e}");
+}
+
+#[test]
+fn the_default_box_holds_every_shipped_phantom_scan_and_the_board_stroke() {
+    use control::phantom::{Phantom, ProbePlacement};
+    let l = LimitsConfig::default();
+    let inside = |p: &Vector3<f64>, room: f64| {
+        (0..3).all(|a| p[a] >= l.workspace_min_m[a] + room && p[a] <= l.workspace_max_m[a] - room)
+    };
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/phantoms");
+    let phantoms = Phantom::load_dir(dir).expect("the shipped phantoms");
+    assert_eq!(phantoms.len(), 4);
+    for ph in &phantoms {
+        let len = ph.spine_length_m();
+        let mut s = 0.0;
+        while s <= len + 1e-9 {
+            // The park pose 80 mm off the skin, the line ±20 mm and pressed 8 mm (the reach
+            // check's poses), with 2 cm to spare.
+            for (lateral_m, press_m) in [(0.0, -0.08), (-0.02, 0.008), (0.0, 0.008), (0.02, 0.008)]
+            {
+                let pose = ph.probe_pose(&ProbePlacement {
+                    s_m: s,
+                    lateral_m,
+                    press_m,
+                    ..Default::default()
+                });
+                let p = pose.translation.vector;
+                assert!(inside(&p, 0.02), "{}: s = {s:.2} m at {p:?}", ph.name());
+            }
+            s += 0.01;
+        }
+    }
+    // The board experiment: x = 0.45 m, from below z = 0.15 m (the pre-roll) to 0.45 m.
+    for z in [0.10, 0.15, 0.30, 0.45] {
+        assert!(inside(&Vector3::new(0.445, 0.0, z), 0.02), "board at z = {z}");
+    }
 }
