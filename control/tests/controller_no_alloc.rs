@@ -1,6 +1,7 @@
 //! `Controller::tick` runs on the real-time thread and must not touch the heap once the controller
 //! is built: neither in torque nor in servo actuation, in the air, pressing on the board, sliding,
-//! through a fault (a QP Clarabel finds infeasible, a NaN reading) and in the safe state. Nor must
+//! through a fault (a QP Clarabel finds infeasible, a NaN reading, a target outside the workspace
+//! box) and in the safe state. Nor must
 //! the simulator's `read`/`write` that the loop calls around it. A counting global allocator checks
 //! that; on a failure it names the call and prints the backtrace of the first allocation.
 //!
@@ -333,6 +334,20 @@ fn run_sequence(actuation: Actuation, cfg: ControllerConfig, fault: &str, strict
             rig.cycle(&reference, &mut fault_tick, untouched)
         }
         "nan" => rig.cycle(&reference, &mut fault_tick, |arm| arm.q[2] = f64::NAN),
+        "workspace" => loop {
+            // The reference climbs on until the top of the box (set by the caller) ends it.
+            let tau = rig.t() - t_touch;
+            reference.position = p0 + Vector3::z() * 0.05 * (tau - 1.0);
+            let r = rig.cycle(&reference, &mut fault_tick, untouched);
+            if r.mode == Mode::Safe {
+                assert!(
+                    matches!(r.fault, Some(Fault::Workspace { axis: 2, .. })),
+                    "{label}: {r:?}"
+                );
+                break r;
+            }
+            assert!(rig.t() < t_touch + 4.0, "{label}: never reached the box's top");
+        },
         _ => {
             let t = rig.t();
             let f = rig.ctrl.enter_safe_state(t, Fault::External { code: 9 });
@@ -341,8 +356,8 @@ fn run_sequence(actuation: Actuation, cfg: ControllerConfig, fault: &str, strict
         }
     };
     assert_eq!(r.mode, Mode::Safe, "{label}: {r:?}");
-    if fault == "infeasible" {
-        // The failing solve itself.
+    if fault == "infeasible" || fault == "workspace" {
+        // The failing solve itself (and the solves on the way to the box's top).
         solving(&fault_tick, &format!("{label}: the fault's tick"));
     } else {
         fault_tick.assert_none(&format!("{label}: the fault's tick"));
@@ -408,6 +423,15 @@ fn servo_ticks_do_not_allocate() {
 fn ticks_through_a_nan_reading_do_not_allocate() {
     run_sequence(Actuation::Torque, ControllerConfig::default(), "nan", false);
     run_sequence(Actuation::Servo, ControllerConfig::default(), "nan", false);
+}
+
+#[test]
+fn ticks_through_a_workspace_fault_do_not_allocate() {
+    // The sliding ends at z ≈ 0.325 m; the box's top just above it.
+    let mut cfg = ControllerConfig::default();
+    cfg.limits.workspace_max_m[2] = 0.33;
+    run_sequence(Actuation::Servo, cfg.clone(), "workspace", false);
+    run_sequence(Actuation::Torque, cfg, "workspace", false);
 }
 
 #[test]
