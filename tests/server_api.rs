@@ -1205,18 +1205,37 @@ async fn a_page_far_past_the_end_is_empty(pool: SqlitePool) {
     let a = admin(&s).await;
     new_patient(&s, &a, "P-1", 170.0, 65.0).await;
     for (uri, page) in [
-        ("/api/v1/patients?page=361402628027313792", 361402628027313792i64),
-        ("/api/v1/patients?page=9223372036854775807&per_page=200", i64::MAX),
+        (
+            "/api/v1/patients?page=361402628027313792",
+            361402628027313792i64,
+        ),
+        (
+            "/api/v1/patients?page=9223372036854775807&per_page=200",
+            i64::MAX,
+        ),
         ("/api/v1/scans?page=361402628027313792", 361402628027313792),
-        ("/api/v1/audit?page=9223372036854775807&per_page=7", i64::MAX),
+        (
+            "/api/v1/audit?page=9223372036854775807&per_page=7",
+            i64::MAX,
+        ),
     ] {
         let r = call(&s, Method::GET, uri, Auth::Cookie(&a), None).await;
         assert_eq!(r.status, StatusCode::OK, "{uri}: {}", r.text);
         assert_eq!(r.body["page"], page, "{uri}");
-        assert_eq!(r.body["items"].as_array().map(Vec::len), Some(0), "{uri}: {}", r.text);
+        assert_eq!(
+            r.body["items"].as_array().map(Vec::len),
+            Some(0),
+            "{uri}: {}",
+            r.text
+        );
     }
     let r = call(&s, Method::GET, "/api/v1/patients", Auth::Cookie(&a), None).await;
-    assert_eq!(r.body["items"].as_array().map(Vec::len), Some(1), "{}", r.text);
+    assert_eq!(
+        r.body["items"].as_array().map(Vec::len),
+        Some(1),
+        "{}",
+        r.text
+    );
     let r = call(&s, Method::GET, "/api/v1/audit", Auth::Cookie(&a), None).await;
     assert!(r.body["total"].as_i64() > Some(0), "{}", r.text);
 }

@@ -46,7 +46,13 @@ fn python_with_schemathesis() -> PathBuf {
 
 /// Runs schemathesis against the server with one authentication header; returns whether it passed
 /// and its output.
-fn schemathesis(python: &Path, addr: &str, header: &str, extra: &[&str], out: &Path) -> (bool, String) {
+fn schemathesis(
+    python: &Path,
+    addr: &str,
+    header: &str,
+    extra: &[&str],
+    out: &Path,
+) -> (bool, String) {
     let seed = std::env::var("SPINESWEEP_SCHEMATHESIS_SEED").unwrap_or_else(|_| "1".into());
     let mut child = Command::new(python)
         .args(["-m", "schemathesis.cli", "run"])
@@ -58,7 +64,12 @@ fn schemathesis(python: &Path, addr: &str, header: &str, extra: &[&str], out: &P
         .args(["--seed", &seed])
         .args(["--workers", "2"])
         .args(["--request-timeout", "20"])
-        .args(["--continue-on-failure", "--no-color", "--output-truncate", "false"])
+        .args([
+            "--continue-on-failure",
+            "--no-color",
+            "--output-truncate",
+            "false",
+        ])
         .args(["--header", header])
         .args(extra)
         .env("SCHEMATHESIS_HOOKS", "")
@@ -153,11 +164,17 @@ async fn schemathesis_finds_no_server_error_and_the_server_survives() {
             failed.push(*label);
         }
         let alive = server.child.try_wait().expect("wait").is_none();
-        assert!(alive, "the server died during schemathesis with the {label}");
+        assert!(
+            alive,
+            "the server died during schemathesis with the {label}"
+        );
     }
     let (s, _, body) = http(&addr, "GET", "/healthz", None, None).await;
     assert_eq!(s, 200, "{}", String::from_utf8_lossy(&body));
     let (s, me) = json_call(&addr, "GET", "/api/v1/session", Some(&cookie), None).await;
     assert_eq!(s, 200, "the admin's session still works: {me}");
-    assert!(failed.is_empty(), "schemathesis failed with: {failed:?} (output above)");
+    assert!(
+        failed.is_empty(),
+        "schemathesis failed with: {failed:?} (output above)"
+    );
 }

@@ -30,7 +30,8 @@ fn model() -> RobotModel {
 /// The arm with joint 1's limits narrowed to ±`limit` rad (the vendor's are ±2π).
 fn model_with_joint1_limit(limit: f64) -> RobotModel {
     let text = std::fs::read_to_string(URDF).expect("urdf");
-    let old = r#"<limit effort="50.0" lower="-6.28318530718" upper="6.28318530718" velocity="3.14"/>"#;
+    let old =
+        r#"<limit effort="50.0" lower="-6.28318530718" upper="6.28318530718" velocity="3.14"/>"#;
     assert_eq!(text.matches(old).count(), 1, "joint 1's limit line");
     let new = format!(r#"<limit effort="50.0" lower="-{limit}" upper="{limit}" velocity="3.14"/>"#);
     let m = RobotModel::from_urdf_str(&text.replace(old, &new)).expect("parses");
@@ -248,11 +249,18 @@ fn servo_a_joint_driven_to_its_limit_faults_and_the_back_off_stops_short() {
     // Backing off along the probe axis (−x here) at constant y turns joint 1 further, so the safe
     // state stopped short of the margin and held, and said so once.
     assert!(
-        rig.written.iter().rev().take(100).all(|c| *c == ArmCommand::Hold),
+        rig.written
+            .iter()
+            .rev()
+            .take(100)
+            .all(|c| *c == ArmCommand::Hold),
         "the safe state holds at the margin"
     );
     assert_eq!(rig.faults.len(), 2, "{:?}", rig.faults);
-    assert!(matches!(rig.faults[1].1, Fault::JointLimit { joint: 0, .. }));
+    assert!(matches!(
+        rig.faults[1].1,
+        Fault::JointLimit { joint: 0, .. }
+    ));
 }
 
 #[test]
@@ -285,7 +293,10 @@ fn torque_the_measured_probe_outside_the_box_faults_at_once() {
     };
     assert_eq!(bound_m, 0.34);
     let (last, before) = measured_z.split_last().expect("ticks");
-    assert!((position_m - last).abs() < 1e-12 && *last > 0.34, "{fault:?}");
+    assert!(
+        (position_m - last).abs() < 1e-12 && *last > 0.34,
+        "{fault:?}"
+    );
     assert!(
         before.iter().all(|z| *z <= 0.34),
         "faulted on the first tick outside"
@@ -323,15 +334,23 @@ fn the_configuration_is_refused_outside_the_rules_naming_the_field() {
     assert!(ok("").is_ok());
     // The force cap: at most 25 N; force_max_n at most the cap.
     assert_eq!(FORCE_CAP_MAX_N, 25.0);
-    assert!(ok("[controller]\nforce_max_n = 25.0\n[controller.safe]\nforce_cap_n = 25.0\n").is_ok());
+    assert!(
+        ok("[controller]\nforce_max_n = 25.0\n[controller.safe]\nforce_cap_n = 25.0\n").is_ok()
+    );
     for (text, field) in [
         ("[controller.safe]\nforce_cap_n = 25.5\n", "force_cap_n"),
         ("[controller.safe]\nforce_cap_n = 0.0\n", "force_cap_n"),
         ("[controller.safe]\nforce_cap_n = nan\n", "force_cap_n"),
         ("[controller.safe]\nforce_cap_n = 15.0\n", "force_max_n"),
         ("[controller]\nforce_max_n = inf\n", "force_max_n"),
-        ("[controller.limits]\njoint_margin_rad = -0.01\n", "joint_margin_rad"),
-        ("[controller.limits]\njoint_margin_rad = 0.6\n", "joint_margin_rad"),
+        (
+            "[controller.limits]\njoint_margin_rad = -0.01\n",
+            "joint_margin_rad",
+        ),
+        (
+            "[controller.limits]\njoint_margin_rad = 0.6\n",
+            "joint_margin_rad",
+        ),
         (
             "[controller.limits]\nworkspace_min_m = [0.7, -0.2, 0.0]\n",
             "workspace_min_m[0]",
@@ -341,8 +360,14 @@ fn the_configuration_is_refused_outside_the_rules_naming_the_field() {
             "workspace_max_m[2]",
         ),
         ("[controller.limits]\nworkspace_box = 1\n", "workspace_box"),
-        ("[controller.gains]\nposition_kp = [900.0, nan, 900.0]\n", "gains.position_kp[1]"),
-        ("[controller.admittance]\nmax_speed_m_per_s = inf\n", "admittance.max_speed_m_per_s"),
+        (
+            "[controller.gains]\nposition_kp = [900.0, nan, 900.0]\n",
+            "gains.position_kp[1]",
+        ),
+        (
+            "[controller.admittance]\nmax_speed_m_per_s = inf\n",
+            "admittance.max_speed_m_per_s",
+        ),
     ] {
         let e = ok(text).expect_err(text);
         assert!(e.contains(field), "{text}: {e}");
@@ -391,6 +416,9 @@ fn the_default_box_holds_every_shipped_phantom_scan_and_the_board_stroke() {
     }
     // The board experiment: x = 0.45 m, from below z = 0.15 m (the pre-roll) to 0.45 m.
     for z in [0.10, 0.15, 0.30, 0.45] {
-        assert!(inside(&Vector3::new(0.445, 0.0, z), 0.02), "board at z = {z}");
+        assert!(
+            inside(&Vector3::new(0.445, 0.0, z), 0.02),
+            "board at z = {z}"
+        );
     }
 }

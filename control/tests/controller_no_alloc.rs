@@ -346,7 +346,10 @@ fn run_sequence(actuation: Actuation, cfg: ControllerConfig, fault: &str, strict
                 );
                 break r;
             }
-            assert!(rig.t() < t_touch + 4.0, "{label}: never reached the box's top");
+            assert!(
+                rig.t() < t_touch + 4.0,
+                "{label}: never reached the box's top"
+            );
         },
         _ => {
             let t = rig.t();

@@ -180,7 +180,13 @@ pub mod service {
     /// its own type and validated (defaults for a missing table).
     pub fn control_config(
         config_text: &str,
-    ) -> Result<(control::controller::ControllerConfig, control::sim::SimConfig), String> {
+    ) -> Result<
+        (
+            control::controller::ControllerConfig,
+            control::sim::SimConfig,
+        ),
+        String,
+    > {
         let controller = control::controller::ControllerConfig::from_config_file_str(config_text)?;
         let t: SimTable = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
         let sim = match t.sim {

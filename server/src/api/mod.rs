@@ -72,7 +72,12 @@ impl Paging {
         // A page past the last representable row is past the end, and empty like any other page
         // past the end (the multiplication overflowed: a panic in a debug build, a wrapped and
         // negative offset that SQLite reads as 0, i.e. the first page, in a release build).
-        Ok((per_page, (page - 1).saturating_mul(per_page), page, per_page))
+        Ok((
+            per_page,
+            (page - 1).saturating_mul(per_page),
+            page,
+            per_page,
+        ))
     }
 }
 
