@@ -640,7 +640,7 @@ impl Controller {
         let margin = cfg.limits.joint_margin_rad;
         for (b, j) in joint_bounds.iter_mut().zip(model.joints()) {
             let (lo, hi) = (j.lower + margin, j.upper - margin);
-            if !(lo < hi) {
+            if lo.is_nan() || hi.is_nan() || lo >= hi {
                 return Err(ControllerError::Config(format!(
                     "joint '{}': limits [{}, {}] leave nothing inside limits.joint_margin_rad",
                     j.name, j.lower, j.upper
