@@ -391,3 +391,31 @@ pub mod service {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::service::control_config;
+
+    #[test]
+    fn the_control_tables_are_validated_when_the_file_is_read() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/default.toml"
+        ))
+        .expect("default.toml");
+        let (c, _) = control_config(&text).expect("the shipped file loads");
+        assert_eq!(c.safe.force_cap_n, 20.0);
+        for (bad, field) in [
+            ("[controller.safe]\nforce_cap_n = 30.0\n", "force_cap_n"),
+            (
+                "[controller.limits]\nworkspace_max_m = [0.2, 0.2, 0.55]\n",
+                "workspace_min_m[0]",
+            ),
+            ("[controller.limits]\nmargin = 0.1\n", "margin"),
+            ("[sim.ft300]\nforce_noise_n = -0.1\n", "force_noise_n"),
+        ] {
+            let e = control_config(bad).expect_err(bad);
+            assert!(e.contains(field), "{bad}: {e}");
+        }
+    }
+}
