@@ -226,27 +226,35 @@ pub mod service {
         ServiceConfig, ServiceEvent, TelemetryCursor,
     };
 
-    /// The `[controller]` and `[sim]` tables of the configuration file, each read strictly by its
-    /// own type; other tables are left to their owners.
+    /// The `[sim]` table of the configuration file; other tables are left to their owners.
     #[derive(Debug, Default, serde::Deserialize)]
-    struct ControlTables {
-        #[serde(default)]
-        controller: Option<toml::Value>,
+    struct SimTable {
         #[serde(default)]
         sim: Option<toml::Value>,
     }
 
-    fn table<T: serde::de::DeserializeOwned + Default>(
-        v: Option<toml::Value>,
-        name: &str,
-    ) -> Result<T, String> {
-        match v {
-            None => Ok(T::default()),
+    /// The `[controller]` and `[sim]` tables of a configuration file's text, each read strictly by
+    /// its own type and validated (defaults for a missing table).
+    pub fn control_config(
+        config_text: &str,
+    ) -> Result<
+        (
+            control::controller::ControllerConfig,
+            control::sim::SimConfig,
+        ),
+        String,
+    > {
+        let controller = control::controller::ControllerConfig::from_config_file_str(config_text)?;
+        let t: SimTable = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
+        let sim = match t.sim {
+            None => control::sim::SimConfig::default(),
             Some(v) => {
                 let text = toml::to_string(&v).map_err(|e| e.to_string())?;
-                toml::from_str(&text).map_err(|e| format!("[{name}]: {}", e.message()))
+                toml::from_str(&text).map_err(|e| format!("[sim]: {}", e.message()))?
             }
-        }
+        };
+        sim.validate().map_err(|e| format!("[sim]: {e}"))?;
+        Ok((controller, sim))
     }
 
     /// Builds the service configuration from the `[server]` table (URDF, phantom, actuation,
@@ -255,6 +263,7 @@ pub mod service {
         cfg: &crate::config::ServerConfig,
         config_text: &str,
     ) -> Result<ServiceConfig, String> {
+        let (controller, sim) = control_config(config_text)?;
         let model = control::model::RobotModel::from_urdf_file(&cfg.urdf)
             .map_err(|e| format!("{}: {e}", cfg.urdf.display()))?;
         let phantom = control::phantom::Phantom::from_file(&cfg.phantom)
@@ -263,11 +272,9 @@ pub mod service {
             "torque" => control::hardware::Actuation::Torque,
             _ => control::hardware::Actuation::Servo,
         };
-        let tables: ControlTables = toml::from_str(config_text).map_err(|e| e.to_string())?;
         let mut sc = ServiceConfig::new(model, phantom, actuation);
-        sc.controller = table(tables.controller, "controller")?;
-        sc.sim = table::<control::sim::SimConfig>(tables.sim, "sim")?;
-        sc.sim.validate().map_err(|e| e.to_string())?;
+        sc.controller = controller;
+        sc.sim = sim;
         sc.speed = match cfg.speed.as_str() {
             "max" => control::rt::Speed::Max,
             _ => control::rt::Speed::Realtime,
@@ -514,6 +521,34 @@ pub mod service {
                     }))
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::service::control_config;
+
+    #[test]
+    fn the_control_tables_are_validated_when_the_file_is_read() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/default.toml"
+        ))
+        .expect("default.toml");
+        let (c, _) = control_config(&text).expect("the shipped file loads");
+        assert_eq!(c.safe.force_cap_n, 20.0);
+        for (bad, field) in [
+            ("[controller.safe]\nforce_cap_n = 30.0\n", "force_cap_n"),
+            (
+                "[controller.limits]\nworkspace_max_m = [0.2, 0.2, 0.55]\n",
+                "workspace_min_m[0]",
+            ),
+            ("[controller.limits]\nmargin = 0.1\n", "margin"),
+            ("[sim.ft300]\nforce_noise_n = -0.1\n", "force_noise_n"),
+        ] {
+            let e = control_config(bad).expect_err(bad);
+            assert!(e.contains(field), "{bad}: {e}");
         }
     }
 }

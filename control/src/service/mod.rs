@@ -253,6 +253,7 @@ pub const FAULT_SENSOR_SATURATED: u16 = 0xF5;
 pub const FAULT_ARM_STALE: u16 = 0xF6;
 pub const FAULT_HEARTBEAT: u16 = 0xF7;
 pub const FAULT_OVERRUNS: u16 = 0xF8;
+pub const FAULT_LIMITS: u16 = 0xF9;
 
 /// The telemetry code of a fault.
 pub fn fault_code(f: &Fault) -> u16 {
@@ -260,6 +261,7 @@ pub fn fault_code(f: &Fault) -> u16 {
         Fault::NonFiniteMeasurement => FAULT_NON_FINITE,
         Fault::QpFailed { .. } | Fault::QpNonFiniteData => FAULT_QP,
         Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
+        Fault::JointLimit { .. } | Fault::Workspace { .. } => FAULT_LIMITS,
         Fault::External { code } => *code,
         Fault::SensorSilent { .. } => FAULT_SENSOR_SILENT,
         Fault::SensorSaturated { .. } => FAULT_SENSOR_SATURATED,
