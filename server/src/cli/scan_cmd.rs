@@ -114,18 +114,10 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
     let mut setup = ScanSetup::new(a.actuation);
     let mut hardware = control::hw::config::HardwareConfig::default();
     if let Some(path) = &a.config {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
-        let file: super::sim_cmd::SimFile = toml::from_str(&text).map_err(|e| {
-            CliError::Usage(format!("--config {}: {}", path.display(), e.message()))
-        })?;
-        file.sim
-            .validate()
-            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
-        setup.controller = file.controller;
-        setup.sim = file.sim;
-        hardware = control::hw::config::HardwareConfig::from_config_file_str(&text)
-            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+        let (controller, sim, hw) = super::sim_cmd::read_config(path)?;
+        setup.controller = controller;
+        setup.sim = sim;
+        hardware = hw;
     }
     let on_drivers = !hardware.is_simulated();
     if let Some(i) = a
@@ -144,17 +136,7 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(format!("[hardware]: {e}")))?;
     }
     setup.injections = a.inject.clone();
-    if on_drivers && a.speed != Speed::Realtime {
-        return Err(CliError::Usage(
-            "--speed max: a [hardware] arm and sensor run on the wall clock; use --speed realtime"
-                .into(),
-        ));
-    }
-    if on_drivers && a.actuation != Actuation::Servo {
-        return Err(CliError::Usage(
-            "--actuation torque: the xArm has no torque interface; use --actuation servo".into(),
-        ));
-    }
+    super::sim_cmd::check_drivers(on_drivers, a.speed, a.actuation)?;
     setup.speed = a.speed;
     setup.seed = a.seed;
     setup.force_n = a.force;

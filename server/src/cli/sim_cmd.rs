@@ -55,6 +55,51 @@ pub struct BoardArgs {
     json: bool,
 }
 
+/// An experiment's `--config FILE`: its `[controller]` and `[sim]` tables (validated) and its
+/// `[hardware]`; unknown tables and fields are refused.
+pub(crate) fn read_config(
+    path: &Path,
+) -> Result<
+    (
+        control::controller::ControllerConfig,
+        control::sim::SimConfig,
+        control::hw::config::HardwareConfig,
+    ),
+    CliError,
+> {
+    let usage =
+        |e: &dyn std::fmt::Display| CliError::Usage(format!("--config {}: {e}", path.display()));
+    let text = std::fs::read_to_string(path).map_err(|e| usage(&e))?;
+    let file: SimFile = toml::from_str(&text).map_err(|e| usage(&e.message()))?;
+    file.sim.validate().map_err(|e| usage(&e))?;
+    file.controller
+        .validate()
+        .map_err(|e| usage(&format!("[controller]: {e}")))?;
+    let hardware =
+        control::hw::config::HardwareConfig::from_config_file_str(&text).map_err(|e| usage(&e))?;
+    Ok((file.controller, file.sim, hardware))
+}
+
+/// What the drivers cannot do: a simulated clock, or torque on an xArm.
+pub(crate) fn check_drivers(
+    on_drivers: bool,
+    speed: Speed,
+    actuation: Actuation,
+) -> Result<(), CliError> {
+    if on_drivers && speed != Speed::Realtime {
+        return Err(CliError::Usage(
+            "--speed max: a [hardware] arm and sensor run on the wall clock; use --speed realtime"
+                .into(),
+        ));
+    }
+    if on_drivers && actuation != Actuation::Servo {
+        return Err(CliError::Usage(
+            "--actuation torque: the xArm has no torque interface; use --actuation servo".into(),
+        ));
+    }
+    Ok(())
+}
+
 /// The parts of a configuration file a simulated experiment reads.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -100,34 +145,13 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
     let mut setup = BoardSetup::new(a.reference, a.actuation);
     let mut hardware = control::hw::config::HardwareConfig::default();
     if let Some(path) = &a.config {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
-        let file: SimFile = toml::from_str(&text).map_err(|e| {
-            CliError::Usage(format!("--config {}: {}", path.display(), e.message()))
-        })?;
-        file.sim
-            .validate()
-            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
-        file.controller.validate().map_err(|e| {
-            CliError::Usage(format!("--config {}: [controller]: {e}", path.display()))
-        })?;
-        setup.controller = file.controller;
-        setup.sim = file.sim;
-        hardware = control::hw::config::HardwareConfig::from_config_file_str(&text)
-            .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
+        let (controller, sim, hw) = read_config(path)?;
+        setup.controller = controller;
+        setup.sim = sim;
+        hardware = hw;
     }
     let on_drivers = !hardware.is_simulated();
-    if on_drivers && a.speed != Speed::Realtime {
-        return Err(CliError::Usage(
-            "--speed max: a [hardware] arm and sensor run on the wall clock; use --speed realtime"
-                .into(),
-        ));
-    }
-    if on_drivers && a.actuation != Actuation::Servo {
-        return Err(CliError::Usage(
-            "--actuation torque: the xArm has no torque interface; use --actuation servo".into(),
-        ));
-    }
+    check_drivers(on_drivers, a.speed, a.actuation)?;
     setup.duration_s = a.duration;
     setup.seed = a.seed;
     setup.speed = a.speed;
