@@ -124,7 +124,7 @@ fn robot_error(e: RobotError) -> ApiError {
 /// Starts recording a demonstration: the arm goes to the start over L5 and into manual mode, and
 /// is guided up the spine (on the simulator, by the simulated expert). Answers at once (202); the
 /// record is kept when the control thread reports the end.
-#[utoipa::path(post, path = "/api/v1/demonstrations", tag = "demonstrations",
+#[utoipa::path(post, path = "/api/v1/demonstrations", tag = "demonstrations", operation_id = "create_demonstration",
     request_body = NewDemonstration,
     responses((status = 202, body = Demonstration), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody),
@@ -256,7 +256,7 @@ pub async fn record(
 
 /// Stops the demonstration being recorded: what was recorded is kept. Waits up to 5 s for the end
 /// to be recorded (200 with the ended record), else answers 202 with the record still `recording`.
-#[utoipa::path(post, path = "/api/v1/demonstrations/{id}/stop", tag = "demonstrations",
+#[utoipa::path(post, path = "/api/v1/demonstrations/{id}/stop", tag = "demonstrations", operation_id = "stop_demonstration",
     params(("id" = i64, Path)),
     responses((status = 200, body = Demonstration), (status = 202, body = Demonstration),
         (status = 401, body = crate::error::ErrorBody), (status = 403, body = crate::error::ErrorBody),
@@ -299,7 +299,7 @@ pub async fn stop(
 }
 
 /// Lists demonstrations, newest first.
-#[utoipa::path(get, path = "/api/v1/demonstrations", tag = "demonstrations",
+#[utoipa::path(get, path = "/api/v1/demonstrations", tag = "demonstrations", operation_id = "list_demonstrations",
     params(DemonstrationFilter),
     responses((status = 200, body = Page<Demonstration>), (status = 401, body = crate::error::ErrorBody),
         (status = 422, body = crate::error::ErrorBody)),
@@ -345,7 +345,7 @@ pub async fn list(
 }
 
 /// One demonstration.
-#[utoipa::path(get, path = "/api/v1/demonstrations/{id}", tag = "demonstrations",
+#[utoipa::path(get, path = "/api/v1/demonstrations/{id}", tag = "demonstrations", operation_id = "fetch_demonstration",
     params(("id" = i64, Path)),
     responses((status = 200, body = Demonstration), (status = 401, body = crate::error::ErrorBody),
         (status = 404, body = crate::error::ErrorBody)),
@@ -362,7 +362,7 @@ pub async fn fetch(
 /// orientation as a rotation vector, rad; sensed force in the base frame, N), the format
 /// `spinesweep learn` reads. 409 while it is being recorded. Recorded in the audit trail as an
 /// export.
-#[utoipa::path(get, path = "/api/v1/demonstrations/{id}/samples.csv", tag = "demonstrations",
+#[utoipa::path(get, path = "/api/v1/demonstrations/{id}/samples.csv", tag = "demonstrations", operation_id = "demonstration_samples_csv",
     params(("id" = i64, Path)),
     responses((status = 200, content_type = "text/csv", body = String),
         (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody),

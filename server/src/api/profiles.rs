@@ -160,7 +160,7 @@ fn learn_error(e: LfdError) -> ApiError {
 }
 
 /// Learns a profile from recorded demonstrations (DTW, GMM/EM, GMR, gain schedule) and stores it.
-#[utoipa::path(post, path = "/api/v1/profiles", tag = "profiles", request_body = NewProfile,
+#[utoipa::path(post, path = "/api/v1/profiles", tag = "profiles", operation_id = "create_profile", request_body = NewProfile,
     responses((status = 201, body = ProfileDetail), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody),
         (status = 409, description = "a profile of that name exists", body = crate::error::ErrorBody),
@@ -311,7 +311,7 @@ pub async fn learn(
 }
 
 /// Lists impedance profiles, newest first.
-#[utoipa::path(get, path = "/api/v1/profiles", tag = "profiles", params(Paging),
+#[utoipa::path(get, path = "/api/v1/profiles", tag = "profiles", operation_id = "list_profiles", params(Paging),
     responses((status = 200, body = Page<ProfileSummary>), (status = 401, body = crate::error::ErrorBody),
         (status = 422, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
@@ -345,7 +345,7 @@ pub async fn list(
 }
 
 /// One profile: its four GMMs, its gain schedule and its figures' data.
-#[utoipa::path(get, path = "/api/v1/profiles/{id}", tag = "profiles", params(("id" = i64, Path)),
+#[utoipa::path(get, path = "/api/v1/profiles/{id}", tag = "profiles", operation_id = "fetch_profile", params(("id" = i64, Path)),
     responses((status = 200, body = ProfileDetail), (status = 401, body = crate::error::ErrorBody),
         (status = 404, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
