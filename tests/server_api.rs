@@ -32,6 +32,7 @@ struct Reply {
     status: StatusCode,
     body: Value,
     set_cookie: Option<String>,
+    content_type: Option<String>,
     text: String,
 }
 
@@ -61,6 +62,10 @@ async fn call(
         .headers()
         .get(header::SET_COOKIE)
         .map(|v| v.to_str().expect("ascii").to_string());
+    let content_type = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .map(|v| v.to_str().expect("ascii").to_string());
     let bytes = resp.into_body().collect().await.expect("body").to_bytes();
     let text = String::from_utf8_lossy(&bytes).to_string();
     let body = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
@@ -68,6 +73,7 @@ async fn call(
         status,
         body,
         set_cookie,
+        content_type,
         text,
     }
 }
@@ -394,6 +400,9 @@ async fn everything_but_health_login_and_setup_needs_authentication(pool: Sqlite
         (Method::GET, "/api/v1/scans/1/frames/0"),
         (Method::GET, "/api/v1/scans/1/live"),
         (Method::GET, "/api/v1/robot/live"),
+        (Method::GET, "/api/v1/robot/description"),
+        (Method::GET, "/api/v1/robot/scene"),
+        (Method::GET, "/api/v1/scans/1/plan"),
     ] {
         let body = matches!(m, Method::POST | Method::PUT).then(|| json!({}));
         let r = call(&s, m.clone(), uri, Auth::None, body).await;
@@ -1158,6 +1167,9 @@ async fn openapi_unknown_routes_and_static_files(pool: SqlitePool) {
         "/api/v1/demonstrations/{id}/samples.csv",
         "/api/v1/profiles",
         "/api/v1/profiles/{id}",
+        "/api/v1/robot/description",
+        "/api/v1/robot/scene",
+        "/api/v1/scans/{id}/plan",
         "/healthz",
     ] {
         assert!(paths.contains_key(p), "{p} described");
@@ -1530,4 +1542,268 @@ async fn demonstrations_and_profiles_validate_refuse_and_learn(pool: SqlitePool)
     )
     .await;
     assert_eq!(r.body["state"], "interrupted", "{}", r.text);
+}
+
+/// A state whose scene is loaded from the shipped URDF and a curved phantom, as `serve` loads it.
+fn scene_state(pool: SqlitePool, phantom: &str) -> (AppState, ServerConfig) {
+    let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+    let cfg = ServerConfig {
+        data_dir: std::env::temp_dir().join("spinesweep-api-test"),
+        web_dir: root.join("web"),
+        urdf: root.join("config/robots/xarm6.urdf"),
+        phantom: root.join("config/phantoms").join(phantom),
+        ..ServerConfig::default()
+    };
+    let mut s = AppState::new(pool, cfg.clone(), Arc::new(Offline));
+    s.scene = Some(Arc::new(
+        spinesweep_server::scene::Scene::load(&cfg).expect("scene"),
+    ));
+    (s, cfg)
+}
+
+fn point(v: &Value) -> nalgebra::Vector3<f64> {
+    let a = v.as_array().expect("[x, y, z]");
+    assert_eq!(a.len(), 3, "{v}");
+    nalgebra::Vector3::new(
+        a[0].as_f64().expect("x"),
+        a[1].as_f64().expect("y"),
+        a[2].as_f64().expect("z"),
+    )
+}
+
+/// The skin over the straight L5–T1 tip axis at height `s`, from the phantom itself.
+fn skin_on_axis(ph: &control::phantom::Phantom, s: f64, lateral: f64) -> nalgebra::Vector3<f64> {
+    let l = ph.spine_length_m();
+    let r = ph.lateral_offset_m(l) * s / l + lateral;
+    ph.surface().skin_point(r, s).0
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn the_description_scene_and_plans_come_from_the_configured_files(pool: SqlitePool) {
+    use control::sim::Surface;
+    let (s, cfg) = scene_state(pool, "right-thoracic-25.toml");
+    let ph = control::phantom::Phantom::from_file(&cfg.phantom).expect("phantom");
+    let a = admin(&s).await;
+    let r = call(
+        &s,
+        Method::POST,
+        "/api/v1/api-keys",
+        Auth::Cookie(&a),
+        Some(json!({"name": "tablet-3d"})),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+    let key = r.body["key"].as_str().expect("key").to_string();
+
+    // The description is the configured file, as XML, for a session and an API key.
+    let urdf = std::fs::read_to_string(&cfg.urdf).expect("urdf");
+    for auth in [Auth::Cookie(&a), Auth::Bearer(&key)] {
+        let r = call(&s, Method::GET, "/api/v1/robot/description", auth, None).await;
+        assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+        assert_eq!(r.content_type.as_deref(), Some("application/xml"));
+        assert_eq!(r.text, urdf);
+    }
+
+    // The scene: the phantom's skin, L5 and T1, nothing of its spinous-process line.
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/robot/scene",
+        Auth::Bearer(&key),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    let mut keys: Vec<&str> = r
+        .body
+        .as_object()
+        .expect("object")
+        .keys()
+        .map(String::as_str)
+        .collect();
+    keys.sort_unstable();
+    assert_eq!(keys, ["axis", "frame", "l5", "phantom", "skin", "t1"]);
+    assert_eq!(r.body["phantom"]["name"], "right-thoracic-25");
+    assert_eq!(r.body["phantom"]["spine_length_m"], 0.4);
+    let skin = &r.body["skin"];
+    let (rows, cols) = (
+        skin["rows"].as_u64().expect("rows") as usize,
+        skin["cols"].as_u64().expect("cols") as usize,
+    );
+    assert!(rows >= 20 && cols >= 10, "{rows} × {cols}");
+    let pts = skin["points"].as_array().expect("points");
+    assert_eq!(pts.len(), rows * cols);
+    assert_eq!(skin["s_m"].as_array().expect("s").len(), rows);
+    assert_eq!(skin["r_m"].as_array().expect("r").len(), cols);
+    let frame = ph.frame();
+    let (mut s_lo, mut s_hi, mut n_lo, mut n_hi, mut r_lo, mut r_hi) =
+        (f64::MAX, f64::MIN, f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for p in pts {
+        let p = point(p);
+        let d = ph.surface().query(&p).signed_distance_m;
+        assert!(d.abs() < 1e-9, "a mesh point {d} m off the skin: {p:?}");
+        let l = frame.to_local(&p);
+        (s_lo, s_hi) = (s_lo.min(l.y), s_hi.max(l.y));
+        (n_lo, n_hi) = (n_lo.min(l.z), n_hi.max(l.z));
+        (r_lo, r_hi) = (r_lo.min(l.x), r_hi.max(l.x));
+    }
+    assert!(
+        s_lo <= 0.0 && s_hi >= 0.4,
+        "the mesh covers L5..T1: {s_lo}..{s_hi}"
+    );
+    assert!(
+        r_lo < -0.1 && r_hi > 0.1,
+        "and the back's width: {r_lo}..{r_hi}"
+    );
+    assert!(
+        n_hi - n_lo > 0.005,
+        "a curved back, not a plane: {n_lo}..{n_hi}"
+    );
+    let l5 = ph.probe_pose(&control::phantom::ProbePlacement::default());
+    let t1 = ph.probe_pose(&control::phantom::ProbePlacement {
+        s_m: 0.4,
+        ..Default::default()
+    });
+    assert!((point(&r.body["l5"]) - l5.translation.vector).norm() < 1e-9);
+    assert!((point(&r.body["t1"]) - t1.translation.vector).norm() < 1e-9);
+    assert_eq!(r.body["axis"][0], r.body["l5"]);
+    assert_eq!(r.body["axis"][1], r.body["t1"]);
+    assert!((point(&r.body["frame"]["origin"]) - frame.origin).norm() < 1e-12);
+
+    // A plan: the skin over the straight axis at the start and the end, for an API key.
+    let pid = new_patient(&s, &a, "P-3D", 170.0, 60.0).await;
+    let mut ids = Vec::new();
+    for body in [
+        json!({"patient_id": pid, "start_mm": 50.0, "length_mm": 200.0}),
+        json!({"patient_id": pid}),
+        json!({"patient_id": pid, "start_mm": 390.0, "length_mm": 50.0}),
+    ] {
+        let r = call(
+            &s,
+            Method::POST,
+            "/api/v1/scans",
+            Auth::Cookie(&a),
+            Some(body),
+        )
+        .await;
+        assert_eq!(r.status, StatusCode::CREATED, "{}", r.text);
+        ids.push(r.body["id"].as_i64().expect("id"));
+    }
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans/{}/plan", ids[0]),
+        Auth::Bearer(&key),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    assert_eq!(r.body["scan_id"], ids[0]);
+    assert_eq!(r.body["start_mm"], 50.0);
+    assert_eq!(r.body["end_mm"], 250.0);
+    assert!((point(&r.body["start"]) - skin_on_axis(&ph, 0.05, 0.0)).norm() < 1e-9);
+    assert!((point(&r.body["end"]) - skin_on_axis(&ph, 0.25, 0.0)).norm() < 1e-9);
+    let w = r.body["band_half_width_m"].as_f64().expect("band");
+    assert!(w > 0.0 && w < 0.1, "{w}");
+    let plan_pts = r.body["points"].as_array().expect("points");
+    assert!(plan_pts.len() >= 3);
+    let mut last_s = f64::MIN;
+    for p in plan_pts {
+        let sm = p["s_m"].as_f64().expect("s");
+        assert!(
+            sm > last_s && (0.05 - 1e-12..=0.25 + 1e-12).contains(&sm),
+            "{sm}"
+        );
+        last_s = sm;
+        for (k, lateral) in [("centre", 0.0), ("left", -w), ("right", w)] {
+            let q = point(&p[k]);
+            assert!(
+                (q - skin_on_axis(&ph, sm, lateral)).norm() < 1e-9,
+                "{k} at {sm}"
+            );
+            assert!(ph.surface().query(&q).signed_distance_m.abs() < 1e-9);
+        }
+        let n = point(&p["normal"]);
+        assert!(
+            (n.norm() - 1.0).abs() < 1e-9 && n.dot(&frame.out) > 0.8,
+            "{n:?}"
+        );
+    }
+    // A scan to T1 from L5 starts and ends on the phantom's L5 and T1 skin points.
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans/{}/plan", ids[1]),
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    assert_eq!(r.body["length_mm"], 400.0);
+    assert!((point(&r.body["start"]) - l5.translation.vector).norm() < 1e-9);
+    assert!((point(&r.body["end"]) - t1.translation.vector).norm() < 1e-9);
+    // A range past T1 does not fit the phantom; an unknown scan is 404; no credentials 401.
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/scans/{}/plan", ids[2]),
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    assert!(r.text.contains("400 mm spine"), "{}", r.text);
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/scans/999/plan",
+        Auth::Bearer(&key),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::NOT_FOUND, "not_found");
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/scans/abc/plan",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::BAD_REQUEST, "bad_request");
+    for uri in ["/api/v1/robot/description", "/api/v1/robot/scene"] {
+        let r = call(&s, Method::GET, uri, Auth::None, None).await;
+        assert_error(&r, StatusCode::UNAUTHORIZED, "unauthorized");
+    }
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn the_scene_follows_the_configured_phantom_and_is_503_without_one(pool: SqlitePool) {
+    // Another phantom, another back: nothing of the console's old constants.
+    let (s, cfg) = scene_state(pool.clone(), "high-bmi-35.toml");
+    let ph = control::phantom::Phantom::from_file(&cfg.phantom).expect("phantom");
+    let a = admin(&s).await;
+    let r = call(
+        &s,
+        Method::GET,
+        "/api/v1/robot/scene",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    assert_eq!(r.body["phantom"]["name"], ph.name());
+    let l5 = ph.surface().skin_point(0.0, 0.0).0;
+    assert!((point(&r.body["l5"]) - l5).norm() < 1e-9);
+
+    let plain = state(pool);
+    let r = call(
+        &plain,
+        Method::GET,
+        "/api/v1/robot/scene",
+        Auth::Cookie(&a),
+        None,
+    )
+    .await;
+    assert_error(&r, StatusCode::SERVICE_UNAVAILABLE, "unavailable");
 }

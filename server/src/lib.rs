@@ -17,6 +17,7 @@ pub mod openapi;
 pub mod recording;
 pub mod results;
 pub mod robot;
+pub mod scene;
 
 use axum::routing::get;
 use axum::Router;
@@ -42,6 +43,9 @@ pub struct AppState {
     pub results: results::Results,
     /// How impedance profiles are learned (the `[learning]` table of the configuration file).
     pub learn: Arc<control::lfd::LearnConfig>,
+    /// The robot description and the phantom the console's 3D view draws (`serve` loads them at
+    /// start; `None`: those routes answer 503).
+    pub scene: Option<Arc<scene::Scene>>,
 }
 
 impl AppState {
@@ -56,6 +60,7 @@ impl AppState {
             scan_control: Arc::new(tokio::sync::Mutex::new(())),
             results: results::Results::disabled(),
             learn: Arc::new(control::lfd::LearnConfig::default()),
+            scene: None,
         }
     }
 

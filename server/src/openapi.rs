@@ -1,11 +1,11 @@
 //! The OpenAPI 3.1 description, generated from the handlers' annotations.
-use crate::api::{admin, demonstrations, patients, profiles, results, scans, session};
+use crate::api::{admin, demonstrations, patients, profiles, results, scans, scene, session};
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "spinesweep", description = "Robotic ultrasound scanning of the spine: patients, force setpoints, scans, live streams, demonstrations and impedance profiles."),
+    info(title = "spinesweep", description = "Robotic ultrasound scanning of the spine: patients, force setpoints, scans and their plans, the robot and the back it faces, live streams, demonstrations and impedance profiles."),
     paths(
         crate::healthz,
         session::setup_status, session::setup, session::login, session::logout, session::me,
@@ -14,7 +14,8 @@ use utoipa::{Modify, OpenApi};
         patients::create, patients::list, patients::fetch, patients::update, patients::force_preview,
         patients::policy,
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
-        scans::telemetry_csv, scans::frames, scans::frame_png,
+        scans::telemetry_csv, scans::frames, scans::frame_png, scene::plan,
+        scene::description, scene::scene,
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
         results::coronal_dcm,
         demonstrations::record, demonstrations::stop, demonstrations::list, demonstrations::fetch,

@@ -6,6 +6,7 @@ pub mod profiles;
 pub mod recordings;
 pub mod results;
 pub mod scans;
+pub mod scene;
 pub mod session;
 
 use crate::error::{ApiError, Fields};
@@ -20,6 +21,7 @@ pub fn router() -> Router<AppState> {
         .merge(admin::router())
         .merge(patients::router())
         .merge(scans::router())
+        .merge(scene::router())
         .merge(results::router())
         .merge(recordings::router())
         .merge(demonstrations::router())

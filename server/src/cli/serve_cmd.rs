@@ -70,8 +70,13 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
             "demonstration was being recorded when the server stopped: marked interrupted"
         );
     }
+    // The URDF and the phantom the control thread loads, for the console's 3D view.
+    let scene = spinesweep_server::scene::Scene::load(&cfg)
+        .map_err(anyhow::Error::msg)
+        .context("loading the robot description and the phantom")?;
     let robot = super::serve_robot::start(&cfg, &config_path).map_err(anyhow::Error::msg)?;
     let mut state = AppState::new(pool.clone(), cfg.clone(), robot);
+    state.scene = Some(std::sync::Arc::new(scene));
     let config_text = std::fs::read_to_string(&config_path)
         .with_context(|| format!("reading {}", config_path.display()))?;
     state.learn = std::sync::Arc::new(
