@@ -68,6 +68,8 @@ export const api = {
   startScan: (id) => request('POST', `/scans/${id}/start`),
   abortScan: (id, reason) => request('POST', `/scans/${id}/abort`, reason ? { reason } : {}),
   transitions: (id) => request('GET', `/scans/${id}/transitions`),
+  scanPlan: (id) => request('GET', `/scans/${id}/plan`),
+  robotScene: () => request('GET', '/robot/scene'),
   frames: (id, params) => request('GET', `/scans/${id}/frames` + q(params)),
   results: (id) => request('GET', `/scans/${id}/results`),
   audit: (params) => request('GET', '/audit' + q(params)),
@@ -90,6 +92,7 @@ export const urls = {
   demonstrationCsv: (id) => `/api/v1/demonstrations/${id}/samples.csv`,
   scanLive: (id) => wsUrl(`/api/v1/scans/${id}/live`),
   robotLive: () => wsUrl('/api/v1/robot/live'),
+  robotDescription: '/api/v1/robot/description',
 };
 
 function wsUrl(path) {

@@ -1,16 +1,16 @@
-// The 3D view of the scan: the xArm 6 built from the project's URDF with the vendor's visual
-// meshes, moved by live joint angles; the back (or board) in front of it, the planned range on the
-// skin and the probe path as it grows. Base frame, z up, metres.
+// The 3D view of the scan: the xArm 6 built from the URDF the server's control thread uses
+// (GET /api/v1/robot/description) with the vendor's visual meshes, moved by live joint angles; the
+// configured phantom's back in front of it (GET /api/v1/robot/scene: a skin height field, L5, T1
+// and the straight axis between them), the scan's planned range on the skin
+// (GET /api/v1/scans/{id}/plan) and the probe path as it grows. Base frame, z up, metres.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/OrbitControls.js';
 import { STLLoader } from 'three/addons/STLLoader.js';
 import { parseUrdf } from './urdf.js';
 
 const MAX_PATH = 50000;
-
-/** The back as the shipped phantoms place it (README, config/phantoms/*.toml): skin over the spine
- *  in the plane x = 0.55 m facing −x, L5 at z = 0.05 m, T1 at z = 0.45 m. */
-export const BACK = { skinX: 0.55, l5Z: 0.05, t1Z: 0.45, halfWidth: 0.17 };
+/** The back's skin colour (drawn translucent). */
+const SKIN = 0xe7c2a5;
 
 export class RobotView {
   constructor(container) {
@@ -46,7 +46,6 @@ export class RobotView {
     scene.add(new THREE.AxesHelper(0.12));
 
     this.joints = new Map(); // name → { joint, motion: Object3D }
-    this.addBack();
     this.addPath();
 
     this.resizeObserver = new ResizeObserver(() => this.resize());
@@ -56,9 +55,9 @@ export class RobotView {
     this.pending = false;
   }
 
-  async load(urdfUrl = '/robot/xarm6.urdf', visualsUrl = '/robot/visuals.json') {
+  async load(urdfUrl = '/api/v1/robot/description', visualsUrl = '/robot/visuals.json') {
     const [urdfText, visuals] = await Promise.all([
-      fetch(urdfUrl).then((r) => { if (!r.ok) throw new Error(`${urdfUrl}: HTTP ${r.status}`); return r.text(); }),
+      fetch(urdfUrl, { credentials: 'same-origin' }).then((r) => { if (!r.ok) throw new Error(`${urdfUrl}: HTTP ${r.status}`); return r.text(); }),
       fetch(visualsUrl).then((r) => { if (!r.ok) throw new Error(`${visualsUrl}: HTTP ${r.status}`); return r.json(); }),
     ]);
     this.urdf = parseUrdf(urdfText);
@@ -138,37 +137,108 @@ export class RobotView {
     this.requestRender();
   }
 
-  addBack() {
-    const { skinX, halfWidth } = BACK;
-    const torso = new THREE.Mesh(
-      new THREE.BoxGeometry(0.22, 2 * halfWidth, 0.56),
-      new THREE.MeshStandardMaterial({ color: 0xe7c2a5, roughness: 0.9, transparent: true, opacity: 0.5, depthWrite: false }));
-    torso.position.set(skinX + 0.11, 0, 0.25);
-    this.scene.add(torso);
-    this.backMesh = torso;
-    // The spine's straight line on the skin, L5 → T1 (the phantom's real curve is not published).
-    const spine = new THREE.Line(
-      new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(skinX - 0.001, 0, BACK.l5Z), new THREE.Vector3(skinX - 0.001, 0, BACK.t1Z)]),
+  /** The back the probe faces, from GET /api/v1/robot/scene: the skin's height field as a
+   *  translucent mesh, L5 and T1 marked, the straight L5–T1 axis dashed just above the skin. */
+  setScene(scene) {
+    const { rows, cols, points } = scene.skin;
+    if (!(rows >= 2 && cols >= 2) || points.length !== rows * cols) throw new Error(`the scene's skin mesh is ${rows} × ${cols} with ${points.length} points`);
+    this.clearGroup('backGroup');
+    const group = (this.backGroup = new THREE.Group());
+    const pos = new Float32Array(points.length * 3);
+    points.forEach((p, i) => pos.set(p, 3 * i));
+    const index = [];
+    for (let i = 0; i + 1 < rows; i++) {
+      for (let j = 0; j + 1 < cols; j++) {
+        const a = i * cols + j, b = a + 1, c = a + cols, d = c + 1;
+        index.push(a, c, b, b, c, d);
+      }
+    }
+    const geom = new THREE.BufferGeometry();
+    geom.setAttribute('position', new THREE.BufferAttribute(pos, 3));
+    geom.setIndex(index);
+    geom.computeVertexNormals();
+    this.backMesh = new THREE.Mesh(geom, new THREE.MeshStandardMaterial({
+      color: SKIN, roughness: 0.9, transparent: true, opacity: 0.6, side: THREE.DoubleSide, depthWrite: false }));
+    group.add(this.backMesh);
+    // Drawn a little outside the skin (along the back's outward normal) so that it shows.
+    const out = new THREE.Vector3(...scene.frame.out).normalize();
+    const lift = (p, d) => new THREE.Vector3(...p).addScaledVector(out, d);
+    const axis = new THREE.Line(
+      new THREE.BufferGeometry().setFromPoints([lift(scene.axis[0], 0.004), lift(scene.axis[1], 0.004)]),
       new THREE.LineDashedMaterial({ color: 0x7a5230, dashSize: 0.01, gapSize: 0.008 }));
-    spine.computeLineDistances();
-    this.scene.add(spine);
-    // The planned range: a band on the skin, set by setPlan().
-    this.plan = new THREE.Mesh(new THREE.PlaneGeometry(1, 1),
-      new THREE.MeshBasicMaterial({ color: 0x1f66c1, transparent: true, opacity: 0.28, side: THREE.DoubleSide, depthWrite: false }));
-    this.plan.rotation.y = Math.PI / 2;
-    this.plan.visible = false;
-    this.scene.add(this.plan);
+    axis.computeLineDistances();
+    group.add(axis);
+    for (const p of [scene.l5, scene.t1]) {
+      const m = new THREE.Mesh(new THREE.SphereGeometry(0.005, 12, 8), new THREE.MeshBasicMaterial({ color: 0x7a5230 }));
+      m.position.copy(lift(p, 0.002));
+      group.add(m);
+    }
+    this.scene.add(group);
+    this.sceneData = scene;
+    // Look between the arm's base and the middle of the back.
+    const mid = lift(scene.l5, 0).add(lift(scene.t1, 0)).multiplyScalar(0.5);
+    this.controls.target.set(0.55 * mid.x, 0.5 * mid.y, mid.z);
+    this.controls.update();
+    const ds = this.container.dataset;
+    ds.phantom = scene.phantom.name;
+    ds.scenePoints = String(points.length);
+    ds.backVertices = String(geom.attributes.position.count);
+    ds.backTriangles = String(index.length / 3);
+    this.requestRender();
   }
 
-  /** The planned sweep along the spine from L5: start and length in metres (length null: to T1). */
-  setPlan(startM, lengthM) {
-    const z0 = BACK.l5Z + startM;
-    const z1 = lengthM ? Math.min(BACK.t1Z, z0 + lengthM) : BACK.t1Z;
-    if (!(z1 > z0)) { this.plan.visible = false; return; }
-    this.plan.scale.set(z1 - z0, 0.06, 1);
-    this.plan.position.set(BACK.skinX - 0.002, 0, (z0 + z1) / 2);
-    this.plan.visible = true;
+  /** The scan's planned range, from GET /api/v1/scans/{id}/plan: a band on the skin between the
+   *  plan's left and right edges from its start to its end. */
+  setPlan(plan) {
+    this.clearGroup('planGroup');
+    const pts = plan.points || [];
+    if (pts.length < 2) return;
+    const pos = new Float32Array(pts.length * 2 * 3);
+    const lifted = (p, n) => [p[0] + 0.0015 * n[0], p[1] + 0.0015 * n[1], p[2] + 0.0015 * n[2]];
+    pts.forEach((p, i) => {
+      pos.set(lifted(p.left, p.normal), 6 * i);
+      pos.set(lifted(p.right, p.normal), 6 * i + 3);
+    });
+    const index = [];
+    for (let i = 0; i + 1 < pts.length; i++) {
+      const a = 2 * i, b = a + 1, c = a + 2, d = a + 3;
+      index.push(a, c, b, b, c, d);
+    }
+    const geom = new THREE.BufferGeometry();
+    geom.setAttribute('position', new THREE.BufferAttribute(pos, 3));
+    geom.setIndex(index);
+    const group = (this.planGroup = new THREE.Group());
+    this.plan = new THREE.Mesh(geom, new THREE.MeshBasicMaterial({
+      color: 0x1f66c1, transparent: true, opacity: 0.4, side: THREE.DoubleSide, depthWrite: false,
+      polygonOffset: true, polygonOffsetFactor: -2, polygonOffsetUnits: -2 }));
+    this.plan.renderOrder = 2;
+    group.add(this.plan);
+    // The centre line over the straight axis, start to end.
+    const centre = new THREE.Line(
+      new THREE.BufferGeometry().setFromPoints(pts.map((p) => new THREE.Vector3(...lifted(p.centre, p.normal)))),
+      new THREE.LineBasicMaterial({ color: 0x1f66c1 }));
+    group.add(centre);
+    this.scene.add(group);
+    const ds = this.container.dataset;
+    ds.planStart = plan.start.map((x) => x.toFixed(5)).join(',');
+    ds.planEnd = plan.end.map((x) => x.toFixed(5)).join(',');
+    ds.planPoints = String(pts.length);
     this.requestRender();
+  }
+
+  clearGroup(key) {
+    const g = this[key];
+    if (!g) return;
+    this.scene.remove(g);
+    g.traverse((o) => { o.geometry?.dispose(); o.material?.dispose(); });
+    this[key] = null;
+  }
+
+  /** Where a base-frame point is drawn on the canvas, CSS pixels from its top left (a test hook). */
+  screenOf(p) {
+    const v = new THREE.Vector3(...p).project(this.camera);
+    const w = this.container.clientWidth || 1, h = this.container.clientHeight || 1;
+    return [(v.x + 1) / 2 * w, (1 - v.y) / 2 * h];
   }
 
   addPath() {
@@ -233,6 +303,11 @@ export class RobotView {
       this.renderer.render(this.scene, this.camera);
       this.frames = (this.frames || 0) + 1;
       this.canvas.dataset.frames = String(this.frames);
+      // Where L5 and T1 are drawn (CSS pixels), for tests and tools.
+      if (this.sceneData) {
+        this.canvas.dataset.l5Px = this.screenOf(this.sceneData.l5).map((x) => x.toFixed(1)).join(',');
+        this.canvas.dataset.t1Px = this.screenOf(this.sceneData.t1).map((x) => x.toFixed(1)).join(',');
+      }
     });
   }
 

@@ -157,6 +157,71 @@ async function main() {
     await page.waitForURL(/#\/scans\/\d+$/);
     const scanId = Number(page.url().match(/#\/scans\/(\d+)$/)[1]);
     await page.locator('#robot-view canvas[data-ready="1"]').waitFor({ timeout: 60000 });
+    // The 3D view draws what the server configures: the URDF it serves, the phantom's back as a mesh
+    // of its height field, the scan's plan (compared with the API's own answers), in skin and band
+    // colours on the canvas.
+    const served = await page.evaluate(async (id) => {
+      const get = async (p) => { const r = await fetch('/api/v1' + p); if (!r.ok) throw new Error(`${p}: ${r.status}`); return r; };
+      const sc = await (await get('/robot/scene')).json();
+      const pl = await (await get(`/scans/${id}/plan`)).json();
+      const f5 = (v) => v.map((x) => x.toFixed(5)).join(',');
+      const res = performance.getEntriesByType('resource').map((e) => new URL(e.name).pathname);
+      return {
+        phantom: sc.phantom.name, points: sc.skin.points.length, triangles: 2 * (sc.skin.rows - 1) * (sc.skin.cols - 1),
+        planStart: f5(pl.start), planEnd: f5(pl.end), planPoints: pl.points.length,
+        urdfFromApi: res.includes('/api/v1/robot/description'), urdfStatic: res.includes('/robot/xarm6.urdf'),
+      };
+    }, scanId);
+    const drawn = await page.evaluate(() => {
+      const v = document.querySelector('#robot-view'), c = v.querySelector('canvas');
+      return { ...v.dataset, l5Px: c.dataset.l5Px, t1Px: c.dataset.t1Px, caption: document.querySelector('#view-caption').textContent };
+    });
+    log('3D scene:', JSON.stringify({ served, drawn }));
+    if (served.phantom !== 'straight' || drawn.phantom !== served.phantom) fail(`the 3D view's phantom is ${drawn.phantom}, the server's ${served.phantom}`);
+    if (Number(drawn.scenePoints) !== served.points || Number(drawn.backVertices) !== served.points || Number(drawn.backTriangles) !== served.triangles) {
+      fail(`the back mesh is not the server's height field: ${JSON.stringify({ served, drawn })}`);
+    }
+    if (drawn.planStart !== served.planStart || drawn.planEnd !== served.planEnd || Number(drawn.planPoints) !== served.planPoints) {
+      fail(`the planned range is not the server's plan: ${JSON.stringify({ served, drawn })}`);
+    }
+    if (!served.urdfFromApi || served.urdfStatic) fail(`the arm was not built from /api/v1/robot/description: ${JSON.stringify(served)}`);
+    if (!/phantom straight/.test(drawn.caption) || !/Planned range 0–400 mm/.test(drawn.caption)) fail(`the view's caption: ${drawn.caption}`);
+    await page.waitForTimeout(500);
+    const ink = await page.evaluate(() => {
+      const c = document.querySelector('#robot-view canvas');
+      const W = c.clientWidth, H = c.clientHeight;
+      const t = document.createElement('canvas');
+      t.width = W; t.height = H;
+      const g = t.getContext('2d');
+      g.drawImage(c, 0, 0, W, H);
+      const d = g.getImageData(0, 0, W, H).data;
+      const at = (s) => s.split(',').map(Number);
+      const [l5, t1] = [at(c.dataset.l5Px), at(c.dataset.t1Px)];
+      let skin = 0, band = 0, bandNearAxis = 0, skinNearAxis = 0;
+      const near = (x, y) => {
+        // Within 40 px of the segment L5–T1 as drawn.
+        const dx = t1[0] - l5[0], dy = t1[1] - l5[1];
+        const u = Math.max(0, Math.min(1, ((x - l5[0]) * dx + (y - l5[1]) * dy) / (dx * dx + dy * dy || 1)));
+        return Math.hypot(x - l5[0] - u * dx, y - l5[1] - u * dy) < 40;
+      };
+      for (let y = 0; y < H; y++) {
+        for (let x = 0; x < W; x++) {
+          const i = 4 * (y * W + x), r = d[i], gg = d[i + 1], b = d[i + 2];
+          const isSkin = r > 150 && r - gg > 8 && gg - b > 4 && r - b > 18;
+          const isBand = b - r > 40 && b > 120;
+          if (isSkin) { skin++; if (near(x, y)) skinNearAxis++; }
+          if (isBand) { band++; if (near(x, y)) bandNearAxis++; }
+        }
+      }
+      const inside = (p) => p[0] >= 0 && p[0] <= W && p[1] >= 0 && p[1] <= H;
+      return { W, H, skin: skin / (W * H), band: band / (W * H), skinNearAxis, bandNearAxis, l5In: inside(l5), t1In: inside(t1) };
+    });
+    log('3D ink:', JSON.stringify(ink));
+    if (!ink.l5In || !ink.t1In) fail(`L5 or T1 is drawn outside the 3D view: ${JSON.stringify({ ink, drawn })}`);
+    if (ink.skin < 0.03 || ink.skinNearAxis < 200) fail(`the back's skin is hardly drawn: ${JSON.stringify(ink)}`);
+    if (ink.band < 0.003 || ink.bandNearAxis < 100) fail(`the planned band is hardly drawn along the spine: ${JSON.stringify(ink)}`);
+    await page.locator('#robot-view').screenshot({ path: join(out, '04a-scene-back-and-plan.png') });
+    log('screenshot', '04a-scene-back-and-plan');
     const start = page.locator('#start');
     if (!(await start.isDisabled())) fail('Start is enabled before the checklist');
     // The checklist and Start by keyboard: Space ticks, Tab moves on, the focus is visible.

@@ -69,8 +69,9 @@ export async function render(view, { id }, ctx) {
     checklist);
 
   // --- 3D, plots, ultrasound ------------------------------------------------------------------
-  const robotBox = el('div#robot-view', el('div.overlay', 'Drag to orbit, wheel to zoom (or focus and use the arrow keys). Blue band: planned range; red: probe path; dashed: the spine\u2019s straight line L5–T1.'));
-  const viewPanel = el('section.scan-view.panel', el('h2', 'Arm and back'), robotBox);
+  const robotBox = el('div#robot-view', el('div.overlay', 'Drag to orbit, wheel to zoom (or focus and use the arrow keys). Skin: the configured back; blue band: planned range; red: probe path; dashed: the spine\u2019s straight line L5–T1.'));
+  const viewCaption = el('div.small.muted#view-caption', 'Loading the robot description and the back…');
+  const viewPanel = el('section.scan-view.panel', el('h2', 'Arm and back'), robotBox, viewCaption);
   const forceCanvas = el('canvas.plot#force-plot', { role: 'img', 'aria-label': 'Force against setpoint over the last 30 s' });
   const latCanvas = el('canvas.plot#lateral-plot', { role: 'img', 'aria-label': 'Lateral offset of the spinous process over the last 30 s' });
   const plots = el('section.scan-plots.panel.stack',
@@ -95,11 +96,23 @@ export async function render(view, { id }, ctx) {
   let robot = null;
   const robotReady = import('../robot3d.js').then(async ({ RobotView }) => {
     robot = new RobotView(robotBox);
-    robot.setPlan(scan.start_mm / 1000, scan.length_mm ? scan.length_mm / 1000 : null);
-    await robot.load();
+    // The back and the plan come from the server's configuration (the phantom the control thread
+    // scans); a plan that does not fit it is said, the rest still drawn.
+    const [sceneData, plan] = await Promise.all([api.robotScene(), api.scanPlan(id).catch((e) => e)]);
+    robot.setScene(sceneData);
+    let caption = `Back: phantom ${sceneData.phantom.name} (BMI ${fmt.n(sceneData.phantom.bmi)}, spine ${fmt.n(sceneData.phantom.spine_length_m * 1000, 0)} mm L5–T1).`;
+    if (plan instanceof Error) {
+      caption += ` Planned range not shown: ${plan.message}.`;
+    } else {
+      robot.setPlan(plan);
+      caption += ` Planned range ${fmt.n(plan.start_mm, 0)}–${fmt.n(plan.end_mm, 0)} mm above L5, ±${fmt.n(plan.band_half_width_m * 1000, 0)} mm.`;
+    }
+    viewCaption.textContent = caption;
+    await robot.load(urls.robotDescription);
     robot.canvas.dataset.ready = '1';
     if (lastQ) robot.setJoints(lastQ);
   }).catch((e) => {
+    viewCaption.textContent = '';
     robotBox.append(errorBanner('The 3D view could not be built', e));
   });
 
@@ -322,7 +335,6 @@ export async function render(view, { id }, ctx) {
   setState(scan);
   if (scan.state !== 'created' && scan.state !== 'running') await refreshReason().then(showEnd);
   connect();
-  robotReady.then(() => { if (robot) robot.setPlan(scan.start_mm / 1000, scan.length_mm ? scan.length_mm / 1000 : null); });
 
   return () => {
     disposed = true;
