@@ -1,1 +1,0 @@
-../../config/robots/xarm6.urdf
