@@ -429,6 +429,9 @@ impl Reference {
     }
 }
 
+/// The shortest time the pressing force's rate is taken over, s (the FT300 streams at 100 Hz).
+const MIN_RATE_DT_S: f64 = 0.01;
+
 /// A fault that sent the controller to its safe state.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -1022,9 +1025,12 @@ impl Controller {
         // The pressing force's rate, from distinct samples (the yield reflex's estimate of how
         // fast the surface comes at the probe).
         if ft.seq != self.rate_seq {
+            // Over at least the FT300's 10 ms period: through a driver, samples can arrive in
+            // bursts with timestamps close together, and a difference over a millisecond would
+            // read as a surface coming at metres per second.
             let dt_s = ft.t - self.rate_t;
-            self.force_rate = if self.rate_seq != u64::MAX && dt_s > 1e-4 && dt_s < 0.05 {
-                (f_meas - self.rate_f) / dt_s
+            self.force_rate = if self.rate_seq != u64::MAX && dt_s > 0.0 && dt_s < 0.05 {
+                (f_meas - self.rate_f) / dt_s.max(MIN_RATE_DT_S)
             } else {
                 0.0
             };
