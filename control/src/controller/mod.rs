@@ -471,6 +471,9 @@ pub enum Fault {
         position_m: f64,
         bound_m: f64,
     },
+    /// In contact, the probe left the back region of the scan: `lateral_m` across the straight
+    /// L5–T1 axis and `s_m` along it (the phantom's frame).
+    OffBack { lateral_m: f64, s_m: f64 },
 }
 
 impl std::fmt::Display for Fault {
@@ -521,6 +524,12 @@ impl std::fmt::Display for Fault {
                 position_m * 1e3,
                 ["x", "y", "z"][(*axis as usize).min(2)],
                 bound_m * 1e3
+            ),
+            Fault::OffBack { lateral_m, s_m } => write!(
+                f,
+                "the probe left the back region: {:.1} mm across the spine's axis at {:.1} mm along it",
+                lateral_m * 1e3,
+                s_m * 1e3
             ),
         }
     }

@@ -254,6 +254,7 @@ pub const FAULT_ARM_STALE: u16 = 0xF6;
 pub const FAULT_HEARTBEAT: u16 = 0xF7;
 pub const FAULT_OVERRUNS: u16 = 0xF8;
 pub const FAULT_LIMITS: u16 = 0xF9;
+pub const FAULT_OFF_BACK: u16 = 0xFA;
 
 /// The telemetry code of a fault.
 pub fn fault_code(f: &Fault) -> u16 {
@@ -262,6 +263,7 @@ pub fn fault_code(f: &Fault) -> u16 {
         Fault::QpFailed { .. } | Fault::QpNonFiniteData => FAULT_QP,
         Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
         Fault::JointLimit { .. } | Fault::Workspace { .. } => FAULT_LIMITS,
+        Fault::OffBack { .. } => FAULT_OFF_BACK,
         Fault::External { code } => *code,
         Fault::SensorSilent { .. } => FAULT_SENSOR_SILENT,
         Fault::SensorSaturated { .. } => FAULT_SENSOR_SATURATED,
@@ -961,6 +963,25 @@ struct Cycled<'a> {
     in_safe: bool,
 }
 
+/// How far across the straight L5–T1 axis the probe may be while in contact, m: the planned
+/// reconstruction band (±45 mm, room for the largest shipped curve) and 15 mm more.
+const BACK_REGION_LATERAL_M: f64 = 0.060;
+
+/// ... and how far before the scan's start or past its end along the axis, m.
+const BACK_REGION_ALONG_M: f64 = 0.030;
+
+/// The fault of a probe in contact at `local` (the phantom's frame: x across the axis, y along it)
+/// outside the back region of a scan from `s0` to `s1` along the axis, if it is outside.
+fn off_back(local: &Vector3<f64>, s0: f64, s1: f64) -> Option<Fault> {
+    let inside = local.x.abs() <= BACK_REGION_LATERAL_M
+        && local.y >= s0 - BACK_REGION_ALONG_M
+        && local.y <= s1 + BACK_REGION_ALONG_M;
+    (!inside || !local.x.is_finite() || !local.y.is_finite()).then_some(Fault::OffBack {
+        lateral_m: local.x,
+        s_m: local.y,
+    })
+}
+
 /// An injected fault as the loop carries it out.
 struct InjectState {
     inj: Injection,
@@ -1077,6 +1098,9 @@ struct ScanTask {
     beat_t: f64,
     /// The FT300 stream decoder the sensor's samples pass through when CRC errors are injected.
     ft_stream: Option<Box<ft300_proto::StreamParser>>,
+    /// The scan's range along the spine's axis, m, and the fault of a probe off the back region.
+    s_range: (f64, f64),
+    off_back: Option<Fault>,
 }
 
 impl ScanTask {
@@ -1186,6 +1210,8 @@ impl ScanTask {
                     .any(|i| i.kind == InjectKind::HeartbeatLoss),
             injections: req.injections.into_iter().map(InjectState::new).collect(),
             sweep_t0: None,
+            s_range: (req.start_s_m, req.start_s_m + length_m),
+            off_back: None,
             peak_force_n: 0.0,
             heartbeat_timeout_s: cfg.heartbeat_timeout_s,
             beats_seen: 0,
@@ -1392,6 +1418,10 @@ impl ScanTask {
             self.progress = ((self.local_s(&here) - s0) / self.length_m).clamp(0.0, 1.0);
         }
         let in_contact = matches!(next, Phase::Settle { .. } | Phase::Sweep { .. });
+        if in_contact && self.off_back.is_none() && !controller.in_safe_state() {
+            let local = self.phantom.frame().to_local(&here);
+            self.off_back = off_back(&local, self.s_range.0, self.s_range.1);
+        }
         if in_contact {
             self.guidance
                 .step(controller.period_s(), &here, &self.last_moment, sweeping);
@@ -1990,6 +2020,19 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
             (None, Some(demo)) if demo.controlled() => demo.transit_reference(t, &pose),
             _ => Reference::hold(&self.hold),
         };
+        // Requirement: the probe never leaves the scan's back region while it touches the back.
+        let off = self.task.as_mut().and_then(|task| {
+            task.off_back.filter(|_| {
+                !task
+                    .faults
+                    .iter()
+                    .any(|f| matches!(f, Fault::OffBack { .. }))
+            })
+        });
+        if let Some(f) = off {
+            let f = self.controller.enter_safe_state(t, f);
+            self.record_fault(f);
+        }
         if let Some(demo) = self.demo.as_mut().filter(|d| !d.controlled()) {
             // Manual mode: the arm is moved by hand, the controller commands nothing.
             demo.manual_update(t, &self.io);
@@ -2202,5 +2245,35 @@ impl ServiceCycle {
         };
         self.ring.push(&sample);
         self.seq += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_back_region_is_the_band_over_the_axis_and_the_range_with_margins() {
+        let (s0, s1) = (0.10, 0.20);
+        for inside in [
+            Vector3::new(0.0, 0.15, 0.0),
+            Vector3::new(0.059, 0.10, 0.0),
+            Vector3::new(-0.059, 0.20, 0.0),
+            Vector3::new(0.03, 0.071, 0.0),
+            Vector3::new(0.03, 0.229, 0.0),
+        ] {
+            assert_eq!(off_back(&inside, s0, s1), None, "{inside:?}");
+        }
+        for outside in [
+            Vector3::new(0.061, 0.15, 0.0),
+            Vector3::new(-0.07, 0.15, 0.0),
+            Vector3::new(0.0, 0.069, 0.0),
+            Vector3::new(0.0, 0.231, 0.0),
+            Vector3::new(f64::NAN, 0.15, 0.0),
+        ] {
+            let f = off_back(&outside, s0, s1).expect("outside");
+            assert!(matches!(f, Fault::OffBack { .. }), "{outside:?}");
+            assert_eq!(fault_code(&f), FAULT_OFF_BACK);
+        }
     }
 }
