@@ -51,11 +51,13 @@ impl Default for Watchdog {
     /// saturates at ±32767 counts (327.67 N, 32.767 N·m); a reading within 2 % of that is taken as
     /// saturated, since the device's zeroing has been taken off it.
     fn default() -> Self {
+        use crate::hw::ft300_proto::{FORCE_N_PER_COUNT, SATURATED_COUNTS, TORQUE_N_M_PER_COUNT};
+        let full_scale = SATURATED_COUNTS as f64;
         Self {
             sensor_timeout_s: 0.030,
             arm_timeout_s: 0.030,
-            saturation_n: 321.0,
-            saturation_nm: 32.1,
+            saturation_n: 0.98 * full_scale * FORCE_N_PER_COUNT,
+            saturation_nm: 0.98 * full_scale * TORQUE_N_M_PER_COUNT,
         }
     }
 }
