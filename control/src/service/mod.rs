@@ -1022,7 +1022,7 @@ impl InjectState {
     /// Whether the fault is under way at `t` (an instant kind: only at its first tick).
     fn active(&self, t: f64) -> bool {
         self.began
-            .is_some_and(|b| t - b < self.inj.duration_s().max(1e-9) - 1e-9 || t == b)
+            .is_some_and(|b| t == b || t - b < self.inj.duration_s() - 1e-9)
     }
 
     fn report(&self) -> InjectionReport {
@@ -1098,7 +1098,8 @@ struct ScanTask {
     beat_t: f64,
     /// The FT300 stream decoder the sensor's samples pass through when CRC errors are injected.
     ft_stream: Option<Box<ft300_proto::StreamParser>>,
-    /// The scan's range along the spine's axis, m, and the fault of a probe off the back region.
+    /// The scan's range along the spine's axis, m, and the fault of a probe off the back region,
+    /// until the loop raises it.
     s_range: (f64, f64),
     off_back: Option<Fault>,
 }
@@ -1418,7 +1419,7 @@ impl ScanTask {
             self.progress = ((self.local_s(&here) - s0) / self.length_m).clamp(0.0, 1.0);
         }
         let in_contact = matches!(next, Phase::Settle { .. } | Phase::Sweep { .. });
-        if in_contact && self.off_back.is_none() && !controller.in_safe_state() {
+        if in_contact && !controller.in_safe_state() {
             let local = self.phantom.frame().to_local(&here);
             self.off_back = off_back(&local, self.s_range.0, self.s_range.1);
         }
@@ -2021,15 +2022,8 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
             _ => Reference::hold(&self.hold),
         };
         // Requirement: the probe never leaves the scan's back region while it touches the back.
-        let off = self.task.as_mut().and_then(|task| {
-            task.off_back.filter(|_| {
-                !task
-                    .faults
-                    .iter()
-                    .any(|f| matches!(f, Fault::OffBack { .. }))
-            })
-        });
-        if let Some(f) = off {
+        // Raised once: the reference checks again only out of the safe state.
+        if let Some(f) = self.task.as_mut().and_then(|task| task.off_back.take()) {
             let f = self.controller.enter_safe_state(t, f);
             self.record_fault(f);
         }
