@@ -260,28 +260,10 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
         "completed": out.completed,
         "end": out.end,
         "peak_force_n": out.peak_force_n,
-        "events": events_json(&out),
+        // One per injected fault: {kind, t_s, value, reaction_ms, peak_force_n, outcome, fault}.
+        "events": serde_json::to_value(&out.injections).unwrap_or_default(),
         "wall_s": s.wall_s,
     }))
-}
-
-/// `events`: one per injected fault, `{"kind", "t_s", "value", "reaction_ms", "outcome",
-/// "peak_force_n", "fault"}`.
-fn events_json(out: &ScanOutcome) -> serde_json::Value {
-    out.injections
-        .iter()
-        .map(|r| {
-            json!({
-                "kind": r.kind,
-                "t_s": r.t_s,
-                "value": r.value,
-                "reaction_ms": r.reaction_ms,
-                "outcome": r.outcome,
-                "peak_force_n": r.peak_force_n,
-                "fault": r.fault,
-            })
-        })
-        .collect()
 }
 
 fn write_outputs(dir: &Path, out: &ScanOutcome) -> anyhow::Result<()> {
