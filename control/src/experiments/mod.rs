@@ -160,8 +160,8 @@ impl HardwareIo {
         self.latched = false;
     }
 
-    /// Reads the arm and the sensor at `t`, remembering a fault; returns the arm's status.
-    pub fn read<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) -> CycleStatus {
+    /// Reads the arm and the sensor at `t`, remembering a fault and the statuses.
+    pub fn read<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) {
         let arm = hw.arm().read(t, &mut self.arm);
         if arm.is_fault() {
             self.fault = Some(arm);
@@ -173,7 +173,6 @@ impl HardwareIo {
         self.arm_status = arm;
         self.sensor_status = s;
         self.truth = hw.truth();
-        arm
     }
 
     /// Writes this period's command, remembering a fault.

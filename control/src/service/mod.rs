@@ -1961,7 +1961,8 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         self.pace();
         let ft_prev = self.io.ft;
         let arm_prev = self.io.arm;
-        let mut arm_ok = self.io.read(t, hw) == CycleStatus::Ok;
+        self.io.read(t, hw);
+        let mut arm_ok = self.io.arm_status == CycleStatus::Ok;
         let seen = Seen::of(self.io.truth.as_ref(), self.last_tick.as_ref());
         let in_safe = self.controller.in_safe_state();
         if let Some(task) = self.task.as_mut() {
