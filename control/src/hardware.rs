@@ -175,8 +175,12 @@ pub struct Truth {
 /// A change to the world only a simulator can make (fault-injection tests).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Disturbance {
-    /// The surface the probe touches moved by this much from its place, base frame, m.
-    SurfaceShift(nalgebra::Vector3<f64>),
+    /// The surface the probe touches moves by `shift` (base frame, m) from where it is, smoothly
+    /// over `duration_s` from now, the contact feeling its velocity (a patient's movement).
+    SurfaceMove {
+        shift: nalgebra::Vector3<f64>,
+        duration_s: f64,
+    },
 }
 
 /// A simulated person's hand on the arm's handle, for demonstrations in manual mode (a real arm is

@@ -926,3 +926,47 @@ fn flat_boards_take_any_pose() {
     )
     .is_none());
 }
+
+/// A surface moving toward a held probe (a patient's movement) is met at the probe's velocity
+/// relative to it: mid-way through a 2 mm move in 40 ms (0.075 m/s), the Hunt–Crossley damping of
+/// soft tissue (20 s/m) makes the force well above what the same shift gives at rest; once the
+/// surface stops, the force is the elastic one again.
+#[test]
+fn a_moving_surface_presses_with_its_velocity() {
+    use control::hardware::Disturbance;
+    let material = ContactMaterial::soft_tissue();
+    let pose = probe_pose(&xarm(), &Q0);
+    let toward_probe = -(pose.rotation * Vector3::z());
+    let force_after = |duration_s: f64, wait_ms: usize| {
+        let mut s = sim(
+            &SimConfig::default(),
+            Box::new(board_ahead(-1e-3, material)),
+            Actuation::Servo,
+        );
+        run(&mut s, 0.004, 50, |_, _| ArmCommand::Hold);
+        assert!(s.disturb(&Disturbance::SurfaceMove {
+            shift: toward_probe * if duration_s > 0.0 { 2e-3 } else { 1e-3 },
+            duration_s,
+        }));
+        run(&mut s, 0.001, wait_ms, |_, _| ArmCommand::Hold);
+        s.truth().expect("truth").contact_normal_force
+    };
+    // 1 mm (half of the move, the smooth step's midpoint) at rest, after settling.
+    let at_rest = force_after(0.0, 100);
+    let moving = force_after(0.04, 20);
+    let stopped = force_after(0.04, 200);
+    let k = material.stiffness_n_per_m;
+    eprintln!("at rest {at_rest:.2} N, moving {moving:.2} N, 2 mm stopped {stopped:.2} N");
+    assert!(
+        at_rest > 0.5 * k * 2e-3 && at_rest < 1.1 * k * 2e-3,
+        "{at_rest}"
+    );
+    assert!(
+        moving > 1.8 * at_rest,
+        "moving {moving} vs at rest {at_rest}"
+    );
+    assert!(
+        stopped > 0.8 * k * 3e-3 && stopped < 1.1 * k * 3e-3,
+        "{stopped}"
+    );
+}

@@ -1567,10 +1567,13 @@ impl ScanTask {
             let Some(began) = st.began else { continue };
             let active = st.active(t);
             match st.inj.kind {
-                InjectKind::SurfaceJump => {
-                    let x = ((t - began) / crate::inject::SURFACE_JUMP_S).clamp(0.0, 1.0);
-                    let shift = st.dir * (st.inj.value / 1000.0) * (x * x * (3.0 - 2.0 * x));
-                    st.supported = hw.disturb(&Disturbance::SurfaceShift(shift));
+                InjectKind::SurfaceJump if began == t => {
+                    // The simulator moves its surface along the whole jump itself, with the
+                    // surface's velocity in the contact.
+                    st.supported = hw.disturb(&Disturbance::SurfaceMove {
+                        shift: st.dir * (st.inj.value / 1000.0),
+                        duration_s: crate::inject::SURFACE_JUMP_S,
+                    });
                 }
                 InjectKind::FtSilent if active => io.ft = *ft_prev,
                 InjectKind::FtCrcBurst if active => crc_burst = true,

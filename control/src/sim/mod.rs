@@ -364,7 +364,9 @@ impl Hardware for Simulator {
 
     fn disturb(&mut self, d: &crate::hardware::Disturbance) -> bool {
         match *d {
-            crate::hardware::Disturbance::SurfaceShift(v) => self.plant.set_surface_shift(v),
+            crate::hardware::Disturbance::SurfaceMove { shift, duration_s } => {
+                self.plant.move_surface(shift, duration_s)
+            }
         }
         true
     }

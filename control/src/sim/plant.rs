@@ -117,6 +117,33 @@ impl Default for PlantConfig {
     }
 }
 
+/// A movement of the whole surface: from `from` by `by`, over `duration_s` from `t0` (plant time),
+/// along the smooth step `3x² − 2x³` (zero velocity at both ends).
+#[derive(Debug, Clone, Copy, Default)]
+struct SurfaceMotion {
+    from: Vector3<f64>,
+    by: Vector3<f64>,
+    t0: f64,
+    duration_s: f64,
+}
+
+impl SurfaceMotion {
+    /// Shift from the configured place and velocity at time `t`.
+    fn at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
+        if self.duration_s <= 0.0 {
+            return if t >= self.t0 {
+                (self.from + self.by, Vector3::zeros())
+            } else {
+                (self.from, Vector3::zeros())
+            };
+        }
+        let x = ((t - self.t0) / self.duration_s).clamp(0.0, 1.0);
+        let s = x * x * (3.0 - 2.0 * x);
+        let ds = 6.0 * x * (1.0 - x) / self.duration_s;
+        (self.from + self.by * s, self.by * ds)
+    }
+}
+
 /// Servo targets in flight (written, not yet active). More than enough for a 4 ms latency at any
 /// sane write rate; when full, the oldest pending target is dropped.
 const SERVO_QUEUE: usize = 16;
@@ -247,8 +274,8 @@ pub struct Plant {
     manual_compensation: f64,
     torque_command: Option<[f64; MAX_JOINTS]>,
     hand_wrench: Vector6<f64>,
-    /// How far the whole surface is moved, base frame, m (a patient's movement).
-    surface_shift: Vector3<f64>,
+    /// The whole surface's movement (a patient's), base frame.
+    surface_motion: SurfaceMotion,
     /// The hand holds the arm above the FT300 (its wrench does not pass through the sensor).
     hand_above_sensor: bool,
     probe_pose: Isometry3<f64>,
@@ -404,7 +431,7 @@ impl Plant {
             manual_compensation: pc.manual_friction_compensation,
             torque_command: None,
             hand_wrench: Vector6::zeros(),
-            surface_shift: Vector3::zeros(),
+            surface_motion: SurfaceMotion::default(),
             hand_above_sensor: false,
             probe_pose: Isometry3::identity(),
             faulted: false,
@@ -508,15 +535,25 @@ impl Plant {
         self.hand_wrench = wrench;
     }
 
-    /// Moves the whole surface by `shift` (base frame, m) from its configured place: a patient
-    /// moving under the probe. Real-time safe (a vector is stored; queries translate the point).
-    pub fn set_surface_shift(&mut self, shift: Vector3<f64>) {
-        self.surface_shift = shift;
+    /// Moves the whole surface from where it is now by `shift` (base frame, m) over `duration_s`
+    /// from the plant's present time, smoothly (`3x² − 2x³`; 0 s: at once): a patient moving under
+    /// the probe. The contact sees the surface's velocity too (its Hunt–Crossley damping and
+    /// friction act on the probe's velocity relative to the moving surface). Real-time safe.
+    pub fn move_surface(&mut self, shift: Vector3<f64>, duration_s: f64) {
+        let t = self.time_s();
+        let from = self.surface_motion.at(t).0;
+        self.surface_motion = SurfaceMotion {
+            from,
+            by: shift,
+            t0: t,
+            duration_s: duration_s.max(0.0),
+        };
     }
 
-    /// How far the surface is moved (see [`Plant::set_surface_shift`]).
-    pub fn surface_shift(&self) -> Vector3<f64> {
-        self.surface_shift
+    /// How far the surface is moved from its configured place now, and its velocity, m and m/s
+    /// (see [`Plant::move_surface`]).
+    pub fn surface_shift(&self) -> (Vector3<f64>, Vector3<f64>) {
+        self.surface_motion.at(self.time_s())
     }
 
     /// Where the hand holds: on the probe (the default; its wrench passes through the FT300 with the
@@ -571,10 +608,19 @@ impl Plant {
             .frame_jacobian(&self.data, self.probe, &mut self.jac);
         self.probe_pose = self.model.frame_pose(&self.data, self.probe);
         let twist = mul_jac(&self.jac, &self.qd);
-        // A moved surface is met as the probe moved the other way (same wrench, same torques
-        // about the probe origin).
+        self.evaluate_contact(twist);
+    }
+
+    /// The contact at the present probe pose and `twist`. A moved surface is met as the probe
+    /// moved the other way, at the probe's velocity relative to the surface (same wrench, same
+    /// torques about the probe origin).
+    fn evaluate_contact(&mut self, mut twist: Vector6<f64>) {
+        let (shift, velocity) = self.surface_motion.at(self.time_s());
+        for a in 0..3 {
+            twist[a] -= velocity[a];
+        }
         let met = Isometry3::from_parts(
-            (self.probe_pose.translation.vector - self.surface_shift).into(),
+            (self.probe_pose.translation.vector - shift).into(),
             self.probe_pose.rotation,
         );
         self.contact
@@ -603,14 +649,7 @@ impl Plant {
         self.jac.copy_from(self.data.jacobian());
         self.probe_pose = *self.data.frame_pose();
         let twist = mul_jac(&self.jac, &self.qd);
-        // A moved surface is met as the probe moved the other way (same wrench, same torques
-        // about the probe origin).
-        let met = Isometry3::from_parts(
-            (self.probe_pose.translation.vector - self.surface_shift).into(),
-            self.probe_pose.rotation,
-        );
-        self.contact
-            .evaluate(self.surface.as_ref(), &met, &twist, &mut self.contact_state);
+        self.evaluate_contact(twist);
         let external = self.contact_state.wrench + self.hand_wrench;
 
         let needs_gravity = !matches!(
