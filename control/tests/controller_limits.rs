@@ -202,8 +202,10 @@ fn servo_a_reference_out_of_the_box_faults_before_any_target_leaves_it() {
     assert!(t_fault > 1.3 && t_fault < 1.8, "fault at {t_fault} s");
     assert_eq!(rig.ctrl.mode(), Mode::Safe);
     let servo = check_every_target(&m, &limits, &rig.written);
-    assert!(servo > 700, "{servo} servo targets");
-    // The arm itself stayed below the face (the servo follows its targets), and is backing off.
+    // ≈ 380 targets: the climb's, then the back-off's (it follows the arm out, which here is up
+    // toward the face) until the next would cross the face, then the arm holds.
+    assert!(servo > 300, "{servo} servo targets");
+    // The arm itself stayed below the face (the servo follows its targets).
     let p = rig.probe_position();
     assert!(p.z < 0.362, "the probe is at {p:?}");
 }

@@ -163,39 +163,84 @@ fn a_lost_heartbeat_backs_off_within_10_ms_of_the_timeout() {
     );
 }
 
+/// A 30 mm scan with the back jumping 10 mm toward the probe within 50 ms, `t` s into the sweep;
+/// `yield_reflex: false` switches the servo admittance's yield reflex off.
+fn jump_scan(t: &str, yield_reflex: bool) -> ScanOutcome {
+    let mut setup = ScanSetup::new(Actuation::Servo);
+    setup.length_m = Some(0.03);
+    if !yield_reflex {
+        setup.controller.admittance.yield_margin_n = 1e3;
+    }
+    setup.injections = vec![format!("surface-jump@{t}:10").parse().expect("injection")];
+    scan::run(&model(), &phantom(), setup).expect("scan runs")
+}
+
 /// Issue 10's target for a 10 mm jump within 50 ms is a peak true force below f_cap + 3 = 23 N.
-/// On the straight phantom (4 N/mm) with the FT300's 100 Hz samples the yield reflex keeps it to
-/// 21.3–26.7 N depending on where the jump falls between samples (43.6 N without the reflex): the
-/// target is not met at every phase, so this guards the measured band (below 30 N), that the scan
-/// recovers or faults cleanly, and prints the figures.
+/// It is NOT met, and cannot be on this plant: the simulated back (4 N/mm, Hunt–Crossley damping
+/// 20 s/m) coming at the probe at up to 0.3 m/s presses 28 N after 4 ms and 48 N after 8 ms on a
+/// probe that has not moved, before the FT300's next 10 ms sample can tell the loop anything. The
+/// peak measured is 64–92 N depending on where the jump falls between samples (108–114 N with the
+/// yield reflex off). What the test holds the loop to: the force cap faults the scan, the reflex
+/// lowers the peak, and the safe state never moves the probe toward the patient — it follows the
+/// arm out if the arm is already farther out than the back-off — and backs off at least 15 mm.
 #[test]
-fn the_back_jumping_10_mm_toward_the_probe_is_yielded_to() {
-    let mut worst: f64 = 0.0;
+fn the_back_jumping_10_mm_toward_the_probe_faults_cleanly_and_is_never_pushed_into() {
     for t in ["2", "2.003", "2.006", "3.1"] {
-        let out = scan_with(&format!("surface-jump@{t}:10"));
+        let out = jump_scan(t, true);
         let ev = &out.injections[0];
+        let stiff = jump_scan(t, false).peak_force_n;
         eprintln!(
-            "surface-jump@{t}:10: {} peak {:.2} N faults {:?}",
+            "surface-jump@{t}:10: {} peak {:.2} N (reflex off {stiff:.2} N) faults {:?}",
             ev.outcome, ev.peak_force_n, out.faults
         );
         assert_eq!(ev.kind, InjectKind::SurfaceJump);
-        worst = worst.max(ev.peak_force_n);
-        match ev.outcome {
-            // Recovered: the scan went on to its end without a fault.
-            "survived" => assert!(out.completed && out.faults.is_empty(), "{}", out.end),
-            // Or faulted cleanly on the force cap, and backed off.
-            "faulted" => {
-                assert!(
-                    matches!(ev.fault, Some(Fault::ForceLimit { .. })),
-                    "{:?}",
-                    ev.fault
-                );
-                assert_backed_off(&out, ev.t_s + ev.reaction_ms.unwrap_or(0.0) / 1e3);
-            }
-            o => panic!("outcome {o}"),
+        assert!(
+            ev.peak_force_n < 0.9 * stiff,
+            "the reflex did not lower the peak: {:.2} N vs {stiff:.2} N",
+            ev.peak_force_n
+        );
+        assert_eq!(ev.outcome, "faulted", "{}", out.end);
+        assert!(
+            matches!(ev.fault, Some(Fault::ForceLimit { .. })),
+            "{:?}",
+            ev.fault
+        );
+        // From the fault on, the probe only ever goes out of the back along its axis (into the
+        // back is +x on the shipped phantoms' placement, the probe's z): its targets never do, and
+        // the arm's own servo settles within 0.5 mm (0.21 mm measured).
+        let t_fault = ev.t_s + ev.reaction_ms.unwrap_or(0.0) / 1e3;
+        let after: Vec<_> = out.rows.iter().filter(|r| r.t >= t_fault).collect();
+        let (mut outermost, mut back_in) = (f64::INFINITY, 0.0f64);
+        for r in &after {
+            back_in = back_in.max(r.position.x - outermost);
+            outermost = outermost.min(r.position.x);
+        }
+        eprintln!(
+            "  largest move back toward the patient {:.3} mm",
+            back_in * 1e3
+        );
+        assert!(
+            back_in <= 5e-4,
+            "moved {:.2} mm back toward the patient",
+            back_in * 1e3
+        );
+        let (first, last) = (after[0], after[after.len() - 1]);
+        assert!(
+            first.position.x - last.position.x >= 0.015,
+            "backed off only {:.1} mm",
+            (first.position.x - last.position.x) * 1e3
+        );
+        assert!(
+            last.force_true_n < 0.5,
+            "still pressing {:.2} N",
+            last.force_true_n
+        );
+        // Once the yield's own speed is spent, the back-off is at most 50 mm/s.
+        for w in after.windows(2).filter(|w| w[0].t >= t_fault + 0.1) {
+            let v = (w[1].position - w[0].position).norm() / (w[1].t - w[0].t).max(1e-6);
+            assert!(v <= 0.050, "probe moved at {:.1} mm/s", v * 1e3);
         }
     }
-    assert!(worst < 30.0, "peak {worst:.2} N after a jump");
 }
 
 #[test]

@@ -573,6 +573,11 @@ struct SafeState {
     /// The back-off reached a limit (servo): the arm holds its last target from then on, and the
     /// fault has been reported.
     limited: bool,
+    /// The deepest the target may still be along the held probe axis (into the back), m: it only
+    /// ever decreases, and follows the arm out when the arm is already farther out than the
+    /// back-off (a fault while the probe was yielding fast), so the safe state never moves the
+    /// probe toward the patient.
+    depth_m: f64,
 }
 
 /// The two-loop controller. Build once; call [`tick`](Self::tick) every period.
@@ -914,6 +919,10 @@ impl Controller {
                 immediate: matches!(fault, Fault::ForceLimit { .. }),
                 tau_dist,
                 limited: false,
+                depth_m: {
+                    let axis = self.last_pose.rotation * Vector3::z();
+                    axis.dot(&self.last_pose.translation.vector)
+                },
             });
         }
         fault
@@ -1395,12 +1404,47 @@ impl Controller {
         } else {
             0.0
         };
-        let retract =
-            ((elapsed - ramp_s).max(0.0) * sc.retract_speed_m_per_s).min(sc.retract_distance_m);
         let r_hold = safe.hold_pose.rotation.to_rotation_matrix().into_inner();
         let axis = r_hold.column(2).into_owned();
-        // The hold point, backed off along −z (out of the back).
-        let p_target = safe.hold_pose.translation.vector - axis * retract;
+        // The hold point, backed off along −z (out of the back), and never deeper than it was or
+        // than the arm is now.
+        let hold_depth = axis.dot(&safe.hold_pose.translation.vector);
+        self.model
+            .forward_kinematics(&mut self.target_data, arm.q());
+        let measured_depth = axis.dot(
+            &self
+                .model
+                .frame_pose(&self.target_data, self.probe)
+                .translation
+                .vector,
+        );
+        // After the force ramp the target backs off at the retract speed, from where it is, to
+        // `retract_distance_m` out of the hold point.
+        let step = if elapsed >= ramp_s {
+            sc.retract_speed_m_per_s * self.period_s
+        } else {
+            0.0
+        };
+        let floor = hold_depth - sc.retract_distance_m;
+        let mut depth = (safe.depth_m - step).max(floor).min(safe.depth_m);
+        // On the servo, follow the arm out (down to the back-off's end) rather than pull it back
+        // in. (The torque-mode fallback is an impedance about the target: following the arm would
+        // take its stiffness away.)
+        let arm_is_out =
+            self.actuation == Actuation::Servo && measured_depth < depth && measured_depth >= floor;
+        if arm_is_out {
+            depth = measured_depth;
+        }
+        if let Some(s) = self.safe.as_mut() {
+            s.depth_m = depth;
+        }
+        let p_target = safe.hold_pose.translation.vector - axis * (hold_depth - depth);
+        if arm_is_out && !safe.limited {
+            // The arm is out beyond its target (it was moving out fast when the fault came): the
+            // target starts from where the arm is, so the servo does not pull it back in.
+            self.q_cmd[..n].copy_from_slice(arm.q());
+            self.qd_cmd[..n].fill(0.0);
+        }
         let (qs, qds) = self.control_state(arm);
         let (q, qd) = (&qs[..n], &qds[..n]);
         self.model.compute_all(&mut self.data, q, qd, self.probe);
@@ -1418,6 +1462,13 @@ impl Controller {
                 for i in 0..3 {
                     twist[i] = (k * e_p[i]).clamp(-0.02, 0.02);
                     twist[i + 3] = k * e_r[i];
+                }
+                // Never toward the patient along the probe axis.
+                let inward = axis[0] * twist[0] + axis[1] * twist[1] + axis[2] * twist[2];
+                if inward > 0.0 {
+                    for i in 0..3 {
+                        twist[i] -= inward * axis[i];
+                    }
                 }
                 let mut y = [0.0; 6];
                 self.dls_solve(&twist, &mut y);
