@@ -37,6 +37,22 @@ fn scan_runs_through_the_drivers_by_configuration() {
         assert!(out.stdout.is_empty());
         assert_eq!(String::from_utf8_lossy(&out.stderr).lines().count(), 1);
     }
+    // Pre-scan check: no probe calibration for the real probe, no scan.
+    let uncalibrated = dir.join("uncalibrated.toml");
+    let text = std::fs::read_to_string(&cfg).expect("config");
+    std::fs::write(&uncalibrated, text.replace(emulator::PROBE_CALIBRATION, "")).expect("write");
+    let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
+        .current_dir(root())
+        .args(["scan", "--json", "--speed", "realtime", "--phantom"])
+        .arg(&phantom)
+        .arg("--config")
+        .arg(&uncalibrated)
+        .output()
+        .expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(out.stdout.is_empty());
+    assert!(err.contains("[probe_calibration]"), "{err}");
 
     let phantom_arg = phantom.to_string_lossy().to_string();
     let emulator = Emulator::start_facing(&dir, &transport, 180, &["--phantom", &phantom_arg]);

@@ -249,3 +249,53 @@ fn an_injection_after_the_scan_is_not_reached() {
     assert_eq!(out.injections[0].outcome, "not reached");
     assert!(out.completed);
 }
+
+/// Requirement 7, sensor zeroed: a sensor whose readings spread 2 N while the probe is still in the
+/// air (a failing sensor, or something touching the probe) cannot be zeroed, and the scan faults
+/// before the probe touches the back, saying why.
+#[test]
+fn a_sensor_that_cannot_be_zeroed_stops_the_scan_before_contact() {
+    let mut setup = ScanSetup::new(Actuation::Servo);
+    setup.length_m = Some(0.03);
+    setup.sim.ft300.force_noise_n = 2.0;
+    let out = scan::run(&model(), &phantom(), setup).expect("scan runs");
+    eprintln!(
+        "{} {:?} peak {:.2} N",
+        out.end, out.faults, out.peak_force_n
+    );
+    assert_eq!(out.end, "faulted");
+    match out.faults.first() {
+        Some(Fault::ZeroFailed {
+            samples,
+            force_std_n,
+        }) => {
+            assert!(*samples >= 25, "{samples} samples");
+            assert!(*force_std_n > 1.5 && *force_std_n < 2.5, "{force_std_n} N");
+        }
+        other => panic!("expected a zeroing fault, got {other:?}"),
+    }
+    assert!(
+        out.peak_force_n < 0.5,
+        "touched the back: {:.2} N",
+        out.peak_force_n
+    );
+}
+
+/// Requirement 7, calibration loaded: without a probe calibration a scan refuses to start.
+#[test]
+fn a_scan_without_a_probe_calibration_is_refused() {
+    let mut setup = ScanSetup::new(Actuation::Servo);
+    setup.probe_calibration = None;
+    let Err(e) = scan::run(&model(), &phantom(), setup) else {
+        panic!("a scan without a calibration ran");
+    };
+    assert!(e.to_string().contains("no probe calibration"), "{e}");
+    let mut setup = ScanSetup::new(Actuation::Servo);
+    let mut bad = control::recon::ProbeCalibration::default();
+    bad.u_axis_m_per_px = [0.0; 3];
+    setup.probe_calibration = Some(bad);
+    let Err(e) = scan::run(&model(), &phantom(), setup) else {
+        panic!("a scan with an invalid calibration ran");
+    };
+    assert!(e.to_string().contains("not valid"), "{e}");
+}

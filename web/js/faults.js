@@ -3,7 +3,7 @@
 // a non-finite measurement, 0xF2 the QP, 0xF3 the force limit, 0xF4–0xF8 the loop's watchdog
 // (sensor silent, sensor saturated, arm state stale, operator heartbeat, overruns), 0xF9 a target
 // beyond a joint limit's margin or the workspace box (not sent), 0xFA the probe off the scan's
-// back region, 0xD1/0xD2 a
+// back region, 0xFB the sensor not zeroed before contact, 0xD1/0xD2 a
 // hardware link lost or invalid data, anything else the arm's own error code. The scan's
 // transitions carry the values that triggered it.
 
@@ -26,6 +26,7 @@ export function faultText(code) {
     case 0xf8: return 'The control loop missed too many deadlines in a row.';
     case 0xf9: return 'A motion target was beyond a joint limit\u2019s margin or outside the workspace box; it was not sent.';
     case 0xfa: return 'The probe left the scan\u2019s region of the back (more than 60 mm across the spine\u2019s axis, or past the range).';
+    case 0xfb: return 'The force sensor could not be zeroed in the air before contact (too few samples, or readings spread as if something touched the probe); the scan stopped before touching the back.';
     case 0xd1: return 'A hardware link (arm or force sensor) broke or timed out.';
     case 0xd2: return 'A device sent invalid data.';
     default: return `The arm reported error code ${code} (0x${code.toString(16)}).`;

@@ -16,10 +16,20 @@ pub struct ForceEstimator {
     /// Placement of the probe frame in the sensor frame.
     probe_in_sensor: Isometry3<f64>,
     zero_sum: Vector6<f64>,
+    /// Sum of the squared force readings while zeroing (for their spread).
+    zero_sq_sum: Vector3<f64>,
     zero_rot_sum: Matrix3<f64>,
     zero_count: u32,
     last_seq: u64,
     zero: Option<(Vector6<f64>, Matrix3<f64>)>,
+}
+
+/// How a zeroing went: the samples averaged, and the largest standard deviation of a force axis
+/// among them (the probe should have been still in the air: noise only).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZeroReport {
+    pub samples: u32,
+    pub force_std_n: f64,
 }
 
 impl ForceEstimator {
@@ -28,6 +38,7 @@ impl ForceEstimator {
             tool,
             probe_in_sensor,
             zero_sum: Vector6::zeros(),
+            zero_sq_sum: Vector3::zeros(),
             zero_rot_sum: Matrix3::zeros(),
             zero_count: 0,
             last_seq: u64::MAX,
@@ -51,6 +62,9 @@ impl ForceEstimator {
         }
         self.last_seq = seq;
         self.zero_sum += raw;
+        for a in 0..3 {
+            self.zero_sq_sum[a] += raw[a] * raw[a];
+        }
         self.zero_rot_sum += r_sensor;
         self.zero_count += 1;
     }
@@ -58,17 +72,31 @@ impl ForceEstimator {
     /// Ends zeroing: the average of the accumulated samples becomes the zero. Returns the number of
     /// samples used (zero: nothing was accumulated and the previous zero, if any, stays).
     pub fn finish_zero(&mut self) -> u32 {
+        self.finish_zero_report().samples
+    }
+
+    /// [`ForceEstimator::finish_zero`], with the spread of the samples.
+    pub fn finish_zero_report(&mut self) -> ZeroReport {
         let n = self.zero_count;
+        let mut force_std_n: f64 = 0.0;
         if n > 0 {
             let avg = self.zero_sum / n as f64;
+            for a in 0..3 {
+                let var = self.zero_sq_sum[a] / n as f64 - avg[a] * avg[a];
+                force_std_n = force_std_n.max(var.max(0.0).sqrt());
+            }
             // Average rotation: fine for the small motions during zeroing; re-orthonormalise.
             let r = nalgebra::Rotation3::from_matrix(&(self.zero_rot_sum / n as f64)).into_inner();
             self.zero = Some((avg, r));
         }
         self.zero_sum = Vector6::zeros();
+        self.zero_sq_sum = Vector3::zeros();
         self.zero_rot_sum = Matrix3::zeros();
         self.zero_count = 0;
-        n
+        ZeroReport {
+            samples: n,
+            force_std_n,
+        }
     }
 
     /// The tool's weight as the sensor sees it at sensor orientation `r_sensor` (world from sensor).

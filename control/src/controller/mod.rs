@@ -474,6 +474,9 @@ pub enum Fault {
     /// In contact, the probe left the back region of the scan: `lateral_m` across the straight
     /// L5–T1 axis and `s_m` along it (the phantom's frame).
     OffBack { lateral_m: f64, s_m: f64 },
+    /// The sensor could not be zeroed before contact: too few samples, or readings spread too far
+    /// for a probe held still in the air (something touching it, or a failing sensor).
+    ZeroFailed { samples: u32, force_std_n: f64 },
 }
 
 impl std::fmt::Display for Fault {
@@ -530,6 +533,13 @@ impl std::fmt::Display for Fault {
                 "the probe left the back region: {:.1} mm across the spine's axis at {:.1} mm along it",
                 lateral_m * 1e3,
                 s_m * 1e3
+            ),
+            Fault::ZeroFailed {
+                samples,
+                force_std_n,
+            } => write!(
+                f,
+                "the force sensor could not be zeroed: {samples} samples with a spread of {force_std_n:.2} N (the probe must be still in the air)"
             ),
         }
     }
@@ -617,6 +627,9 @@ pub struct Controller {
     rate_f: f64,
     /// Fault injection: make the next QP infeasible; the bound to put back after it.
     infeasible_next: bool,
+    /// Zeroing is under way (the reference asks for it), and how the last one went, until taken.
+    zeroing: bool,
+    zero_report: Option<force::ZeroReport>,
     infeasible_restore: Option<f64>,
     q_d: Vec<f64>,
     qd_d: Vec<f64>,
@@ -816,6 +829,8 @@ impl Controller {
             u_min,
             u_max,
             infeasible_next: false,
+            zeroing: false,
+            zero_report: None,
             infeasible_restore: None,
             force_rate: 0.0,
             rate_seq: u64::MAX,
@@ -905,6 +920,12 @@ impl Controller {
     }
 
     /// Enters the safe state from outside (hardware fault, operator abort).
+    /// How the last zeroing of the sensor went, once (the tick after the reference stopped asking
+    /// for it); `None` if none ended since the last call.
+    pub fn take_zero_report(&mut self) -> Option<force::ZeroReport> {
+        self.zero_report.take()
+    }
+
     pub fn enter_safe_state(&mut self, t: f64, fault: Fault) -> Fault {
         if self.safe.is_none() {
             let tau_dist = if self.tau_dist.iter().all(|v| v.is_finite()) {
@@ -1033,8 +1054,10 @@ impl Controller {
             let r_sensor = r * self.sensor_from_probe_rot;
             self.estimator
                 .accumulate_zero(ft.seq, &ft.wrench, &r_sensor);
-        } else {
-            self.estimator.finish_zero();
+            self.zeroing = true;
+        } else if self.zeroing {
+            self.zeroing = false;
+            self.zero_report = Some(self.estimator.finish_zero_report());
         }
         let (w_env, fc_meas, fu) = self.sensed_contact(&r, ft);
         self.last_contact_wrench = w_env;

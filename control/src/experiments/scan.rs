@@ -52,6 +52,9 @@ pub struct ScanSetup {
     pub rt_priority: Option<u8>,
     /// Reconstruct while the scan runs, with these settings (`None`: keep the frames only).
     pub reconstruction: Option<(ReconConfig, ProbeCalibration)>,
+    /// The probe calibration loaded for this rig (`None`: none, and the scan refuses to start;
+    /// the default is the simulated probe's; see [`ServiceConfig::probe_calibration`]).
+    pub probe_calibration: Option<ProbeCalibration>,
     /// Faults to inject (see [`crate::inject`]).
     pub injections: Vec<crate::inject::Injection>,
     /// The loop's checks of the hardware's freshness and saturation.
@@ -76,6 +79,7 @@ impl ScanSetup {
             profile: None,
             rt_priority: None,
             reconstruction: None,
+            probe_calibration: Some(ProbeCalibration::default()),
             injections: Vec::new(),
             watchdog: crate::experiments::Watchdog::default(),
         }
@@ -213,6 +217,7 @@ fn run_inner(
     cfg.ultrasound = setup.ultrasound;
     cfg.detector = setup.detector;
     cfg.watchdog = setup.watchdog;
+    cfg.probe_calibration = setup.probe_calibration;
     let mut req = ScanRequest::new(0, force_n);
     req.injections = setup.injections.clone();
     req.speed_m_per_s = setup.guidance.speed_m_per_s;

@@ -204,6 +204,24 @@ impl ProbeCalibration {
         }
         Ok(())
     }
+
+    /// The `[probe_calibration]` table of a configuration file's text, read strictly and
+    /// validated; `None` when the file has none (other tables are left to their owners).
+    pub fn table_in(config_text: &str) -> Result<Option<Self>, String> {
+        #[derive(serde::Deserialize)]
+        struct Tables {
+            probe_calibration: Option<toml::Value>,
+        }
+        let t: Tables = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
+        let Some(v) = t.probe_calibration else {
+            return Ok(None);
+        };
+        let text = toml::to_string(&v).map_err(|e| e.to_string())?;
+        let c: Self =
+            toml::from_str(&text).map_err(|e| format!("[probe_calibration]: {}", e.message()))?;
+        c.validate()?;
+        Ok(Some(c))
+    }
 }
 
 /// The reconstruction's part of a configuration file: `[reconstruction]` and

@@ -45,6 +45,7 @@ use crate::inject::{InjectKind, Injection};
 use crate::lfd::schedule::{GainSchedule, ScheduleInput};
 use crate::model::RobotModel;
 use crate::phantom::{Phantom, ProbePlacement};
+use crate::recon::ProbeCalibration;
 use crate::rt::{self, Cycle, Flow, LoopStats, Speed};
 use crate::sim::{SimConfig, Simulator};
 
@@ -92,6 +93,11 @@ pub struct ServiceConfig {
     pub heartbeat_timeout_s: f64,
     /// In real time, this many overruns in a row fault the running scan.
     pub max_consecutive_overruns: u64,
+    /// The probe calibration (image pixel → probe frame) the scan's frames are to be placed in
+    /// space with. `None`: none was loaded, and a scan refuses to start. The default is the
+    /// simulated probe's own geometry, exact on the simulator; a real probe needs its measured
+    /// calibration (the `[probe_calibration]` table).
+    pub probe_calibration: Option<ProbeCalibration>,
 }
 
 impl ServiceConfig {
@@ -114,7 +120,22 @@ impl ServiceConfig {
             watchdog: Watchdog::default(),
             heartbeat_timeout_s: 2.0,
             max_consecutive_overruns: 10,
+            probe_calibration: Some(ProbeCalibration::default()),
         }
+    }
+}
+
+/// Pre-scan check: a scan's frames must be placeable in space, so a valid probe calibration must
+/// be loaded.
+fn calibration_loaded(cfg: &ServiceConfig) -> Result<(), CommandError> {
+    match &cfg.probe_calibration {
+        None => Err(CommandError::Refused(
+            "no probe calibration is loaded (a [probe_calibration] table)",
+        )),
+        Some(c) if c.validate().is_err() => {
+            Err(CommandError::Refused("the probe calibration is not valid"))
+        }
+        Some(_) => Ok(()),
     }
 }
 
@@ -255,6 +276,7 @@ pub const FAULT_HEARTBEAT: u16 = 0xF7;
 pub const FAULT_OVERRUNS: u16 = 0xF8;
 pub const FAULT_LIMITS: u16 = 0xF9;
 pub const FAULT_OFF_BACK: u16 = 0xFA;
+pub const FAULT_ZERO: u16 = 0xFB;
 
 /// The telemetry code of a fault.
 pub fn fault_code(f: &Fault) -> u16 {
@@ -264,6 +286,7 @@ pub fn fault_code(f: &Fault) -> u16 {
         Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
         Fault::JointLimit { .. } | Fault::Workspace { .. } => FAULT_LIMITS,
         Fault::OffBack { .. } => FAULT_OFF_BACK,
+        Fault::ZeroFailed { .. } => FAULT_ZERO,
         Fault::External { code } => *code,
         Fault::SensorSilent { .. } => FAULT_SENSOR_SILENT,
         Fault::SensorSaturated { .. } => FAULT_SENSOR_SATURATED,
@@ -553,6 +576,7 @@ impl RobotService {
     /// at [`Speed::Max`], is the same from run to run (with [`RobotService::start_scan`] the scan
     /// begins whenever the command arrives, after some ticks of holding).
     pub fn start_with_scan(cfg: ServiceConfig, req: ScanRequest) -> Result<Self, CommandError> {
+        calibration_loaded(&cfg)?;
         let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
         Self::launch(cfg, Some(Box::new(task)), None).map_err(CommandError::Invalid)
     }
@@ -564,6 +588,7 @@ impl RobotService {
         req: ScanRequest,
         hardware: Backend,
     ) -> Result<Self, CommandError> {
+        calibration_loaded(&cfg)?;
         let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
         Self::launch(cfg, Some(Box::new(task)), Some(hardware)).map_err(CommandError::Invalid)
     }
@@ -727,6 +752,7 @@ impl RobotService {
     /// Builds a scan (on the caller's thread) and hands it to the loop, which starts it at its next
     /// cycle if no scan is running.
     pub fn start_scan(&self, req: ScanRequest, timeout: Duration) -> Result<(), CommandError> {
+        calibration_loaded(&self.cfg)?;
         let task = ScanTask::new(&self.cfg, req).map_err(CommandError::Invalid)?;
         self.send(Command::StartScan(Box::new(task)), timeout)
     }
@@ -883,6 +909,10 @@ fn send_within<T>(tx: &SyncSender<T>, mut value: T, timeout: Duration) -> Result
 
 const PARK_HEIGHT_M: f64 = 0.08;
 const ZERO_S: f64 = 0.3;
+/// A zeroing needs at least half the FT300 samples of `ZERO_S` (100 Hz), with no force axis spread
+/// more than this (noise is 0.1 N; a touch or a swinging cable shows).
+const ZERO_MIN_SAMPLES: u32 = 15;
+const ZERO_MAX_STD_N: f64 = 1.0;
 const APPROACH_SPEED: f64 = 0.005;
 const APPROACH_TIMEOUT_S: f64 = 6.0;
 const TOUCH_N: f64 = 1.0;
@@ -1102,6 +1132,8 @@ struct ScanTask {
     /// until the loop raises it.
     s_range: (f64, f64),
     off_back: Option<Fault>,
+    /// The zeroing before contact has been checked.
+    zero_checked: bool,
 }
 
 impl ScanTask {
@@ -1213,6 +1245,7 @@ impl ScanTask {
             sweep_t0: None,
             s_range: (req.start_s_m, req.start_s_m + length_m),
             off_back: None,
+            zero_checked: false,
             peak_force_n: 0.0,
             heartbeat_timeout_s: cfg.heartbeat_timeout_s,
             beats_seen: 0,
@@ -1836,6 +1869,8 @@ impl ServiceCycle {
                         self.controller.clear_safe_state();
                     }
                     self.io.rearm(t);
+                    // A zeroing an earlier scan left unfinished is not this scan's.
+                    let _ = self.controller.take_zero_report();
                     self.task = Some(task);
                     let _ = self.acks.try_send(Ok(()));
                 }
@@ -2030,6 +2065,25 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         if let Some(f) = self.task.as_mut().and_then(|task| task.off_back.take()) {
             let f = self.controller.enter_safe_state(t, f);
             self.record_fault(f);
+        }
+        // Pre-contact check: the sensor was zeroed in the air, on enough still samples. The report
+        // comes from the first approach tick's update; the probe is still 5 mm above the skin.
+        if let Some(task) = self.task.as_mut() {
+            if !task.zero_checked && matches!(task.phase, Some(Phase::Approach { .. })) {
+                if let Some(z) = self.controller.take_zero_report() {
+                    task.zero_checked = true;
+                    if z.samples < ZERO_MIN_SAMPLES || !(z.force_std_n <= ZERO_MAX_STD_N) {
+                        let f = self.controller.enter_safe_state(
+                            t,
+                            Fault::ZeroFailed {
+                                samples: z.samples,
+                                force_std_n: z.force_std_n,
+                            },
+                        );
+                        self.record_fault(f);
+                    }
+                }
+            }
         }
         if let Some(demo) = self.demo.as_mut().filter(|d| !d.controlled()) {
             // Manual mode: the arm is moved by hand, the controller commands nothing.

@@ -113,13 +113,29 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
     let phantom = Phantom::from_file(&phantom_path).map_err(|e| CliError::Usage(e.to_string()))?;
     let mut setup = ScanSetup::new(a.actuation);
     let mut hardware = control::hw::config::HardwareConfig::default();
+    let mut calibration = None;
     if let Some(path) = &a.config {
         let (controller, sim, hw) = super::sim_cmd::read_config(path)?;
         setup.controller = controller;
         setup.sim = sim;
         hardware = hw;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| CliError::Usage(format!("{}: {e}", path.display())))?;
+        calibration = ProbeCalibration::table_in(&text)
+            .map_err(|e| CliError::Usage(format!("{}: {e}", path.display())))?;
     }
     let on_drivers = !hardware.is_simulated();
+    if on_drivers {
+        // A real probe's frames are placed by its measured calibration, never the simulated one.
+        if calibration.is_none() {
+            return Err(CliError::Usage(
+                "--config: no [probe_calibration] table; a scan on the hardware needs the probe's measured calibration".into(),
+            ));
+        }
+        setup.probe_calibration = calibration;
+    } else if calibration.is_some() {
+        setup.probe_calibration = calibration;
+    }
     if let Some(i) = a
         .inject
         .iter()
@@ -163,6 +179,11 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             },
             ProbeCalibration::from_geometry(&setup.ultrasound.geometry),
         ),
+    };
+    // On the drivers, the rig's own calibration (the scan refuses to start without one).
+    let calib = match (on_drivers, setup.probe_calibration) {
+        (true, Some(c)) => c,
+        _ => calib,
     };
     setup.reconstruction = Some((recon_cfg, calib));
     let mut out = if on_drivers {
