@@ -16,6 +16,7 @@
 //! | `qp-infeasible` | — | the next QP is given crossing force bounds |
 //! | `abort` | — | the operator aborts |
 //! | `heartbeat-loss` | — | the operator's console stops sending heartbeats |
+//! | `detector-stuck` | mm (15) | from then on the detector reports the spinous process that far to the probe's side, confidently (locked onto a wrong structure): guidance steers the probe sideways until the loop's back-region check stops it |
 use std::fmt;
 use std::str::FromStr;
 
@@ -33,9 +34,10 @@ pub enum InjectKind {
     QpInfeasible,
     Abort,
     HeartbeatLoss,
+    DetectorStuck,
 }
 
-const KINDS: [InjectKind; 10] = [
+const KINDS: [InjectKind; 11] = [
     InjectKind::SurfaceJump,
     InjectKind::FtSilent,
     InjectKind::FtCrcBurst,
@@ -46,6 +48,7 @@ const KINDS: [InjectKind; 10] = [
     InjectKind::QpInfeasible,
     InjectKind::Abort,
     InjectKind::HeartbeatLoss,
+    InjectKind::DetectorStuck,
 ];
 
 impl InjectKind {
@@ -61,6 +64,7 @@ impl InjectKind {
             InjectKind::QpInfeasible => "qp-infeasible",
             InjectKind::Abort => "abort",
             InjectKind::HeartbeatLoss => "heartbeat-loss",
+            InjectKind::DetectorStuck => "detector-stuck",
         }
     }
 
@@ -74,6 +78,7 @@ impl InjectKind {
             InjectKind::FtNan => Some(("samples", 1.0, 1.0, 1000.0)),
             InjectKind::ArmReportStale => Some(("ms", 50.0, 1.0, 10_000.0)),
             InjectKind::ArmError => Some(("code", 22.0, 1.0, 255.0)),
+            InjectKind::DetectorStuck => Some(("mm", 15.0, -30.0, 30.0)),
             InjectKind::QpInfeasible | InjectKind::Abort | InjectKind::HeartbeatLoss => None,
         }
     }
@@ -109,6 +114,8 @@ impl Injection {
             }
             // The FT300 streams at 100 Hz.
             InjectKind::FtCrcBurst => self.value * 0.01,
+            // Until the scan ends.
+            InjectKind::DetectorStuck => f64::INFINITY,
             _ => 0.0,
         }
     }

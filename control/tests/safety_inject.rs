@@ -299,3 +299,54 @@ fn a_scan_without_a_probe_calibration_is_refused() {
     };
     assert!(e.to_string().contains("not valid"), "{e}");
 }
+
+/// Requirement 5, the probe never leaves the back region: a detector locked onto a wrong structure
+/// (it reports the spinous process 15 mm to the side, confidently, from then on) makes guidance
+/// steer the probe sideways at its speed limit; the loop's back-region check faults the scan as the
+/// probe passes 60 mm across the spine's axis, and the probe backs off there.
+#[test]
+fn a_stuck_detector_cannot_steer_the_probe_off_the_back() {
+    let mut setup = ScanSetup::new(Actuation::Servo);
+    setup.length_m = Some(0.08);
+    setup.injections = vec!["detector-stuck@1:15".parse().expect("injection")];
+    let out = scan::run(&model(), &phantom(), setup).expect("scan runs");
+    let ev = &out.injections[0];
+    eprintln!(
+        "detector-stuck@1:15: {} after {:?} ms, fault {:?}",
+        ev.outcome, ev.reaction_ms, ev.fault
+    );
+    assert_eq!(ev.outcome, "faulted");
+    match ev.fault {
+        Some(Fault::OffBack { lateral_m, .. }) => {
+            assert!(
+                lateral_m.abs() >= 0.060 && lateral_m.abs() < 0.0605,
+                "{lateral_m}"
+            )
+        }
+        other => panic!("expected off_back, got {other:?}"),
+    }
+    // It took the drift (6 mm/s at most) several seconds to get there.
+    assert!(ev.reaction_ms.expect("reaction") > 5000.0);
+    // Across the axis while touching the back (backing off along the tilted probe axis, the probe
+    // in the air moves a few mm farther across).
+    let widest = out
+        .rows
+        .iter()
+        .filter(|r| r.force_true_n > 0.2)
+        .map(|r| r.probe_r_m.abs())
+        .fold(0.0, f64::max);
+    // The check trips at 60 mm; the true probe, and the back-off along the tilted axis while the
+    // force ramps down, add 0.6 mm.
+    assert!(
+        widest < 0.062,
+        "the probe went {:.1} mm across",
+        widest * 1e3
+    );
+    assert!(
+        widest > 0.055,
+        "the probe went only {:.1} mm across",
+        widest * 1e3
+    );
+    let t_fault = ev.t_s + ev.reaction_ms.unwrap_or(0.0) / 1e3;
+    assert_backed_off(&out, t_fault);
+}

@@ -1376,6 +1376,16 @@ impl ScanTask {
             .is_some_and(|(t_frame, ..)| t + 1e-9 >= t_frame + self.frame_latency);
         if let Some((t_frame, fpose, offset, depth, confidence)) = self.pending.take_if(|_| ready) {
             if matches!(self.phase, Some(Phase::Settle { .. } | Phase::Sweep { .. })) {
+                // Fault injection: a detector locked onto a wrong structure.
+                let stuck = self
+                    .injections
+                    .iter()
+                    .find(|st| st.inj.kind == InjectKind::DetectorStuck && st.active(t))
+                    .map(|st| st.inj.value / 1000.0);
+                let (offset, confidence) = match stuck {
+                    Some(o) => (o, 1.0),
+                    None => (offset, confidence),
+                };
                 self.guidance
                     .on_detection(t_frame, &fpose, offset, depth, confidence);
             }

@@ -68,7 +68,8 @@ pub struct ScanArgs {
     /// Inject a fault, KIND@T_S[:VALUE] with T_S in seconds after the sweep began (repeatable):
     /// surface-jump (mm, default 10), ft-silent (ms, 50), ft-crc-burst (frames, 5), ft-saturate
     /// (ms, 20), ft-nan (samples, 1), arm-report-stale (ms, 50), arm-error (code, 22),
-    /// qp-infeasible, abort, heartbeat-loss. The JSON then has `peak_force_n` and `events`.
+    /// qp-infeasible, abort, heartbeat-loss, detector-stuck (mm, 15). The JSON then has
+    /// `peak_force_n` and `events`.
     #[arg(long = "inject", value_parser = parse_injection)]
     inject: Vec<control::inject::Injection>,
     /// Print one JSON object (the only output format).
