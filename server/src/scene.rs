@@ -24,10 +24,9 @@ pub const MESH_HALF_WIDTH_M: f64 = 0.16;
 pub const MESH_MARGIN_M: f64 = 0.05;
 /// Points of a plan along the sweep (both ends included).
 pub const PLAN_POINTS: usize = 11;
-/// Half-width of the planned band either side of the straight L5–T1 axis, m: room for the curve
-/// the guidance follows (the largest shipped curve strays about 30 mm), the same reach as the scan
-/// command's planned reconstruction grid (`PLAN_LATERAL_M` in `control::experiments::scan`).
-pub const PLAN_BAND_HALF_WIDTH_M: f64 = 0.045;
+/// Half-width of the planned band either side of the straight L5–T1 axis, m: the scan's planned
+/// reconstruction grid's reach across the back.
+pub const PLAN_BAND_HALF_WIDTH_M: f64 = control::experiments::scan::PLAN_LATERAL_M;
 
 /// A point in the robot base frame, m.
 pub type Point = [f64; 3];

@@ -168,7 +168,7 @@ pub enum ScanError {
 /// How far the planned reconstruction grid reaches across the back on either side of the straight
 /// L5–T1 axis, m: room for the curve the guidance follows (the largest shipped curve strays about
 /// 30 mm).
-const PLAN_LATERAL_M: f64 = 0.045;
+pub const PLAN_LATERAL_M: f64 = 0.045;
 
 /// ... and how far it may be tilted from the nominal orientation, rad.
 const PLAN_TILT_RAD: f64 = 0.15;
