@@ -291,9 +291,10 @@ fn a_scan_without_a_probe_calibration_is_refused() {
     };
     assert!(e.to_string().contains("no probe calibration"), "{e}");
     let mut setup = ScanSetup::new(Actuation::Servo);
-    let mut bad = control::recon::ProbeCalibration::default();
-    bad.u_axis_m_per_px = [0.0; 3];
-    setup.probe_calibration = Some(bad);
+    setup.probe_calibration = Some(control::recon::ProbeCalibration {
+        u_axis_m_per_px: [0.0; 3],
+        ..Default::default()
+    });
     let Err(e) = scan::run(&model(), &phantom(), setup) else {
         panic!("a scan with an invalid calibration ran");
     };

@@ -2082,7 +2082,8 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
             if !task.zero_checked && matches!(task.phase, Some(Phase::Approach { .. })) {
                 if let Some(z) = self.controller.take_zero_report() {
                     task.zero_checked = true;
-                    if z.samples < ZERO_MIN_SAMPLES || !(z.force_std_n <= ZERO_MAX_STD_N) {
+                    let spread_ok = z.force_std_n.is_finite() && z.force_std_n <= ZERO_MAX_STD_N;
+                    if z.samples < ZERO_MIN_SAMPLES || !spread_ok {
                         let f = self.controller.enter_safe_state(
                             t,
                             Fault::ZeroFailed {
