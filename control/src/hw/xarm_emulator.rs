@@ -9,7 +9,9 @@
 //!   0 start, 3 pause, 4 stop), `get_state` (13), `get_err_warn_code` (15), `clean_error` /
 //!   `clean_warn` (16, 17), version (1), serial numbers (2), command count (14), TCP pose (41),
 //!   joint positions / velocities / efforts (42), joint torques (55);
-//! - servo mode (1): `move_servoj` (29) sets the target, only the latest one is executed;
+//! - servo mode (1): `move_servoj` (29) hands the target to the servo as it arrives, which acts on
+//!   it one servo period (`servo_latency_s`, 4 ms) later, as the embedded simulator's servo does
+//!   for a target the loop writes;
 //!   joint velocity mode (4): `vc_set_joint_velocity` (81) with its optional duration;
 //! - refusals with the arm's codes: a target outside the joint limits raises error 23 ("Joints
 //!   Angle Exceed Limit"), a servo target whose TCP is more than 10 mm from the previous target's
@@ -36,7 +38,7 @@ use std::net::{IpAddr, SocketAddr, TcpListener};
 use std::os::unix::net::UnixListener;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -153,7 +155,6 @@ pub struct ArmCore {
     pending_mode: u8,
     error: u8,
     warn: u8,
-    new_target: Option<[f64; MAX_JOINTS]>,
     last_target: [f64; MAX_JOINTS],
     last_target_t: f64,
     velocity: [f64; MAX_JOINTS],
@@ -162,6 +163,11 @@ pub struct ArmCore {
     arm: ArmState,
     servo_targets: u64,
     requests: u64,
+    /// The wall clock the arm's time is counted on (set by [`XArmEmulator::start`]); without it,
+    /// the time of the last step.
+    clock: Option<Instant>,
+    /// Notified when the simulated FT300 has taken a new sample (waited on with the core's lock).
+    sensor_signal: Arc<Condvar>,
 }
 
 impl std::fmt::Debug for ArmCore {
@@ -229,7 +235,6 @@ impl ArmCore {
             pending_mode: mode::POSITION,
             error: 0,
             warn: 0,
-            new_target: None,
             last_target: q,
             last_target_t: f64::NEG_INFINITY,
             velocity: [0.0; MAX_JOINTS],
@@ -238,6 +243,8 @@ impl ArmCore {
             arm,
             servo_targets: 0,
             requests: 0,
+            clock: None,
+            sensor_signal: Arc::new(Condvar::new()),
         })
     }
 
@@ -265,14 +272,20 @@ impl ArmCore {
         s
     }
 
+    /// The arm's time now: the wall clock since start, never before the last step.
+    fn now(&self) -> f64 {
+        self.clock
+            .map_or(self.t, |c| c.elapsed().as_secs_f64())
+            .max(self.t)
+    }
+
     fn hold_here(&mut self) {
         let q = self.q();
-        self.new_target = None;
         self.last_target = q;
         self.velocity = [0.0; MAX_JOINTS];
         self.velocity_q = q;
         let cmd = ArmCommand::Servo { n: self.n, q };
-        let t = self.t;
+        let t = self.now();
         let _ = self.sim.arm().write(t, &cmd);
     }
 
@@ -302,12 +315,7 @@ impl ArmCore {
         self.t = t;
         if self.movable() {
             match self.mode {
-                mode::SERVO => {
-                    if let Some(q) = self.new_target.take() {
-                        let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
-                        self.last_target_t = t;
-                    }
-                }
+                // Servo targets went to the servo when they arrived (`MOVE_SERVOJ`).
                 mode::JOINT_VELOCITY => {
                     let active = t < self.velocity_until;
                     if active {
@@ -328,8 +336,12 @@ impl ArmCore {
             }
         }
         let mut arm = self.arm;
+        let samples = self.ft300_sample_number();
         let _ = self.sim.arm().read(t, &mut arm);
         self.arm = arm;
+        if self.ft300_sample_number() != samples {
+            self.sensor_signal.notify_all();
+        }
         if self.movable() {
             self.state = if t - self.last_target_t < 0.1 {
                 state::MOVING
@@ -394,6 +406,29 @@ impl ArmCore {
 
     /// The simulated FT300's latest sample (sensor frame, with the device's bias, noise and
     /// quantisation), `[N; N·m]`.
+    /// The number of the simulated FT300's latest sample (0: none yet).
+    pub fn ft300_sample_number(&self) -> u64 {
+        self.sim.ft300().latest().seq
+    }
+
+    /// When the simulated FT300's next sample exists, s on the arm's clock: its instant plus the
+    /// one integration substep that takes it.
+    pub fn next_ft300_sample_s(&self) -> f64 {
+        let ft = self.sim.ft300();
+        let p = ft.period_s();
+        let l = ft.latest();
+        let next = if l.seq == 0 {
+            0.0
+        } else {
+            ((l.t / p).round() + 1.0) * p
+        };
+        next + self.sim.plant().substep_s()
+    }
+
+    /// Notified (with the core's lock) whenever the simulated FT300 takes a sample.
+    pub fn sensor_signal(&self) -> Arc<Condvar> {
+        Arc::clone(&self.sensor_signal)
+    }
     pub fn ft300_wrench(&self) -> [f64; 6] {
         let w = self.sim.ft300().latest().wrench;
         std::array::from_fn(|i| w[i])
@@ -518,7 +553,13 @@ impl ArmCore {
                         } else {
                             self.servo_targets += 1;
                             self.last_target = q;
-                            self.new_target = Some(q);
+                            // To the servo at once, stamped with the arrival time: the plant's
+                            // servo acts on it `servo_latency_s` (one 250 Hz period) later, as the
+                            // simulator's servo does for a target the loop writes. Holding it for
+                            // the next physics step as well would add a second, random 0–4 ms.
+                            let t = self.now();
+                            let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
+                            self.last_target_t = t;
                         }
                     }
                 }
@@ -715,6 +756,7 @@ impl XArmEmulator {
         let stop = Arc::new(AtomicBool::new(false));
         let conns: Arc<Mutex<Vec<JoinHandle<()>>>> = Arc::new(Mutex::new(Vec::new()));
         let start = Instant::now();
+        lock(&core).clock = Some(start);
         let mut threads = Vec::new();
         {
             let core = Arc::clone(&core);
@@ -726,18 +768,31 @@ impl XArmEmulator {
                     .spawn(move || {
                         let mut deadline = Instant::now();
                         while !stop.load(Ordering::Acquire) {
-                            lock(&core).step(start.elapsed().as_secs_f64());
-                            deadline += tick;
+                            let next_sample = {
+                                let mut c = lock(&core);
+                                c.step(start.elapsed().as_secs_f64());
+                                c.next_ft300_sample_s()
+                            };
                             let now = Instant::now();
+                            if now >= deadline {
+                                deadline += tick;
+                                if deadline < now {
+                                    deadline = now;
+                                }
+                            }
+                            // The FT300 measures at its own instants, not at the servo's ticks:
+                            // the plant is also advanced to each of them, so that a sample is
+                            // taken (and streamed) when it is due rather than up to a tick late.
+                            // (The plant integrates on a fixed grid, so the extra stops change
+                            // nothing else.)
+                            let wake =
+                                deadline.min(start + Duration::from_secs_f64(next_sample.max(0.0)));
                             // Even when behind, leave the lock free for a while so that replies
                             // and reports are never starved (the plant catches up next step).
-                            let pause = deadline
+                            let pause = wake
                                 .checked_duration_since(now)
                                 .unwrap_or_default()
                                 .max(Duration::from_micros(500));
-                            if deadline < now {
-                                deadline = now;
-                            }
                             std::thread::sleep(pause);
                         }
                     })?,
