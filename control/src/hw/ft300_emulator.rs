@@ -25,6 +25,21 @@ use std::time::{Duration, Instant};
 /// Where the wrench comes from, `[N; N·m]` in the sensor frame.
 pub trait WrenchSource: Send {
     fn wrench(&mut self, t: f64) -> [f64; 6];
+
+    /// Whether the source takes its samples on a clock of its own (the virtual arm's simulated
+    /// FT300): the stream then sends each of them once, as soon as it exists, instead of sampling
+    /// the source at `rate_hz`. A real FT300 sends a sample when it measures it; sampling a source
+    /// that is itself sampled at 100 Hz on a second 100 Hz clock would add up to a period of delay
+    /// and, as the two clocks slip, send some samples twice and skip others.
+    fn clocked(&self) -> bool {
+        false
+    }
+
+    /// A clocked source's first sample after number `after`, with its number, waiting up to
+    /// `timeout` for it; `None` if there is none yet (or the source is not clocked).
+    fn next_sample(&mut self, _after: u64, _timeout: Duration) -> Option<(u64, [f64; 6])> {
+        None
+    }
 }
 
 /// A constant wrench plus white noise.
@@ -75,6 +90,23 @@ impl WrenchSource for SimulatedWrench {
             .unwrap_or_else(|e| e.into_inner())
             .ft300_wrench()
     }
+
+    fn clocked(&self) -> bool {
+        true
+    }
+
+    fn next_sample(&mut self, after: u64, timeout: Duration) -> Option<(u64, [f64; 6])> {
+        let mut c = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if c.ft300_sample_number() <= after {
+            let signal = c.sensor_signal();
+            c = signal
+                .wait_timeout(c, timeout)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        let k = c.ft300_sample_number();
+        (k > after).then(|| (k, c.ft300_wrench()))
+    }
 }
 
 /// Faults to inject into the stream.
@@ -95,6 +127,8 @@ pub struct Ft300EmulatorConfig {
     /// Where the line is: an existing tty to open, or a path at which to link a new pty's slave.
     pub pty: PathBuf,
     pub slave: u8,
+    /// Stream rate of a source without a clock of its own; a clocked source ([`SimulatedWrench`])
+    /// is streamed at its own sample rate (the simulated FT300's `sample_rate_hz`, 100 Hz).
     pub rate_hz: f64,
     /// `major.minor.patch` of the firmware text `"FTS-x.y.z"`.
     pub firmware: (u8, u8, u8),
@@ -157,12 +191,19 @@ struct Device {
     streaming: bool,
     jam_run: usize,
     rx: Vec<u8>,
+    /// The number of the clocked source's last sample streamed.
+    sent_sample: u64,
 }
 
 impl Device {
     fn wrench_counts(&mut self) -> [i16; 6] {
         let t = self.start.elapsed().as_secs_f64();
-        let mut w = self.source.wrench(t);
+        let w = self.source.wrench(t);
+        self.counts_of(t, w)
+    }
+
+    /// The device's counts of wrench `w` at time `t` (the bias drift and saturation applied).
+    fn counts_of(&mut self, t: f64, mut w: [f64; 6]) -> [i16; 6] {
         for x in w.iter_mut().take(3) {
             *x += self.cfg.faults.bias_drift_n_per_s * t;
         }
@@ -299,9 +340,15 @@ impl Device {
         }
     }
 
-    /// One stream frame, with the byte faults applied.
+    /// One stream frame of the source sampled now, with the byte faults applied.
     fn frame(&mut self, out: &mut Vec<u8>) {
         let counts = self.wrench_counts();
+        self.frame_of(&counts, out);
+    }
+
+    /// One stream frame of `counts`, with the byte faults applied.
+    fn frame_of(&mut self, counts: &[i16; 6], out: &mut Vec<u8>) {
+        let counts = *counts;
         let mut f = [0u8; proto::STREAM_FRAME_LEN];
         proto::encode_stream_frame(&mut f, &counts);
         let faults = self.cfg.faults.clone();
@@ -414,6 +461,7 @@ impl Ft300Emulator {
             streaming: false,
             jam_run: 0,
             rx: Vec::with_capacity(512),
+            sent_sample: 0,
         };
         let stop2 = Arc::clone(&stop);
         let thread = std::thread::Builder::new()
@@ -470,10 +518,44 @@ fn serve(
     stop: &AtomicBool,
 ) {
     let period = Duration::from_secs_f64(1.0 / dev.cfg.rate_hz);
+    let clocked = dev.source.clocked();
+    let line_wait = Duration::from_millis(2);
     let mut next = Instant::now();
     let mut buf = [0u8; 512];
     let mut out = Vec::with_capacity(512);
+    // Whether the port's reads return at once (streaming a clocked source: the wait is on the
+    // source's next sample instead).
+    let mut polling = false;
     while !stop.load(Ordering::Acquire) {
+        let stream_samples = clocked && dev.streaming;
+        if stream_samples != polling {
+            let wait = if stream_samples {
+                Duration::ZERO
+            } else {
+                line_wait
+            };
+            if port.set_timeout(wait).is_ok() {
+                polling = stream_samples;
+            }
+        }
+        if stream_samples {
+            if dev.sent_sample == 0 {
+                // Streaming starts with the sample the source has now.
+                dev.sent_sample = dev
+                    .source
+                    .next_sample(0, Duration::ZERO)
+                    .map_or(0, |(k, _)| k.saturating_sub(1));
+            }
+            if let Some((k, w)) = dev.source.next_sample(dev.sent_sample, line_wait) {
+                dev.sent_sample = k;
+                let t = dev.start.elapsed().as_secs_f64();
+                let counts = dev.counts_of(t, w);
+                out.clear();
+                dev.frame_of(&counts, &mut out);
+                // A reader that does not read fills the pty: drop frames rather than block.
+                let _ = port.write_all(&out);
+            }
+        }
         match port.read(&mut buf) {
             Ok(n) if n > 0 => {
                 if dev.streaming {
@@ -500,7 +582,12 @@ fn serve(
             // EIO on a master whose slave is closed, or a socat end that went away: wait.
             Err(_) => std::thread::sleep(Duration::from_millis(5)),
         }
-        if dev.streaming && Instant::now() >= next {
+        if !dev.streaming {
+            dev.sent_sample = 0;
+            next = Instant::now();
+        } else if stream_samples {
+            next = Instant::now();
+        } else if Instant::now() >= next {
             out.clear();
             dev.frame(&mut out);
             // A reader that does not read fills the pty: drop frames rather than block.
@@ -509,8 +596,6 @@ fn serve(
             if next < Instant::now() {
                 next = Instant::now() + period;
             }
-        } else if !dev.streaming {
-            next = Instant::now();
         }
     }
 }
