@@ -166,6 +166,9 @@ pub struct ArmCore {
     /// The wall clock the arm's time is counted on (set by [`XArmEmulator::start`]); without it,
     /// the time of the last step.
     clock: Option<Instant>,
+    /// The servo's cycle, s, and the cycle of the last target handed to it.
+    servo_period: f64,
+    last_slot: f64,
     /// Notified when the simulated FT300 has taken a new sample (waited on with the core's lock).
     sensor_signal: Arc<Condvar>,
 }
@@ -244,6 +247,8 @@ impl ArmCore {
             servo_targets: 0,
             requests: 0,
             clock: None,
+            servo_period: 0.004,
+            last_slot: f64::NEG_INFINITY,
             sensor_signal: Arc::new(Condvar::new()),
         })
     }
@@ -277,6 +282,31 @@ impl ArmCore {
         self.clock
             .map_or(self.t, |c| c.elapsed().as_secs_f64())
             .max(self.t)
+    }
+
+    /// The servo cycle a target arriving at `arrival` is taken in: the nearest cycle, or the one
+    /// after the last target's when that one is taken already (the servo takes one target a
+    /// cycle, in order, and falls behind by at most one cycle). Stamped on the servo's own grid,
+    /// successive targets are whole cycles apart, as the arm's servo sees them, whatever the jitter
+    /// of their arrival (stamped with the arrival itself, a target 3.9 ms after the last one and
+    /// the next 4.1 ms after it would make the plant's velocity feedforward lapse for 0.2 ms, a
+    /// jerk the FT300 reads as newtons). A target is acted on `servo_latency_s` ± half a cycle
+    /// after it arrives, depending on the phase of the loop against the arm's cycle:
+    /// `servo_latency_s` on average over phases, as the simulator's servo acts on the loop's.
+    fn servo_slot(&mut self, arrival: f64) -> f64 {
+        let p = self.servo_period;
+        let nearest = (arrival / p).round() * p;
+        let slot = if nearest <= self.last_slot + 0.5 * p {
+            if self.last_slot > nearest + 0.5 * p {
+                self.last_slot
+            } else {
+                self.last_slot + p
+            }
+        } else {
+            nearest
+        };
+        self.last_slot = slot;
+        slot
     }
 
     fn hold_here(&mut self) {
@@ -553,11 +583,13 @@ impl ArmCore {
                         } else {
                             self.servo_targets += 1;
                             self.last_target = q;
-                            // To the servo at once, stamped with the arrival time: the plant's
-                            // servo acts on it `servo_latency_s` (one 250 Hz period) later, as the
-                            // simulator's servo does for a target the loop writes. Holding it for
-                            // the next physics step as well would add a second, random 0–4 ms.
-                            let t = self.now();
+                            // To the servo at once, stamped with the servo cycle it arrives in:
+                            // the plant's servo acts on it `servo_latency_s` (one 250 Hz period)
+                            // after that, as the simulator's servo does for a target the loop
+                            // writes. Holding it for the next physics step as well would add a
+                            // second, random 0–4 ms.
+                            let arrival = self.now();
+                            let t = self.servo_slot(arrival);
                             let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
                             self.last_target_t = t;
                         }
@@ -756,7 +788,11 @@ impl XArmEmulator {
         let stop = Arc::new(AtomicBool::new(false));
         let conns: Arc<Mutex<Vec<JoinHandle<()>>>> = Arc::new(Mutex::new(Vec::new()));
         let start = Instant::now();
-        lock(&core).clock = Some(start);
+        {
+            let mut c = lock(&core);
+            c.clock = Some(start);
+            c.servo_period = cfg.tick_s;
+        }
         let mut threads = Vec::new();
         {
             let core = Arc::clone(&core);
