@@ -344,25 +344,22 @@ impl ArmCore {
         let dt = (t - self.t).max(0.0);
         self.t = t;
         if self.movable() {
-            match self.mode {
-                // Servo targets went to the servo when they arrived (`MOVE_SERVOJ`).
-                mode::JOINT_VELOCITY => {
-                    let active = t < self.velocity_until;
-                    if active {
-                        let mut q = self.velocity_q;
-                        for i in 0..self.n {
-                            q[i] += self.velocity[i] * dt;
-                        }
-                        if !self.within_limits(&q) {
-                            self.raise(error_code::JOINT_LIMIT);
-                        } else {
-                            self.velocity_q = q;
-                            let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
-                            self.last_target_t = t;
-                        }
+            // Servo targets went to the servo when they arrived (`MOVE_SERVOJ`).
+            if self.mode == mode::JOINT_VELOCITY {
+                let active = t < self.velocity_until;
+                if active {
+                    let mut q = self.velocity_q;
+                    for i in 0..self.n {
+                        q[i] += self.velocity[i] * dt;
+                    }
+                    if !self.within_limits(&q) {
+                        self.raise(error_code::JOINT_LIMIT);
+                    } else {
+                        self.velocity_q = q;
+                        let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
+                        self.last_target_t = t;
                     }
                 }
-                _ => {}
             }
         }
         let mut arm = self.arm;
