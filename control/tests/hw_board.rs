@@ -1,26 +1,27 @@
 //! The paper's board experiment through the real drivers: the xArm driver on loopback TCP to the
 //! virtual xArm, the FT300 driver on a pty to the virtual FT300 streaming that arm's sensor, the
 //! loop on the wall clock at 250 Hz (servo, the only mode the arm has). The figures are taken
-//! against the emulated plant's truth, read without ever blocking the loop (`try_lock`, keeping
-//! the last value).
+//! against the emulated plant's truth, read without ever blocking the loop (`try_lock`, keeping the
+//! last value).
 //!
 //! Measured here, medians: on a quiet machine (load 0.3–1.3, 9 runs) step, true force rms 0.22 N,
-//! max 0.51 N, position rms 0.27 mm; sine, 0.23 N, max 0.51 N, 0.28 mm (two of the 18 maxima
-//! 1.3 and 2.1 N, the others 0.43–0.55 N). With the 2 cores shared with another engineer's builds
-//! (load about 2.5, 6 runs): step 0.20 N, max 1.2 N (0.50–2.1), 0.34 mm; sine 0.23 N, max 1.06 N
-//! (0.58–2.1), 0.35 mm. On the embedded simulator: 0.17 / 0.45 N (step), 0.17 / 0.48 N (sine). Before the drivers and emulators stopped adding delay of their own (a
-//! servo target left the driver 1.9 ms late on average and waited for the virtual arm's next
-//! physics step, 2 ms more; a force sample reached the loop 7.7 ms after it was measured instead
-//! of 2.1 ms, and the virtual FT300 re-sampled the simulated one on a clock of its own, repeating
-//! and skipping samples), it was 0.48 / 3.3 N (step) and 0.39 / 1.85 N (sine).
+//! max 0.51 N, position rms 0.27 mm; sine, 0.23 N, max 0.51 N, 0.28 mm (two of the 18 maxima 1.3
+//! and 2.1 N, the others 0.43–0.55 N). With the 2 cores shared with another engineer's builds (load
+//! about 2.5, 6 runs): step 0.20 N, max 1.2 N (0.50–2.1), 0.34 mm; sine 0.23 N, max 1.06 N
+//! (0.58–2.1), 0.35 mm. On the embedded simulator: 0.17 / 0.45 N (step), 0.17 / 0.48 N (sine).
+//! Before the drivers and emulators stopped adding delay of their own (a servo target left the
+//! driver 1.9 ms late on average and waited for the virtual arm's next physics step, 2 ms more; a
+//! force sample reached the loop 7.7 ms after it was measured instead of 2.1 ms, and the virtual
+//! FT300 re-sampled the simulated one on a clock of its own, repeating and skipping samples), it
+//! was 0.48 / 3.3 N (step) and 0.39 / 1.85 N (sine).
 //!
 //! The servo targets of the controller issue (0.25 / 0.8 N) are met on the median, but without
 //! margin on the rms and not in every run on the max: the outliers are single events where the
 //! whole process (loop, emulator physics, sensor stream alike) is off the CPU for 8–50 ms, more
 //! often the busier the machine. So this test guards completion, the pose targets and a looser
-//! force bound, and prints the figures. The freshness bounds are relaxed
-//! (100 ms, 200 ms) as in `hw_loop.rs`: on a loaded machine the 30 ms defaults fault the run
-//! (correctly); `hw_xarm.rs` and `hw_ft300.rs` check them.
+//! force bound, and prints the figures. The freshness bounds are relaxed (100 ms, 200 ms) as in
+//! `hw_loop.rs`: on a loaded machine the 30 ms defaults fault the run (correctly); `hw_xarm.rs` and
+//! `hw_ft300.rs` check them.
 use control::experiments::board::{self, BoardSetup, ForceProfile};
 use control::hardware::{Actuation, Arm, ForceSensor, Hardware, Truth};
 use control::hw::config::{DriverHardware, HardwareConfig};
