@@ -62,7 +62,10 @@ fn schemathesis(
         .args(["--max-examples", &SCHEMATHESIS_EXAMPLES.to_string()])
         .args(["--max-time", &SCHEMATHESIS_SECONDS.to_string()])
         .args(["--seed", &seed])
-        .args(["--workers", "2"])
+        // One worker: with two, hypothesis's lambda-source LRU cache (not thread-safe) raced
+        // between the worker threads once in CI (a KeyError inside hypothesis, reported by
+        // schemathesis as a runtime error, with every generated case passing).
+        .args(["--workers", "1"])
         .args(["--request-timeout", "20"])
         .args([
             "--continue-on-failure",
