@@ -20,6 +20,9 @@ pub struct ForceEstimator {
     zero_sq_sum: Vector3<f64>,
     zero_rot_sum: Matrix3<f64>,
     zero_count: u32,
+    /// A zeroing is under way (asked for since the last [`ForceEstimator::finish_zero`]), even if
+    /// no sample has come.
+    zeroing: bool,
     last_seq: u64,
     zero: Option<(Vector6<f64>, Matrix3<f64>)>,
 }
@@ -41,6 +44,7 @@ impl ForceEstimator {
             zero_sq_sum: Vector3::zeros(),
             zero_rot_sum: Matrix3::zeros(),
             zero_count: 0,
+            zeroing: false,
             last_seq: u64::MAX,
             zero: None,
         }
@@ -57,6 +61,7 @@ impl ForceEstimator {
 
     /// Adds one sample to the zeroing average (each sensor sample counts once).
     pub fn accumulate_zero(&mut self, seq: u64, raw: &Vector6<f64>, r_sensor: &Matrix3<f64>) {
+        self.zeroing = true;
         if seq == self.last_seq {
             return;
         }
@@ -69,14 +74,13 @@ impl ForceEstimator {
         self.zero_count += 1;
     }
 
-    /// Ends zeroing: the average of the accumulated samples becomes the zero. Returns the number of
-    /// samples used (zero: nothing was accumulated and the previous zero, if any, stays).
-    pub fn finish_zero(&mut self) -> u32 {
-        self.finish_zero_report().samples
-    }
-
-    /// [`ForceEstimator::finish_zero`], with the spread of the samples.
-    pub fn finish_zero_report(&mut self) -> ZeroReport {
+    /// Ends a zeroing under way: the average of the accumulated samples becomes the zero (with no
+    /// sample, the previous zero, if any, stays). Returns how it went; `None` if no zeroing was
+    /// under way.
+    pub fn finish_zero(&mut self) -> Option<ZeroReport> {
+        if !std::mem::take(&mut self.zeroing) {
+            return None;
+        }
         let n = self.zero_count;
         let mut force_std_n: f64 = 0.0;
         if n > 0 {
@@ -93,10 +97,10 @@ impl ForceEstimator {
         self.zero_sq_sum = Vector3::zeros();
         self.zero_rot_sum = Matrix3::zeros();
         self.zero_count = 0;
-        ZeroReport {
+        Some(ZeroReport {
             samples: n,
             force_std_n,
-        }
+        })
     }
 
     /// The tool's weight as the sensor sees it at sensor orientation `r_sensor` (world from sensor).

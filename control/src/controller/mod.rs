@@ -627,8 +627,7 @@ pub struct Controller {
     rate_f: f64,
     /// Fault injection: make the next QP infeasible; the bound to put back after it.
     infeasible_next: bool,
-    /// Zeroing is under way (the reference asks for it), and how the last one went, until taken.
-    zeroing: bool,
+    /// How the last zeroing went, until taken.
     zero_report: Option<force::ZeroReport>,
     infeasible_restore: Option<f64>,
     q_d: Vec<f64>,
@@ -829,7 +828,6 @@ impl Controller {
             u_min,
             u_max,
             infeasible_next: false,
-            zeroing: false,
             zero_report: None,
             infeasible_restore: None,
             force_rate: 0.0,
@@ -919,13 +917,13 @@ impl Controller {
         self.safe.is_some()
     }
 
-    /// Enters the safe state from outside (hardware fault, operator abort).
     /// How the last zeroing of the sensor went, once (the tick after the reference stopped asking
     /// for it); `None` if none ended since the last call.
     pub fn take_zero_report(&mut self) -> Option<force::ZeroReport> {
         self.zero_report.take()
     }
 
+    /// Enters the safe state from outside (hardware fault, operator abort).
     pub fn enter_safe_state(&mut self, t: f64, fault: Fault) -> Fault {
         if self.safe.is_none() {
             let tau_dist = if self.tau_dist.iter().all(|v| v.is_finite()) {
@@ -1054,10 +1052,8 @@ impl Controller {
             let r_sensor = r * self.sensor_from_probe_rot;
             self.estimator
                 .accumulate_zero(ft.seq, &ft.wrench, &r_sensor);
-            self.zeroing = true;
-        } else if self.zeroing {
-            self.zeroing = false;
-            self.zero_report = Some(self.estimator.finish_zero_report());
+        } else if let Some(z) = self.estimator.finish_zero() {
+            self.zero_report = Some(z);
         }
         let (w_env, fc_meas, fu) = self.sensed_contact(&r, ft);
         self.last_contact_wrench = w_env;

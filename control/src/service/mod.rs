@@ -1132,8 +1132,6 @@ struct ScanTask {
     /// until the loop raises it.
     s_range: (f64, f64),
     off_back: Option<Fault>,
-    /// The zeroing before contact has been checked.
-    zero_checked: bool,
 }
 
 impl ScanTask {
@@ -1245,7 +1243,6 @@ impl ScanTask {
             sweep_t0: None,
             s_range: (req.start_s_m, req.start_s_m + length_m),
             off_back: None,
-            zero_checked: false,
             peak_force_n: 0.0,
             heartbeat_timeout_s: cfg.heartbeat_timeout_s,
             beats_seen: 0,
@@ -2076,25 +2073,25 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
             let f = self.controller.enter_safe_state(t, f);
             self.record_fault(f);
         }
-        // Pre-contact check: the sensor was zeroed in the air, on enough still samples. The report
-        // comes from the first approach tick's update; the probe is still 5 mm above the skin.
-        if let Some(task) = self.task.as_mut() {
-            if !task.zero_checked && matches!(task.phase, Some(Phase::Approach { .. })) {
-                if let Some(z) = self.controller.take_zero_report() {
-                    task.zero_checked = true;
-                    let spread_ok = z.force_std_n.is_finite() && z.force_std_n <= ZERO_MAX_STD_N;
-                    if z.samples < ZERO_MIN_SAMPLES || !spread_ok {
-                        let f = self.controller.enter_safe_state(
-                            t,
-                            Fault::ZeroFailed {
-                                samples: z.samples,
-                                force_std_n: z.force_std_n,
-                            },
-                        );
-                        self.record_fault(f);
-                    }
-                }
-            }
+        // Pre-contact check: the sensor was zeroed in the air, on enough still samples. A scan
+        // zeroes once, and the report comes (once) from the first approach tick's update: the
+        // probe is still 5 mm above the skin.
+        let bad_zero = match self.task {
+            Some(_) => self.controller.take_zero_report().filter(|z| {
+                let spread_ok = z.force_std_n.is_finite() && z.force_std_n <= ZERO_MAX_STD_N;
+                z.samples < ZERO_MIN_SAMPLES || !spread_ok
+            }),
+            None => None,
+        };
+        if let Some(z) = bad_zero {
+            let f = self.controller.enter_safe_state(
+                t,
+                Fault::ZeroFailed {
+                    samples: z.samples,
+                    force_std_n: z.force_std_n,
+                },
+            );
+            self.record_fault(f);
         }
         if let Some(demo) = self.demo.as_mut().filter(|d| !d.controlled()) {
             // Manual mode: the arm is moved by hand, the controller commands nothing.
