@@ -1428,15 +1428,6 @@ impl Controller {
         // The hold point, backed off along −z (out of the back), and never deeper than it was or
         // than the arm is now.
         let hold_depth = axis.dot(&safe.hold_pose.translation.vector);
-        self.model
-            .forward_kinematics(&mut self.target_data, arm.q());
-        let measured_depth = axis.dot(
-            &self
-                .model
-                .frame_pose(&self.target_data, self.probe)
-                .translation
-                .vector,
-        );
         // After the force ramp the target backs off at the retract speed, from where it is, to
         // `retract_distance_m` out of the hold point.
         let step = if elapsed >= ramp_s {
@@ -1444,16 +1435,23 @@ impl Controller {
         } else {
             0.0
         };
+        // `depth_m` never goes below the floor, so neither does this.
         let floor = hold_depth - sc.retract_distance_m;
-        let mut depth = (safe.depth_m - step).max(floor).min(safe.depth_m);
+        let mut depth = (safe.depth_m - step).max(floor);
         // On the servo, follow the arm out (down to the back-off's end) rather than pull it back
-        // in. (The torque-mode fallback is an impedance about the target: following the arm would
-        // take its stiffness away.)
-        let arm_is_out =
-            self.actuation == Actuation::Servo && measured_depth < depth && measured_depth >= floor;
-        if arm_is_out {
-            depth = measured_depth;
-        }
+        // in: the target is never deeper than the arm. (The torque-mode fallback is an impedance
+        // about the target: following the arm would take its stiffness away.)
+        let arm_is_out = self.actuation == Actuation::Servo && {
+            self.model
+                .forward_kinematics(&mut self.target_data, arm.q());
+            let p = self.model.frame_pose(&self.target_data, self.probe);
+            let measured_depth = axis.dot(&p.translation.vector);
+            let out = measured_depth < depth && measured_depth >= floor;
+            if out {
+                depth = measured_depth;
+            }
+            out
+        };
         if let Some(s) = self.safe.as_mut() {
             s.depth_m = depth;
         }
@@ -1481,13 +1479,6 @@ impl Controller {
                 for i in 0..3 {
                     twist[i] = (k * e_p[i]).clamp(-0.02, 0.02);
                     twist[i + 3] = k * e_r[i];
-                }
-                // Never toward the patient along the probe axis.
-                let inward = axis[0] * twist[0] + axis[1] * twist[1] + axis[2] * twist[2];
-                if inward > 0.0 {
-                    for i in 0..3 {
-                        twist[i] -= inward * axis[i];
-                    }
                 }
                 let mut y = [0.0; 6];
                 self.dls_solve(&twist, &mut y);
