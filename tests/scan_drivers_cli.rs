@@ -40,7 +40,11 @@ fn scan_runs_through_the_drivers_by_configuration() {
     // Pre-scan check: no probe calibration for the real probe, no scan.
     let uncalibrated = dir.join("uncalibrated.toml");
     let text = std::fs::read_to_string(&cfg).expect("config");
-    std::fs::write(&uncalibrated, text.replace(emulator::PROBE_CALIBRATION, "")).expect("write");
+    std::fs::write(
+        &uncalibrated,
+        text.replace(&emulator::probe_calibration_table(), ""),
+    )
+    .expect("write");
     let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
         .current_dir(root())
         .args(["scan", "--json", "--speed", "realtime", "--phantom"])

@@ -296,22 +296,17 @@ pub mod service {
         let mut sc = service_config(cfg, config_text)?;
         let hardware = control::hw::config::HardwareConfig::from_config_file_str(config_text)
             .map_err(|e| format!("[hardware]: {e}"))?;
-        // The probe calibration: the file's table; without one, the simulated probe's own on the
-        // simulator, and none on hardware (a real probe needs its measured calibration: scans
-        // are refused until it is configured).
-        let calibration = control::recon::ProbeCalibration::table_in(config_text)?;
-        sc.probe_calibration = match calibration {
-            Some(c) => Some(c),
-            None if hardware.is_simulated() => Some(
-                control::recon::ProbeCalibration::from_geometry(&sc.ultrasound.geometry),
-            ),
-            None => {
-                tracing::warn!(
-                    "no [probe_calibration] table: scans on the hardware are refused until the probe's calibration is configured"
-                );
-                None
-            }
-        };
+        let table = control::recon::ProbeCalibration::table_in(config_text)?;
+        sc.probe_calibration = control::recon::ProbeCalibration::of_rig(
+            table,
+            hardware.is_simulated(),
+            &sc.ultrasound.geometry,
+        );
+        if sc.probe_calibration.is_none() {
+            tracing::warn!(
+                "no [probe_calibration] table: scans on the hardware are refused until the probe's calibration is configured"
+            );
+        }
         if hardware.is_simulated() {
             return RobotService::start(sc);
         }

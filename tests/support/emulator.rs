@@ -51,9 +51,15 @@ impl Transport {
     }
 }
 
-/// The emulated probe's calibration (the simulated probe's geometry, as in config/default.toml): a
-/// scan on the drivers refuses to start without one.
-pub const PROBE_CALIBRATION: &str = "[probe_calibration]\norigin_m = [-0.04, 0.0, 0.0]\nu_axis_m_per_px = [0.000125, 0.0, 0.0]\nv_axis_m_per_px = [0.0, 0.0, 0.000125]\n";
+/// The emulated probe's calibration table (the simulated probe's own geometry): a scan on the
+/// drivers refuses to start without one.
+pub fn probe_calibration_table() -> String {
+    let c = control::recon::ProbeCalibration::default();
+    format!(
+        "[probe_calibration]\n{}",
+        toml::to_string(&c).expect("calibration as TOML")
+    )
+}
 
 /// Writes `dir/hardware.toml`: the xArm and FT300 drivers at the emulator, and the probe's
 /// calibration. Freshness bounds relaxed
@@ -70,7 +76,8 @@ pub fn config(dir: &Path, transport: &Transport) -> PathBuf {
         Transport::Unix => (format!("unix:{d}"), String::new()),
     };
     let text = format!(
-        "[hardware]\narm = \"xarm\"\narm_address = \"{address}\"\nforce_sensor = \"ft300\"\nserial_port = \"{d}/ft300\"\n[hardware.xarm]\n{report}stale_periods = 10.0\n[hardware.ft300]\nstale_s = 0.2\n{PROBE_CALIBRATION}"
+        "[hardware]\narm = \"xarm\"\narm_address = \"{address}\"\nforce_sensor = \"ft300\"\nserial_port = \"{d}/ft300\"\n[hardware.xarm]\n{report}stale_periods = 10.0\n[hardware.ft300]\nstale_s = 0.2\n{}",
+        probe_calibration_table()
     );
     let path = dir.join("hardware.toml");
     std::fs::write(&path, text).expect("write config");

@@ -222,6 +222,13 @@ impl ProbeCalibration {
         c.validate()?;
         Ok(Some(c))
     }
+
+    /// The calibration a rig has loaded: its configuration's `[probe_calibration]` table; without
+    /// one, the simulated probe's own (of `geometry`) on the simulator, and none on the hardware (a
+    /// real probe needs its measured calibration, and a scan refuses to start without it).
+    pub fn of_rig(table: Option<Self>, simulated: bool, geometry: &ProbeGeometry) -> Option<Self> {
+        table.or_else(|| simulated.then(|| Self::from_geometry(geometry)))
+    }
 }
 
 /// The reconstruction's part of a configuration file: `[reconstruction]` and

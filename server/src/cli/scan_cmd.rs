@@ -126,16 +126,13 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(format!("{}: {e}", path.display())))?;
     }
     let on_drivers = !hardware.is_simulated();
-    if on_drivers {
-        // A real probe's frames are placed by its measured calibration, never the simulated one.
-        if calibration.is_none() {
-            return Err(CliError::Usage(
-                "--config: no [probe_calibration] table; a scan on the hardware needs the probe's measured calibration".into(),
-            ));
-        }
-        setup.probe_calibration = calibration;
-    } else if calibration.is_some() {
-        setup.probe_calibration = calibration;
+    // A real probe's frames are placed by its measured calibration, never the simulated one.
+    setup.probe_calibration =
+        ProbeCalibration::of_rig(calibration, !on_drivers, &setup.ultrasound.geometry);
+    if setup.probe_calibration.is_none() {
+        return Err(CliError::Usage(
+            "--config: no [probe_calibration] table; a scan on the hardware needs the probe's measured calibration".into(),
+        ));
     }
     if let Some(i) = a
         .inject
