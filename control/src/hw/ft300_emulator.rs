@@ -343,12 +343,11 @@ impl Device {
     /// One stream frame of the source sampled now, with the byte faults applied.
     fn frame(&mut self, out: &mut Vec<u8>) {
         let counts = self.wrench_counts();
-        self.frame_of(&counts, out);
+        self.frame_of(counts, out);
     }
 
     /// One stream frame of `counts`, with the byte faults applied.
-    fn frame_of(&mut self, counts: &[i16; 6], out: &mut Vec<u8>) {
-        let counts = *counts;
+    fn frame_of(&mut self, counts: [i16; 6], out: &mut Vec<u8>) {
         let mut f = [0u8; proto::STREAM_FRAME_LEN];
         proto::encode_stream_frame(&mut f, &counts);
         let faults = self.cfg.faults.clone();
@@ -551,7 +550,7 @@ fn serve(
                 let t = dev.start.elapsed().as_secs_f64();
                 let counts = dev.counts_of(t, w);
                 out.clear();
-                dev.frame_of(&counts, &mut out);
+                dev.frame_of(counts, &mut out);
                 // A reader that does not read fills the pty: drop frames rather than block.
                 let _ = port.write_all(&out);
             }

@@ -296,14 +296,11 @@ impl ArmCore {
     fn servo_slot(&mut self, arrival: f64) -> f64 {
         let p = self.servo_period;
         let nearest = (arrival / p).round() * p;
-        let slot = if nearest <= self.last_slot + 0.5 * p {
-            if self.last_slot > nearest + 0.5 * p {
-                self.last_slot
-            } else {
-                self.last_slot + p
-            }
+        // Both are on the servo's grid: the same cycle as the last target's, or another.
+        let slot = if (nearest - self.last_slot).abs() < 0.5 * p {
+            self.last_slot + p
         } else {
-            nearest
+            nearest.max(self.last_slot)
         };
         self.last_slot = slot;
         slot
@@ -431,8 +428,6 @@ impl ArmCore {
         }
     }
 
-    /// The simulated FT300's latest sample (sensor frame, with the device's bias, noise and
-    /// quantisation), `[N; N·m]`.
     /// The number of the simulated FT300's latest sample (0: none yet).
     pub fn ft300_sample_number(&self) -> u64 {
         self.sim.ft300().latest().seq
@@ -456,6 +451,9 @@ impl ArmCore {
     pub fn sensor_signal(&self) -> Arc<Condvar> {
         Arc::clone(&self.sensor_signal)
     }
+
+    /// The simulated FT300's latest sample (sensor frame, with the device's bias, noise and
+    /// quantisation), `[N; N·m]`.
     pub fn ft300_wrench(&self) -> [f64; 6] {
         let w = self.sim.ft300().latest().wrench;
         std::array::from_fn(|i| w[i])
