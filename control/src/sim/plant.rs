@@ -130,16 +130,16 @@ struct SurfaceMotion {
 impl SurfaceMotion {
     /// Shift from the configured place and velocity at time `t`.
     fn at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
-        if self.duration_s <= 0.0 {
-            return if t >= self.t0 {
-                (self.from + self.by, Vector3::zeros())
-            } else {
-                (self.from, Vector3::zeros())
-            };
-        }
-        let x = ((t - self.t0) / self.duration_s).clamp(0.0, 1.0);
-        let s = x * x * (3.0 - 2.0 * x);
-        let ds = 6.0 * x * (1.0 - x) / self.duration_s;
+        let (s, ds) = if self.duration_s > 0.0 {
+            let x = ((t - self.t0) / self.duration_s).clamp(0.0, 1.0);
+            (
+                x * x * (3.0 - 2.0 * x),
+                6.0 * x * (1.0 - x) / self.duration_s,
+            )
+        } else {
+            // At once.
+            (if t >= self.t0 { 1.0 } else { 0.0 }, 0.0)
+        };
         (self.from + self.by * s, self.by * ds)
     }
 }
@@ -548,12 +548,6 @@ impl Plant {
             t0: t,
             duration_s: duration_s.max(0.0),
         };
-    }
-
-    /// How far the surface is moved from its configured place now, and its velocity, m and m/s
-    /// (see [`Plant::move_surface`]).
-    pub fn surface_shift(&self) -> (Vector3<f64>, Vector3<f64>) {
-        self.surface_motion.at(self.time_s())
     }
 
     /// Where the hand holds: on the probe (the default; its wrench passes through the FT300 with the
