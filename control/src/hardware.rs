@@ -195,9 +195,27 @@ pub trait Hand {
 }
 
 /// Everything the real-time loop drives: an arm and a force/torque sensor.
+///
+/// The loop reads and writes through [`Hardware::read_arm`], [`Hardware::read_sensor`] and
+/// [`Hardware::write_arm`], which go to the devices unless a decorator stands in between (as
+/// [`crate::inject::Injecting`] does, the way openrr wraps a client in a `JointPositionLimiter`).
 pub trait Hardware: Send {
+    /// The arm, for its lifecycle calls (and its cycle calls, by default).
     fn arm(&mut self) -> &mut dyn Arm;
+    /// The sensor, for its lifecycle calls (and its cycle calls, by default).
     fn sensor(&mut self) -> &mut dyn ForceSensor;
+    /// Cycle: the arm's state at loop time `t` ([`Arm::read`]). Real-time.
+    fn read_arm(&mut self, t: f64, state: &mut ArmState) -> CycleStatus {
+        self.arm().read(t, state)
+    }
+    /// Cycle: the sensor's latest sample at loop time `t` ([`ForceSensor::read`]). Real-time.
+    fn read_sensor(&mut self, t: f64, sample: &mut WrenchSample) -> CycleStatus {
+        self.sensor().read(t, sample)
+    }
+    /// Cycle: this period's command to the arm ([`Arm::write`]). Real-time.
+    fn write_arm(&mut self, t: f64, command: &ArmCommand) -> CycleStatus {
+        self.arm().write(t, command)
+    }
     /// Ground truth, where the backend has it (the simulator); `None` on real hardware.
     fn truth(&self) -> Option<Truth> {
         None
@@ -220,6 +238,15 @@ impl<H: Hardware + ?Sized> Hardware for Box<H> {
     }
     fn sensor(&mut self) -> &mut dyn ForceSensor {
         (**self).sensor()
+    }
+    fn read_arm(&mut self, t: f64, state: &mut ArmState) -> CycleStatus {
+        (**self).read_arm(t, state)
+    }
+    fn read_sensor(&mut self, t: f64, sample: &mut WrenchSample) -> CycleStatus {
+        (**self).read_sensor(t, sample)
+    }
+    fn write_arm(&mut self, t: f64, command: &ArmCommand) -> CycleStatus {
+        (**self).write_arm(t, command)
     }
     fn truth(&self) -> Option<Truth> {
         (**self).truth()

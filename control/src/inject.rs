@@ -17,8 +17,24 @@
 //! | `abort` | — | the operator aborts |
 //! | `heartbeat-loss` | — | the operator's console stops sending heartbeats |
 //! | `detector-stuck` | mm (15) | from then on the detector reports the spinous process that far to the probe's side, confidently (locked onto a wrong structure): guidance steers the probe sideways until the loop's back-region check stops it |
+//!
+//! Nothing of this is inside the loop. [`Injecting`] wraps the hardware, as openrr wraps a client
+//! in `JointPositionLimiter<C>`: it corrupts what the arm's and the sensor's reads return (or, for
+//! a surface jump, moves the simulated world), and acts through the operator's command path
+//! ([`crate::service::Operator`]: the abort, the heartbeat it stops sending, and the solver-failure
+//! hook). A stuck detector is a [`crate::service::DetectionFilter`] on the ultrasound machine's
+//! output. The injector learns when the sweep began, and what the loop did, from the telemetry a
+//! console reads. [`Plan`] prepares all of it for one scan and reports what each fault did.
 use std::fmt;
 use std::str::FromStr;
+
+mod injecting;
+mod plan;
+mod stuck;
+
+pub use injecting::Injecting;
+pub use plan::{InjectionReport, Plan};
+pub use stuck::StuckDetector;
 
 /// What is injected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]

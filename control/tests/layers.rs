@@ -15,8 +15,6 @@ use std::path::{Path, PathBuf};
 /// Remove an entry when the cycle is gone; the test fails on a stale entry. The coordinator empties
 /// this list when the branches are merged.
 const KNOWN_CYCLES: &[(&str, &[&str])] = &[
-    // Removed by helper "arch-svc" (experiments stand above the service).
-    ("control", &["experiments::scan", "service"]),
     // Removed by helper "us" (recon/coronal ↔ recon/curvature).
     ("control", &["recon::coronal", "recon::curvature"]),
     // Removed by helper "srvsafe" (live ↔ api/demonstrations ↔ api/mod, api/results ↔ dicom).

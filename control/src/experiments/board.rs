@@ -16,6 +16,8 @@ use crate::controller::{
 use crate::hardware::{Actuation, ArmCommand, Hardware};
 use crate::model::RobotModel;
 use crate::rt::{self, Cycle, Flow, LoopStats, Speed};
+use crate::service::io::{safe_state_done, HardwareIo};
+use crate::service::record::push_bounded;
 use crate::sim::{contact::ContactMaterial, contact::FlatBoard, SimConfig, Simulator};
 use crate::so3;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -111,27 +113,7 @@ pub struct BoardRow {
     pub command: [f64; 6],
 }
 
-/// Root-mean-square and largest absolute value.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct ErrorFigures {
-    pub rms: f64,
-    pub max_abs: f64,
-}
-
-impl ErrorFigures {
-    pub fn of(values: impl Iterator<Item = f64>) -> Self {
-        let (mut s2, mut m, mut k) = (0.0, 0.0f64, 0usize);
-        for v in values {
-            s2 += v * v;
-            m = m.max(v.abs());
-            k += 1;
-        }
-        Self {
-            rms: if k > 0 { (s2 / k as f64).sqrt() } else { 0.0 },
-            max_abs: m,
-        }
-    }
-}
+pub use crate::service::ErrorFigures;
 
 /// What a board run measured.
 #[derive(Debug, Clone)]
@@ -182,7 +164,7 @@ struct BoardCycle {
     setup: BoardSetup,
     r_d: Matrix3<f64>,
     start_pose: Isometry3<f64>,
-    io: super::HardwareIo,
+    io: HardwareIo,
     phase: Phase,
     rows: Vec<BoardRow>,
     faults: Vec<Fault>,
@@ -266,8 +248,9 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
     }
 
     fn update(&mut self, t: f64) -> Flow {
-        if let Some(f) = self.io.apply_fault(&mut self.controller, t) {
-            super::push_bounded(&mut self.faults, f);
+        if let Some(f) = self.io.take_fault() {
+            let f = self.controller.enter_safe_state(t, f);
+            push_bounded(&mut self.faults, f);
         }
         // Phase transitions.
         match self.phase {
@@ -313,7 +296,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
             if matches!(f, Fault::QpFailed { .. } | Fault::QpNonFiniteData) {
                 self.qp_failures += 1;
             }
-            super::push_bounded(&mut self.faults, f);
+            push_bounded(&mut self.faults, f);
         }
         self.last = Some(report);
         if let Phase::Stroke { t0, .. } = self.phase {
@@ -349,7 +332,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
         }
         // A run that faulted ends once the safe state has backed the probe off.
         if report.mode == crate::controller::Mode::Safe
-            && super::safe_state_done(&self.controller, t, &mut self.fault_t)
+            && safe_state_done(&self.controller, t, &mut self.fault_t)
         {
             return Flow::Stop;
         }
@@ -476,7 +459,7 @@ fn run_on<H: Hardware + 'static>(
         controller,
         r_d,
         start_pose,
-        io: super::HardwareIo::new(model.nv()),
+        io: HardwareIo::new(model.nv()),
         phase: Phase::Zero,
         rows: Vec::with_capacity(stroke_ticks),
         faults: Vec::with_capacity(64),

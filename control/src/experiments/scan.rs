@@ -14,15 +14,17 @@
 
 use crate::controller::{ControllerConfig, Fault};
 use crate::detector::{Detection, DetectorConfig};
-use crate::experiments::board::ErrorFigures;
 use crate::guidance::{force_for_bmi, GuidanceConfig};
 use crate::hardware::Actuation;
+use crate::inject::Plan;
 use crate::lfd::schedule::GainSchedule;
 use crate::model::RobotModel;
 use crate::phantom::{Phantom, ProbePlacement};
 use crate::recon::{Incremental, ProbeCalibration, ReconConfig, ReconError, Reconstruction};
 use crate::rt::{LoopStats, Speed};
-use crate::service::{RobotService, ScanEnd, ScanRequest, ServiceConfig, ServiceEvent};
+use crate::service::{
+    ErrorFigures, RobotService, ScanEnd, ScanRequest, ServiceConfig, ServiceEvent,
+};
 use crate::sim::SimConfig;
 use crate::ultrasound::{UltrasoundConfig, UltrasoundRenderer};
 use nalgebra::{Isometry3, Vector3};
@@ -58,7 +60,7 @@ pub struct ScanSetup {
     /// Faults to inject (see [`crate::inject`]).
     pub injections: Vec<crate::inject::Injection>,
     /// The loop's checks of the hardware's freshness and saturation.
-    pub watchdog: crate::experiments::Watchdog,
+    pub watchdog: crate::service::Watchdog,
 }
 
 impl ScanSetup {
@@ -81,41 +83,12 @@ impl ScanSetup {
             reconstruction: None,
             probe_calibration: Some(ProbeCalibration::default()),
             injections: Vec::new(),
-            watchdog: crate::experiments::Watchdog::default(),
+            watchdog: crate::service::Watchdog::default(),
         }
     }
 }
 
-/// One telemetry row (every tick of the sweep, decimated to 50 Hz).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ScanRow {
-    pub t: f64,
-    pub force_true_n: f64,
-    pub force_measured_n: f64,
-    pub force_ref_n: f64,
-    /// True probe position and the reference, base frame.
-    pub position: Vector3<f64>,
-    pub position_ref: Vector3<f64>,
-    /// Height along the spine and lateral error of the probe centre from the true line, m.
-    pub s_m: f64,
-    pub lateral_error_m: f64,
-    /// The true line's lateral offset at that height, m (phantom's right).
-    pub line_r_m: f64,
-    pub probe_r_m: f64,
-    pub offset_filtered_m: f64,
-    pub locked: bool,
-}
-
-/// One frame's record: when, where, and what the detector said (its pixels are in
-/// [`ScanOutcome::pixels`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FrameRecord {
-    pub t: f64,
-    pub pose: Isometry3<f64>,
-    pub detection: Detection,
-    /// True lateral offset of the process in the image, m (evaluation only), if one was visible.
-    pub true_offset_m: Option<f64>,
-}
+pub use crate::service::{FrameRecord, ScanRow};
 
 /// What a scan measured.
 pub struct ScanOutcome {
@@ -148,7 +121,7 @@ pub struct ScanOutcome {
     /// The largest pressing force of the whole scan, every tick (true on the simulator), N.
     pub peak_force_n: f64,
     /// What each injected fault did.
-    pub injections: Vec<crate::service::InjectionReport>,
+    pub injections: Vec<crate::inject::InjectionReport>,
     /// Sweep frames the loop recorded that did not reach this thread (the service drops a frame
     /// rather than wait for a slow reader in real time); always 0 at [`Speed::Max`].
     pub frames_dropped: usize,
@@ -218,8 +191,10 @@ fn run_inner(
     cfg.detector = setup.detector;
     cfg.watchdog = setup.watchdog;
     cfg.probe_calibration = setup.probe_calibration;
+    let plan = Plan::new(setup.injections.clone(), cfg.heartbeat_timeout_s);
     let mut req = ScanRequest::new(0, force_n);
-    req.injections = setup.injections.clone();
+    req.heartbeat = plan.needs_heartbeat();
+    req.detection_filter = plan.detection_filter();
     req.speed_m_per_s = setup.guidance.speed_m_per_s;
     req.start_s_m = setup.start_s_m;
     req.length_m = setup.length_m;
@@ -243,11 +218,9 @@ fn run_inner(
         }
         None => None,
     };
-    let service = match hardware {
-        None => RobotService::start_with_scan(cfg, req),
-        Some(hw) => RobotService::start_with_scan_on(cfg, req, hw),
-    }
-    .map_err(|e| ScanError::Setup(e.to_string()))?;
+    let service =
+        RobotService::start_with_scan_through(cfg, req, hardware, |hw, op| plan.wrap(hw, op))
+            .map_err(|e| ScanError::Setup(e.to_string()))?;
     let capacity = (length_m / setup.guidance.speed_m_per_s * 10.0 * 1.2) as usize + 64;
     let mut frames: Vec<FrameRecord> = Vec::with_capacity(capacity);
     let mut pixels: Vec<u8> = Vec::with_capacity(capacity * frame_size.0 * frame_size.1);
@@ -353,7 +326,7 @@ fn run_inner(
             ScanEnd::NoContact => "no_contact",
         },
         peak_force_n: result.peak_force_n,
-        injections: result.injections.clone(),
+        injections: plan.reports(&result),
         force_setpoint_n: result.force_setpoint_n,
         stats,
         frames_dropped: result.frames.len().saturating_sub(frames.len()),

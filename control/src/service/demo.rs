@@ -15,12 +15,14 @@
 //! Like a scan, the task is built on the caller's thread with its record's capacity reserved, and
 //! goes back out whole when it ends, so the loop never allocates or frees it.
 
-use super::{min_jerk, transit_duration, Activity, ServiceConfig, PARK_HEIGHT_M};
+use super::io::HardwareIo;
+use super::scan::{min_jerk, transit_duration, PARK_HEIGHT_M};
+use super::telemetry::Activity;
+use super::ServiceConfig;
 use crate::controller::{NormalReference, Reference};
 use crate::experiments::demonstrate::{
     self, DemoSummary, HandConfig, HandStep, Recorder, SimulatedExpert, ZERO_S,
 };
-use crate::experiments::HardwareIo;
 use crate::hardware::{Actuation, Hardware};
 use crate::lfd::demo::Demonstration;
 use crate::model::{FrameId, ModelData, RobotModel};

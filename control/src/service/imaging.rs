@@ -17,8 +17,24 @@ use crate::detector::{Detection, SpinousDetector};
 use crate::ultrasound::{Frame, UltrasoundRenderer};
 use nalgebra::Isometry3;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
+
+/// What the guidance is told of a frame: the detected process's lateral offset in the image, m,
+/// and how confident the detector is of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Steer {
+    pub offset_m: f64,
+    pub confidence: f64,
+}
+
+/// Stands between the detector and the guidance on the ultrasound thread, and may change what the
+/// guidance is told of the frame taken at `t_frame` (loop time, s). The frame's own record keeps
+/// the detector's output. [`crate::inject`]'s stuck detector is one.
+pub trait DetectionFilter: Send + Sync {
+    fn filter(&self, t_frame: f64, steer: &mut Steer);
+}
 
 /// A scan's renderer and detector. Built on the caller's thread, moved to the imager when the scan
 /// starts, and freed there.
@@ -26,6 +42,7 @@ pub(super) struct Imaging {
     pub scan_id: i64,
     pub renderer: UltrasoundRenderer,
     pub detector: SpinousDetector,
+    pub filter: Option<Arc<dyn DetectionFilter>>,
 }
 
 /// One acquisition: where the probe was and how hard it pressed when the frame was taken.
@@ -56,6 +73,9 @@ pub(super) struct Imaged {
     pub offset_m: f64,
     pub depth_m: f64,
     pub confident: bool,
+    /// What the guidance is told (the detector's offset and confidence, unless a filter changed
+    /// them).
+    pub steer: Steer,
     /// The true lateral offset of a visible process in the image, m (evaluation only).
     pub true_offset_m: Option<f64>,
     /// The pixels in a pool buffer; `None` when the pool was empty (the frame is not published,
@@ -125,9 +145,18 @@ fn run(
                         b.pixels.copy_from_slice(&scratch.pixels);
                         b
                     });
+                let offset_m = im.detector.offset_m(&detection);
+                let mut steer = Steer {
+                    offset_m,
+                    confidence: detection.confidence,
+                };
+                if let Some(f) = &im.filter {
+                    f.filter(req.t, &mut steer);
+                }
                 let out = Imaged {
                     req,
-                    offset_m: im.detector.offset_m(&detection),
+                    steer,
+                    offset_m,
                     depth_m: im.detector.depth_m(&detection),
                     confident: detection.is_confident(im.detector.threshold()),
                     detection,

@@ -1,0 +1,277 @@
+//! Telemetry: what the loop publishes every tick ([`Sample`]), the lock-free ring it goes through
+//! (one writer, the loop; any number of readers, none of which can hold the loop up), and the
+//! fault codes a sample carries.
+//!
+//! The loop only calls [`TelemetryRing::push`] (seqlock slots, no allocation, no lock); readers
+//! are [`TelemetryCursor`]s on any thread.
+
+use crate::controller::Fault;
+use crate::hw::slot::{f64_to_word, word_to_f64, SeqSlot, Words};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// What the loop is doing, as telemetry reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activity {
+    Idle,
+    Transit,
+    Zeroing,
+    Approach,
+    Settle,
+    Sweep,
+    Lift,
+    /// The controller's safe state: force ramped down, probe backed off, holding.
+    Safe,
+    /// A demonstration: the arm in manual mode, moved by hand and recorded.
+    Demonstrate,
+}
+
+impl Activity {
+    pub(super) fn code(self) -> u64 {
+        self as u64
+    }
+    pub(super) fn from_code(c: u64) -> Self {
+        use Activity::*;
+        [
+            Idle,
+            Transit,
+            Zeroing,
+            Approach,
+            Settle,
+            Sweep,
+            Lift,
+            Safe,
+            Demonstrate,
+        ]
+        .get(c as usize)
+        .copied()
+        .unwrap_or(Safe)
+    }
+}
+
+/// One tick's telemetry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Tick number since the service started.
+    pub seq: u64,
+    /// Loop time, s.
+    pub t: f64,
+    /// The running scan (`None` between scans).
+    pub scan_id: Option<i64>,
+    pub activity: Activity,
+    /// Code of the last fault (`Fault::External` codes, or one of `FAULT_*`), 0 for none.
+    pub fault_code: u16,
+    pub q: [f64; 6],
+    /// Probe pose from the controller's model: position (m) and quaternion `[w, x, y, z]`.
+    pub position: [f64; 3],
+    pub quaternion: [f64; 4],
+    pub force_measured_n: f64,
+    pub force_ref_n: f64,
+    /// The simulator's true contact force (NaN on hardware).
+    pub force_true_n: f64,
+    /// Guidance's filtered lateral offset of the spinous process in the image, m.
+    pub lateral_offset_m: f64,
+    /// Progress of the sweep, 0–1, and the time it still needs, s.
+    pub progress: f64,
+    pub eta_s: f64,
+    /// Compute time of the last update, µs.
+    pub update_us: f64,
+    /// Frames and telemetry samples dropped so far because the server was behind.
+    pub dropped: u64,
+}
+
+/// Fault codes in telemetry for the controller's own faults.
+pub const FAULT_NON_FINITE: u16 = 0xF1;
+pub const FAULT_QP: u16 = 0xF2;
+pub const FAULT_FORCE_LIMIT: u16 = 0xF3;
+pub const FAULT_SENSOR_SILENT: u16 = 0xF4;
+pub const FAULT_SENSOR_SATURATED: u16 = 0xF5;
+pub const FAULT_ARM_STALE: u16 = 0xF6;
+pub const FAULT_HEARTBEAT: u16 = 0xF7;
+pub const FAULT_OVERRUNS: u16 = 0xF8;
+pub const FAULT_LIMITS: u16 = 0xF9;
+pub const FAULT_OFF_BACK: u16 = 0xFA;
+pub const FAULT_ZERO: u16 = 0xFB;
+
+/// The telemetry code of a fault.
+pub fn fault_code(f: &Fault) -> u16 {
+    match f {
+        Fault::NonFiniteMeasurement => FAULT_NON_FINITE,
+        Fault::QpFailed { .. } | Fault::QpNonFiniteData => FAULT_QP,
+        Fault::ForceLimit { .. } => FAULT_FORCE_LIMIT,
+        Fault::JointLimit { .. } | Fault::Workspace { .. } => FAULT_LIMITS,
+        Fault::OffBack { .. } => FAULT_OFF_BACK,
+        Fault::ZeroFailed { .. } => FAULT_ZERO,
+        Fault::External { code } => *code,
+        Fault::SensorSilent { .. } => FAULT_SENSOR_SILENT,
+        Fault::SensorSaturated { .. } => FAULT_SENSOR_SATURATED,
+        Fault::ArmStale { .. } => FAULT_ARM_STALE,
+        Fault::Heartbeat { .. } => FAULT_HEARTBEAT,
+        Fault::Overruns { .. } => FAULT_OVERRUNS,
+    }
+}
+
+const SAMPLE_WORDS: usize = 32;
+
+impl Words<SAMPLE_WORDS> for Sample {
+    fn to_words(&self, w: &mut [u64; SAMPLE_WORDS]) {
+        w[0] = self.seq;
+        w[1] = f64_to_word(self.t);
+        w[2] = self.scan_id.map_or(u64::MAX, |id| id as u64);
+        w[3] = self.activity.code();
+        w[4] = u64::from(self.fault_code);
+        for i in 0..6 {
+            w[5 + i] = f64_to_word(self.q[i]);
+        }
+        for i in 0..3 {
+            w[11 + i] = f64_to_word(self.position[i]);
+        }
+        for i in 0..4 {
+            w[14 + i] = f64_to_word(self.quaternion[i]);
+        }
+        w[18] = f64_to_word(self.force_measured_n);
+        w[19] = f64_to_word(self.force_ref_n);
+        w[20] = f64_to_word(self.force_true_n);
+        w[21] = f64_to_word(self.lateral_offset_m);
+        w[22] = f64_to_word(self.progress);
+        w[23] = f64_to_word(self.eta_s);
+        w[24] = f64_to_word(self.update_us);
+        w[25] = self.dropped;
+    }
+    fn from_words(w: &[u64; SAMPLE_WORDS]) -> Self {
+        Self {
+            seq: w[0],
+            t: word_to_f64(w[1]),
+            scan_id: (w[2] != u64::MAX).then_some(w[2] as i64),
+            activity: Activity::from_code(w[3]),
+            fault_code: w[4] as u16,
+            q: std::array::from_fn(|i| word_to_f64(w[5 + i])),
+            position: std::array::from_fn(|i| word_to_f64(w[11 + i])),
+            quaternion: std::array::from_fn(|i| word_to_f64(w[14 + i])),
+            force_measured_n: word_to_f64(w[18]),
+            force_ref_n: word_to_f64(w[19]),
+            force_true_n: word_to_f64(w[20]),
+            lateral_offset_m: word_to_f64(w[21]),
+            progress: word_to_f64(w[22]),
+            eta_s: word_to_f64(w[23]),
+            update_us: word_to_f64(w[24]),
+            dropped: w[25],
+        }
+    }
+}
+
+/// A ring of seqlock slots with one writer (the loop) and any number of independent readers.
+pub(super) struct TelemetryRing {
+    slots: Vec<SeqSlot<SAMPLE_WORDS>>,
+    /// Samples written so far.
+    head: AtomicU64,
+}
+
+impl TelemetryRing {
+    /// Prepare (the caller): allocates every slot.
+    pub(super) fn new(capacity: usize) -> Self {
+        Self {
+            slots: (0..capacity.max(2)).map(|_| SeqSlot::new()).collect(),
+            head: AtomicU64::new(0),
+        }
+    }
+
+    /// Perform (the loop): writes the next sample over the oldest. Never blocks or allocates.
+    pub(super) fn push(&self, s: &Sample) {
+        let h = self.head.load(Ordering::Relaxed);
+        self.slots[(h % self.slots.len() as u64) as usize].write(s);
+        self.head.store(h + 1, Ordering::Release);
+    }
+
+    /// Samples written so far.
+    pub(super) fn head(&self) -> u64 {
+        self.head.load(Ordering::Acquire)
+    }
+
+    /// Slots in the ring.
+    pub(super) fn len(&self) -> u64 {
+        self.slots.len() as u64
+    }
+
+    /// A reader starting at the newest sample; with `progress`, one the loop waits for at
+    /// [`Speed::Max`](crate::rt::Speed::Max) (the recorder).
+    pub(super) fn cursor(self: &Arc<Self>, progress: Option<Arc<AtomicU64>>) -> TelemetryCursor {
+        let next = self.head().saturating_sub(1);
+        if let Some(p) = &progress {
+            p.store(next, Ordering::Release);
+        }
+        TelemetryCursor {
+            ring: self.clone(),
+            next,
+            lost: 0,
+            progress,
+        }
+    }
+}
+
+/// A reader's position in the telemetry. Never blocks the loop; a reader that falls more than the
+/// ring's length behind skips ahead and counts what it lost.
+pub struct TelemetryCursor {
+    ring: Arc<TelemetryRing>,
+    next: u64,
+    lost: u64,
+    /// Shared with the loop when this cursor gates a [`Speed::Max`] run (the recorder).
+    progress: Option<Arc<AtomicU64>>,
+}
+
+/// `next()` gives the next sample if one was written since, and never blocks. The iterator is not
+/// fused: after `None`, a later call may give a sample.
+impl Iterator for TelemetryCursor {
+    type Item = Sample;
+
+    fn next(&mut self) -> Option<Sample> {
+        let len = self.ring.slots.len() as u64;
+        loop {
+            let head = self.ring.head.load(Ordering::Acquire);
+            if self.next >= head {
+                return None;
+            }
+            // Keep a margin of one slot: the writer may be overwriting the oldest.
+            if head - self.next >= len {
+                let skip_to = head - len + 1;
+                self.lost += skip_to - self.next;
+                self.next = skip_to;
+            }
+            let slot = &self.ring.slots[(self.next % len) as usize];
+            match slot.try_read::<Sample>() {
+                Some((s, _)) if s.seq == self.next => {
+                    self.next += 1;
+                    if let Some(p) = &self.progress {
+                        p.store(self.next, Ordering::Release);
+                    }
+                    return Some(s);
+                }
+                // Overwritten meanwhile (or torn): skip it.
+                _ => {
+                    self.lost += 1;
+                    self.next += 1;
+                }
+            }
+        }
+    }
+}
+
+impl TelemetryCursor {
+    /// The newest sample, skipping everything older (for displays).
+    pub fn latest(&mut self) -> Option<Sample> {
+        let head = self.ring.head.load(Ordering::Acquire);
+        if head == 0 {
+            return None;
+        }
+        if head > self.next + 1 {
+            self.next = head - 1;
+        }
+        self.next()
+    }
+
+    /// Samples this cursor skipped because it fell behind.
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+}
