@@ -14,6 +14,7 @@ pub mod live;
 pub mod logging;
 pub mod metrics;
 pub mod openapi;
+pub mod pump;
 pub mod recording;
 pub mod results;
 pub mod robot;

@@ -21,7 +21,7 @@ use utoipa::{Modify, OpenApi};
         demonstrations::record, demonstrations::stop, demonstrations::list, demonstrations::fetch,
         demonstrations::samples_csv,
         profiles::learn, profiles::list, profiles::fetch,
-        crate::live::scan_live, crate::live::robot_live,
+        crate::api::live::scan_live, crate::api::live::robot_live,
         crate::api::recordings::recording_mcap, crate::metrics::metrics,
     ),
     components(schemas(crate::error::ErrorBody, crate::robot::LiveSample)),

@@ -1,6 +1,7 @@
 //! REST under `/api/v1`: one module per resource, each with its own router.
 pub mod admin;
 pub mod demonstrations;
+pub mod live;
 pub mod patients;
 pub mod profiles;
 pub mod recordings;
@@ -26,7 +27,7 @@ pub fn router() -> Router<AppState> {
         .merge(recordings::router())
         .merge(demonstrations::router())
         .merge(profiles::router())
-        .merge(crate::live::router())
+        .merge(live::router())
         .fallback(|| async { ApiError::NotFound("route") })
 }
 

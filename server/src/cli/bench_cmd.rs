@@ -9,7 +9,7 @@ use anyhow::Context;
 use futures_util::StreamExt;
 use serde_json::{json, Value};
 use spinesweep_server::config::ServerConfig;
-use spinesweep_server::{app, db, live, AppState};
+use spinesweep_server::{app, db, live, pump, AppState};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -108,7 +108,7 @@ async fn bench(
         .context("token")?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind).await?;
     let addr = listener.local_addr()?.to_string();
-    let _pump = live::spawn_pump(state.clone());
+    let _pump = pump::spawn_pump(state.clone());
     let mut probe = state.live.subscribe();
     tokio::spawn(async move { axum::serve(listener, app(state)).await });
 

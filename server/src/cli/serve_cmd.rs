@@ -4,7 +4,7 @@ use super::CliError;
 use anyhow::Context;
 use spinesweep_server::config::ServerConfig;
 use spinesweep_server::logging::LogFormat;
-use spinesweep_server::{app, db, live, AppState};
+use spinesweep_server::{app, db, pump, AppState};
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -105,7 +105,7 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         );
         say(format, &format!("(or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)"));
     }
-    let pump = live::spawn_pump(state.clone());
+    let pump = pump::spawn_pump(state.clone());
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
     say(format, &format!("listening on http://{addr}"));
     axum::serve(listener, app(state))
