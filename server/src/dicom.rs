@@ -17,12 +17,12 @@
 //! UIDs are `2.25.<a random 128-bit UUID as a decimal integer>` (ITU-T X.667 / DICOM PS3.5 B.2:
 //! no registered root needed). A scan's three UIDs are drawn at its first export and kept in
 //! `scan_results`, so every export of a scan is the same instance.
-use crate::error::{ApiError, ApiResult};
+//!
+//! This module only encodes; `api::results::coronal_for_scan` gathers a scan's object
+//! from the records.
 use dicom_core::{DataElement, PrimitiveValue, VR};
 use dicom_dictionary_std::{tags, uids};
 use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
-use sqlx::SqlitePool;
-use std::path::Path;
 
 /// The SOP class of the coronal image: Secondary Capture Image Storage.
 pub const SOP_CLASS_SECONDARY_CAPTURE: &str = uids::SECONDARY_CAPTURE_IMAGE_STORAGE;
@@ -185,81 +185,6 @@ pub fn coronal_secondary_capture(c: &CoronalDicom<'_>) -> Result<Vec<u8>, String
     let mut out = Vec::with_capacity(c.pixels.len() + 4096);
     file.write_all(&mut out).map_err(|e| e.to_string())?;
     Ok(out)
-}
-
-/// A scan's coronal image as DICOM, ready to send or write.
-#[derive(Debug)]
-pub struct ExportedDicom {
-    /// `scan-{id}-coronal.dcm`.
-    pub file_name: String,
-    pub sop_uid: String,
-    pub bytes: Vec<u8>,
-}
-
-/// Builds the coronal DICOM object of a scan from the records and `coronal.png`: 404 for an
-/// unknown scan, 409 while its results are not ready.
-pub async fn coronal_for_scan(
-    db: &SqlitePool,
-    data_dir: &Path,
-    scan_id: i64,
-) -> ApiResult<ExportedDicom> {
-    let row = crate::api::results::ready_row(db, scan_id).await?;
-    let scan = crate::api::scans::load(db, scan_id).await?;
-    let patient = crate::api::patients::load(db, scan.patient_id).await?;
-    let (study_uid, series_uid, sop_uid) = match (row.study_uid, row.series_uid, row.sop_uid) {
-        (Some(a), Some(b), Some(c)) => (a, b, c),
-        _ => {
-            let fresh = || new_uid().map_err(ApiError::internal);
-            // Only the first export draws them; a concurrent one keeps the winner's.
-            sqlx::query(
-                "UPDATE scan_results SET study_uid = ?, series_uid = ?, sop_uid = ?
-                 WHERE scan_id = ? AND study_uid IS NULL",
-            )
-            .bind(fresh()?)
-            .bind(fresh()?)
-            .bind(fresh()?)
-            .bind(scan_id)
-            .execute(db)
-            .await?;
-            sqlx::query_as::<_, (String, String, String)>(
-                "SELECT study_uid, series_uid, sop_uid FROM scan_results WHERE scan_id = ?",
-            )
-            .bind(scan_id)
-            .fetch_one(db)
-            .await?
-        }
-    };
-    let png_rel = row
-        .coronal_png
-        .ok_or_else(|| ApiError::internal("no coronal.png recorded"))?;
-    let png = tokio::fs::read(data_dir.join(&png_rel))
-        .await
-        .map_err(|e| ApiError::internal(format!("{png_rel}: {e}")))?;
-    let mut pixels = Vec::new();
-    let (width, height) = control::recon::image::decode_grey_png(&png, &mut pixels)
-        .map_err(|e| ApiError::internal(format!("{png_rel}: {e}")))?;
-    let study_datetime = scan.started_at.as_deref().unwrap_or(&scan.created_at);
-    let bytes = coronal_secondary_capture(&CoronalDicom {
-        patient_name: &patient.name,
-        patient_id: &patient.pseudonym,
-        birth_date: Some(&patient.date_of_birth),
-        sex: Some(&patient.sex),
-        study_datetime,
-        scan_id,
-        study_uid: &study_uid,
-        series_uid: &series_uid,
-        sop_uid: &sop_uid,
-        width,
-        height,
-        pixels: &pixels,
-        pixel_spacing_mm: row.voxel_mm.unwrap_or(0.0),
-    })
-    .map_err(ApiError::internal)?;
-    Ok(ExportedDicom {
-        file_name: format!("scan-{scan_id}-coronal.dcm"),
-        sop_uid,
-        bytes,
-    })
 }
 
 #[cfg(test)]

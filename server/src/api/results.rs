@@ -4,6 +4,7 @@
 use super::{Json, Path};
 use crate::audit;
 use crate::auth::Caller;
+use crate::dicom;
 use crate::error::{ApiError, ApiResult};
 use crate::AppState;
 use axum::extract::State;
@@ -336,7 +337,7 @@ pub async fn coronal_dcm(
     caller: Caller,
     Path(id): Path<i64>,
 ) -> ApiResult<Response> {
-    let dcm = crate::dicom::coronal_for_scan(&state.db, &state.cfg.data_dir, id).await?;
+    let dcm = coronal_for_scan(&state.db, &state.cfg.data_dir, id).await?;
     audit::record(
         &state.db,
         &caller.actor(),
@@ -357,4 +358,79 @@ pub async fn coronal_dcm(
         dcm.bytes,
     )
         .into_response())
+}
+
+/// A scan's coronal image as DICOM, ready to send or write.
+#[derive(Debug)]
+pub struct ExportedDicom {
+    /// `scan-{id}-coronal.dcm`.
+    pub file_name: String,
+    pub sop_uid: String,
+    pub bytes: Vec<u8>,
+}
+
+/// Builds the coronal DICOM object of a scan from the records and `coronal.png`: 404 for an
+/// unknown scan, 409 while its results are not ready.
+pub async fn coronal_for_scan(
+    db: &SqlitePool,
+    data_dir: &std::path::Path,
+    scan_id: i64,
+) -> ApiResult<ExportedDicom> {
+    let row = ready_row(db, scan_id).await?;
+    let scan = super::scans::load(db, scan_id).await?;
+    let patient = super::patients::load(db, scan.patient_id).await?;
+    let (study_uid, series_uid, sop_uid) = match (row.study_uid, row.series_uid, row.sop_uid) {
+        (Some(a), Some(b), Some(c)) => (a, b, c),
+        _ => {
+            let fresh = || dicom::new_uid().map_err(ApiError::internal);
+            // Only the first export draws them; a concurrent one keeps the winner's.
+            sqlx::query(
+                "UPDATE scan_results SET study_uid = ?, series_uid = ?, sop_uid = ?
+                 WHERE scan_id = ? AND study_uid IS NULL",
+            )
+            .bind(fresh()?)
+            .bind(fresh()?)
+            .bind(fresh()?)
+            .bind(scan_id)
+            .execute(db)
+            .await?;
+            sqlx::query_as::<_, (String, String, String)>(
+                "SELECT study_uid, series_uid, sop_uid FROM scan_results WHERE scan_id = ?",
+            )
+            .bind(scan_id)
+            .fetch_one(db)
+            .await?
+        }
+    };
+    let png_rel = row
+        .coronal_png
+        .ok_or_else(|| ApiError::internal("no coronal.png recorded"))?;
+    let png = tokio::fs::read(data_dir.join(&png_rel))
+        .await
+        .map_err(|e| ApiError::internal(format!("{png_rel}: {e}")))?;
+    let mut pixels = Vec::new();
+    let (width, height) = control::recon::image::decode_grey_png(&png, &mut pixels)
+        .map_err(|e| ApiError::internal(format!("{png_rel}: {e}")))?;
+    let study_datetime = scan.started_at.as_deref().unwrap_or(&scan.created_at);
+    let bytes = dicom::coronal_secondary_capture(&dicom::CoronalDicom {
+        patient_name: &patient.name,
+        patient_id: &patient.pseudonym,
+        birth_date: Some(&patient.date_of_birth),
+        sex: Some(&patient.sex),
+        study_datetime,
+        scan_id,
+        study_uid: &study_uid,
+        series_uid: &series_uid,
+        sop_uid: &sop_uid,
+        width,
+        height,
+        pixels: &pixels,
+        pixel_spacing_mm: row.voxel_mm.unwrap_or(0.0),
+    })
+    .map_err(ApiError::internal)?;
+    Ok(ExportedDicom {
+        file_name: format!("scan-{scan_id}-coronal.dcm"),
+        sop_uid,
+        bytes,
+    })
 }

@@ -192,7 +192,7 @@ fn run_dicom(a: DicomArgs) -> Result<(), CliError> {
         let pool = spinesweep_server::db::open(&cfg.database)
             .await
             .with_context(|| format!("opening {}", cfg.database.display()))?;
-        let dcm = spinesweep_server::dicom::coronal_for_scan(&pool, &cfg.data_dir, a.scan)
+        let dcm = spinesweep_server::api::results::coronal_for_scan(&pool, &cfg.data_dir, a.scan)
             .await
             .map_err(|e| match e {
                 ApiError::NotFound(what) => {
