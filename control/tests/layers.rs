@@ -17,9 +17,6 @@ use std::path::{Path, PathBuf};
 const KNOWN_CYCLES: &[(&str, &[&str])] = &[
     // Removed by helper "us" (recon/coronal ↔ recon/curvature).
     ("control", &["recon::coronal", "recon::curvature"]),
-    // Removed by helper "srvsafe" (live ↔ api/demonstrations ↔ api/mod, api/results ↔ dicom).
-    ("server", &["api", "api::demonstrations", "live"]),
-    ("server", &["api::results", "dicom"]),
 ];
 
 #[test]
