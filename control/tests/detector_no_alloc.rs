@@ -1,55 +1,12 @@
 //! After construction, rendering a frame and detecting in it do not touch the heap.
-//!
-//! `unsafe_code` is denied workspace-wide; it is allowed in this file only because implementing
-//! `GlobalAlloc` is unsafe by definition (its methods are `unsafe fn`s forwarding to `System`).
-#![allow(unsafe_code)]
 
 use control::detector::{DetectorConfig, SpinousDetector};
 use control::phantom::{Phantom, ProbePlacement};
 use control::ultrasound::{Frame, UltrasoundConfig, UltrasoundRenderer};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::hint::black_box;
 
-struct Counting;
-
-thread_local! {
-    static COUNT: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note() {
-    COUNT.with(|c| c.set(c.get() + 1));
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = COUNT.with(Cell::get);
-    f();
-    COUNT.with(Cell::get) - before
-}
+mod common;
+use common::alloc::allocations_in;
 
 #[test]
 fn the_counter_counts() {

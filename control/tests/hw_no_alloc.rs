@@ -2,10 +2,6 @@
 //! thread and must not touch the heap: a counting global allocator checks it while the drivers
 //! stream to the virtual xArm (loopback TCP) and read the virtual FT300 (a pty). Allocations by
 //! the drivers' own I/O threads are not counted (the count is per thread), only the loop's.
-//!
-//! `unsafe_code` is denied workspace-wide; it is allowed in this file only because implementing
-//! `GlobalAlloc` is unsafe by definition (its methods are `unsafe fn`s forwarding to `System`).
-#![allow(unsafe_code)]
 
 use control::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, ForceSensor, WrenchSample, MAX_JOINTS,
@@ -16,50 +12,10 @@ use control::hw::xarm_driver::{XArmConfig, XArmDriver};
 use control::hw::xarm_emulator::{board_start, XArmEmulator, XArmEmulatorConfig};
 use control::model::RobotModel;
 use control::sim::{NoSurface, SimConfig, Simulator};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::time::{Duration, Instant};
 
-/// Forwards to `System`, counting allocations (and reallocations) per thread, so that the test
-/// harness and tests on other threads cannot disturb the count.
-struct Counting;
-
-thread_local! {
-    // Const-initialised and without destructor: using it never allocates.
-    static COUNT: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note() {
-    COUNT.with(|c| c.set(c.get() + 1));
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations() -> usize {
-    COUNT.with(Cell::get)
-}
+mod common;
+use common::alloc::allocations;
 
 #[test]
 fn driver_cycles_do_not_allocate() {

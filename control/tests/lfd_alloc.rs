@@ -2,10 +2,6 @@
 //! one fit does not grow with the number of iterations), and the schedule the controller reads each
 //! tick (`gains_at`, `probe_gains_at`, `reference_gains`, `d_at_position`, GMR) allocates nothing at all. A counting global allocator
 //! checks that.
-//!
-//! `unsafe_code` is denied workspace-wide; it is allowed in this file only because implementing
-//! `GlobalAlloc` is unsafe by definition (its methods are `unsafe fn`s forwarding to `System`).
-#![allow(unsafe_code)]
 
 use control::lfd::gmm::{EmConfig, Gmm};
 use control::lfd::schedule::ScheduleInput;
@@ -13,52 +9,10 @@ use control::lfd::synth::{synthesize, SynthConfig};
 use control::lfd::{learn, Channel, LearnConfig, Prepared};
 use control::so3;
 use nalgebra::Vector3;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::hint::black_box;
 
-/// Forwards to `System`, counting allocations (and reallocations) per thread, so that tests running
-/// in parallel cannot disturb each other's counts.
-struct Counting;
-
-thread_local! {
-    // Const-initialised and without destructor: using it never allocates.
-    static COUNT: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note() {
-    COUNT.with(|c| c.set(c.get() + 1));
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations<T>(f: impl FnOnce() -> T) -> (usize, T) {
-    let before = COUNT.with(Cell::get);
-    let out = f();
-    (COUNT.with(Cell::get) - before, out)
-}
+mod common;
+use common::alloc::allocations_of as allocations;
 
 #[test]
 fn em_allocates_nothing_inside_its_iterations() {

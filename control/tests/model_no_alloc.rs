@@ -1,64 +1,12 @@
 //! Once `RobotModel` and `ModelData` exist, the model's algorithms must not touch the heap: the
 //! real-time thread calls them every tick. A counting global allocator checks that.
-//!
-//! `unsafe_code` is denied workspace-wide; it is allowed in this file only because implementing
-//! `GlobalAlloc` is unsafe by definition (its methods are `unsafe fn`s forwarding to `System`).
-#![allow(unsafe_code)]
 
 use control::model::{ModelData, RobotModel};
 use nalgebra::{DMatrix, Vector6};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::hint::black_box;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// Forwards to `System`, counting allocations (and reallocations): all of them in `ALLOCATIONS`,
-/// and per thread in `COUNT`. The checks use the per-thread count, so that the test harness and
-/// tests running in parallel on other threads cannot disturb them.
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Const-initialised and without destructor: using it never allocates.
-    static COUNT: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note() {
-    ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    COUNT.with(|c| c.set(c.get() + 1));
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-/// Number of allocations `f` makes on this thread.
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = COUNT.with(Cell::get);
-    f();
-    COUNT.with(Cell::get) - before
-}
+mod common;
+use common::alloc::allocations_in;
 
 #[test]
 fn the_counter_counts() {
@@ -68,7 +16,6 @@ fn the_counter_counts() {
         drop(black_box(v));
     });
     assert_eq!(n, 1);
-    assert!(ALLOCATIONS.load(Ordering::Relaxed) >= 1);
 }
 
 #[test]

@@ -1,59 +1,15 @@
 //! The simulator's cycle (`Arm::read`, `Arm::write`, `ForceSensor::read`) runs on the real-time thread
 //! and must not touch the heap once the simulator is built. A counting global allocator checks that,
 //! in every actuation, in and out of contact, through FT300 samples and servo targets in flight.
-//!
-//! `unsafe_code` is denied workspace-wide; it is allowed in this file only because implementing
-//! `GlobalAlloc` is unsafe by definition (its methods are `unsafe fn`s forwarding to `System`).
-#![allow(unsafe_code)]
 
 use control::hardware::{Actuation, ArmCommand, ArmState, CycleStatus, Hardware, WrenchSample};
 use control::model::{ModelData, RobotModel};
 use control::sim::{ContactMaterial, FlatBoard, SimConfig, Simulator};
 use nalgebra::{Vector3, Vector6};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::hint::black_box;
 
-/// Forwards to `System`, counting allocations (and reallocations) per thread, so that the test
-/// harness and tests on other threads cannot disturb the count.
-struct Counting;
-
-thread_local! {
-    // Const-initialised and without destructor: using it never allocates.
-    static COUNT: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note() {
-    COUNT.with(|c| c.set(c.get() + 1));
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations() -> usize {
-    COUNT.with(Cell::get)
-}
+mod common;
+use common::alloc::allocations;
 
 const Q0: [f64; 6] = [0.0, -0.3, -1.0, 0.0, 1.3, 0.0];
 
