@@ -14,24 +14,112 @@
 //!   admittance (a face pressed flat feels no moment); about probe `x` (pitch along the sweep) the
 //!   probe's `y` axis is turned toward the tangent of the path it has actually travelled under force
 //!   control, which follows the back.
-//! - Force: a setpoint from the body mass index ([`force_for_bmi`]) or given.
+//! - Force: a setpoint from the body mass index ([`ForcePolicy`]) or given, inside
+//!   [`FORCE_SETPOINT_N`].
 
 use nalgebra::{Matrix3, Vector3};
 
-/// Force setpoint from the body mass index: < 18.5 → 7 N, 18.5–25 → 10 N, 25–30 → 12 N, ≥ 30 → 15 N
-/// (the paper saw clearer images at higher force; 7 N and 15 N on its phantom, 10 N on a volunteer),
-/// clamped to [3, 20] N.
-pub fn force_for_bmi(bmi: f64) -> f64 {
-    let f: f64 = if bmi < 18.5 {
-        7.0
-    } else if bmi < 25.0 {
-        10.0
-    } else if bmi < 30.0 {
-        12.0
-    } else {
-        15.0
-    };
-    f.clamp(3.0, 20.0)
+/// The lowest and highest contact-force setpoint a scan may run at, N: every BMI policy's table and
+/// any operator override are held to this range (the server's configuration, the API, the command
+/// line and the service check against it).
+pub const FORCE_SETPOINT_N: (f64, f64) = (3.0, 20.0);
+
+/// The slowest and fastest sweep up the spine, m/s. 10 mm/s is the fastest the guidance follows
+/// the line with frames at 10 fps (1 mm between frames, two reconstruction voxels) and the paper's
+/// 3 mm/s well inside; the service once allowed 20 mm/s but the guidance it built refused anything
+/// over 10, so 10 mm/s was already the limit a scan could run at.
+pub const SWEEP_SPEED_M_PER_S: (f64, f64) = (1e-4, 0.010);
+
+/// Whether a sweep speed is one a scan may run at (finite, inside [`SWEEP_SPEED_M_PER_S`]).
+pub fn sweep_speed_ok(speed_m_per_s: f64) -> bool {
+    let (lo, hi) = SWEEP_SPEED_M_PER_S;
+    speed_m_per_s.is_finite() && (lo..=hi).contains(&speed_m_per_s)
+}
+
+/// Whether a force setpoint is one a scan may run at (finite, inside [`FORCE_SETPOINT_N`]).
+pub fn force_setpoint_ok(force_n: f64) -> bool {
+    let (lo, hi) = FORCE_SETPOINT_N;
+    force_n.is_finite() && (lo..=hi).contains(&force_n)
+}
+
+/// BMI → contact-force setpoint (the `[server.force_policy]` table of a configuration file):
+/// `force_n[i]` applies below `bmi_below[i]`, the last entry of `force_n` at and above the last
+/// threshold. The result is clamped to `[min_n, max_n]`, itself inside [`FORCE_SETPOINT_N`]. The
+/// default: < 18.5 → 7 N, 18.5–25 → 10 N, 25–30 → 12 N, ≥ 30 → 15 N (the paper saw clearer images
+/// at higher force; 7 N and 15 N on its phantom, 10 N on a volunteer).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForcePolicy {
+    pub bmi_below: Vec<f64>,
+    pub force_n: Vec<f64>,
+    pub min_n: f64,
+    pub max_n: f64,
+}
+
+impl Default for ForcePolicy {
+    fn default() -> Self {
+        Self {
+            bmi_below: vec![18.5, 25.0, 30.0],
+            force_n: vec![7.0, 10.0, 12.0, 15.0],
+            min_n: FORCE_SETPOINT_N.0,
+            max_n: FORCE_SETPOINT_N.1,
+        }
+    }
+}
+
+/// Why a [`ForcePolicy`] is not usable: the field (`force_policy.…`) and the reason.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct PolicyError {
+    pub field: &'static str,
+    pub reason: String,
+}
+
+impl ForcePolicy {
+    /// The setpoint for a BMI, clamped.
+    pub fn force_for_bmi(&self, bmi: f64) -> f64 {
+        let i = self.bmi_below.iter().take_while(|&&t| bmi >= t).count();
+        let f = self.force_n.get(i).copied().unwrap_or(self.max_n);
+        self.clamp(f)
+    }
+
+    pub fn clamp(&self, force_n: f64) -> f64 {
+        force_n.clamp(self.min_n, self.max_n)
+    }
+
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        let invalid = |field, reason: &str| {
+            Err(PolicyError {
+                field,
+                reason: reason.to_string(),
+            })
+        };
+        let (lo, hi) = FORCE_SETPOINT_N;
+        if !(self.min_n >= lo && self.max_n <= hi && self.min_n <= self.max_n) {
+            return Err(PolicyError {
+                field: "force_policy.min_n",
+                reason: format!("min_n ≤ max_n inside [{lo}, {hi}] N"),
+            });
+        }
+        if self.force_n.len() != self.bmi_below.len() + 1 {
+            return invalid(
+                "force_policy.force_n",
+                "needs one more entry than bmi_below",
+            );
+        }
+        if !self.bmi_below.windows(2).all(|w| w[0] < w[1])
+            || !self.bmi_below.iter().all(|b| b.is_finite())
+        {
+            return invalid(
+                "force_policy.bmi_below",
+                "thresholds must be finite and increasing",
+            );
+        }
+        if !self.force_n.iter().all(|f| f.is_finite()) {
+            return invalid("force_policy.force_n", "forces must be finite");
+        }
+        Ok(())
+    }
 }
 
 /// Guidance parameters.
@@ -87,7 +175,8 @@ impl GuidanceConfig {
                 Err(format!("guidance.{name}: {v} is outside [{lo}, {hi}]"))
             }
         };
-        check("speed_m_per_s", self.speed_m_per_s, 1e-4, 0.010)?;
+        let (lo, hi) = SWEEP_SPEED_M_PER_S;
+        check("speed_m_per_s", self.speed_m_per_s, lo, hi)?;
         check("lateral_gain_per_s", self.lateral_gain_per_s, 0.0, 20.0)?;
         check(
             "lateral_integral_gain_per_s2",
@@ -407,10 +496,11 @@ mod tests {
 
     #[test]
     fn bmi_policy() {
-        assert_eq!(force_for_bmi(17.0), 7.0);
-        assert_eq!(force_for_bmi(22.0), 10.0);
-        assert_eq!(force_for_bmi(27.0), 12.0);
-        assert_eq!(force_for_bmi(35.0), 15.0);
+        let p = ForcePolicy::default();
+        assert_eq!(p.force_for_bmi(17.0), 7.0);
+        assert_eq!(p.force_for_bmi(22.0), 10.0);
+        assert_eq!(p.force_for_bmi(27.0), 12.0);
+        assert_eq!(p.force_for_bmi(35.0), 15.0);
     }
 
     #[test]

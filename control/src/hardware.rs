@@ -25,7 +25,22 @@ pub enum Actuation {
     Manual,
 }
 
+impl std::fmt::Display for Actuation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl Actuation {
+    /// The name a configuration file and the command line use (`torque`, `servo`, `manual`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Actuation::Torque => "torque",
+            Actuation::Servo => "servo",
+            Actuation::Manual => "manual",
+        }
+    }
+
     /// The control period this actuation runs at, in seconds.
     pub fn period_s(self) -> f64 {
         match self {

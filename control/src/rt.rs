@@ -18,6 +18,22 @@ pub enum Speed {
     Max,
 }
 
+impl Speed {
+    /// The name a configuration file and the command line use (`realtime`, `max`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Speed::Realtime => "realtime",
+            Speed::Max => "max",
+        }
+    }
+}
+
+impl std::fmt::Display for Speed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl std::str::FromStr for Speed {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

@@ -102,3 +102,23 @@ fn an_unreachable_or_oversized_scan_is_refused_before_anything_moves() {
         .expect("refused");
     assert!(err.to_string().contains("outside [3, 20] N"), "{err}");
 }
+
+/// Without a given force the scan takes its setpoint from the phantom's BMI by the configured
+/// policy (the `[server.force_policy]` table the server reads too), not from a built-in table.
+#[test]
+fn the_setpoint_comes_from_the_configured_bmi_policy() {
+    let straight = phantom("straight");
+    let mut setup = ScanSetup::new(Actuation::Servo);
+    setup.length_m = Some(0.005);
+    setup.force_policy = control::guidance::ForcePolicy {
+        bmi_below: vec![straight.bmi() + 1.0],
+        force_n: vec![13.0, 4.0],
+        ..Default::default()
+    };
+    let out = scan::run(&model(), &straight, setup).expect("scan runs");
+    assert_eq!(out.force_setpoint_n, 13.0);
+    assert_ne!(
+        control::guidance::ForcePolicy::default().force_for_bmi(straight.bmi()),
+        13.0
+    );
+}

@@ -4,12 +4,14 @@
 //! Like the other tables it is strict: an unknown field is refused, naming it. Other tables of the
 //! same file (`[controller]`, `[sim]`, `[hardware]`, ...) are left to their owners. Relative paths
 //! are taken from the directory of the configuration file.
+use control::hardware::Actuation;
+use control::rt::Speed;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// The lowest and highest force setpoint ever used, N: the policy's table and any operator override
-/// are clamped to this range.
-pub const FORCE_CLAMP_N: (f64, f64) = (3.0, 20.0);
+/// The BMI → force policy and the range every setpoint is held to are control's, shared with the
+/// command line and the service.
+pub use control::guidance::{ForcePolicy, FORCE_SETPOINT_N};
 
 /// The `[server]` table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -30,9 +32,9 @@ pub struct ServerConfig {
     /// Robot description.
     pub urdf: PathBuf,
     /// `realtime` (wall clock) or `max` (simulated clock, as fast as possible; tests, benchmarks).
-    pub speed: String,
+    pub speed: Speed,
     /// `servo` or `torque`.
-    pub actuation: String,
+    pub actuation: Actuation,
     /// SCHED_FIFO priority of the real-time thread (0: the default policy).
     pub rt_priority: u8,
     /// How long a command to the control thread may wait for its acknowledgement, ms.
@@ -63,8 +65,8 @@ impl Default for ServerConfig {
             session_hours: 12.0,
             phantom: PathBuf::from("phantoms/straight.toml"),
             urdf: PathBuf::from("robots/xarm6.urdf"),
-            speed: "realtime".into(),
-            actuation: "servo".into(),
+            speed: Speed::Realtime,
+            actuation: Actuation::Servo,
             rt_priority: 80,
             command_timeout_ms: 2000,
             live_rate_hz: 50.0,
@@ -74,70 +76,6 @@ impl Default for ServerConfig {
             heartbeat_timeout_s: 2.0,
             force_policy: ForcePolicy::default(),
         }
-    }
-}
-
-/// BMI → contact-force setpoint: `force_n[i]` applies below `bmi_below[i]`, the last entry of
-/// `force_n` at and above the last threshold. The result is clamped to `[min_n, max_n]`, itself
-/// inside [`FORCE_CLAMP_N`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ForcePolicy {
-    pub bmi_below: Vec<f64>,
-    pub force_n: Vec<f64>,
-    pub min_n: f64,
-    pub max_n: f64,
-}
-
-impl Default for ForcePolicy {
-    fn default() -> Self {
-        Self {
-            bmi_below: vec![18.5, 25.0, 30.0],
-            force_n: vec![7.0, 10.0, 12.0, 15.0],
-            min_n: FORCE_CLAMP_N.0,
-            max_n: FORCE_CLAMP_N.1,
-        }
-    }
-}
-
-impl ForcePolicy {
-    /// The setpoint for a BMI, clamped.
-    pub fn force_for_bmi(&self, bmi: f64) -> f64 {
-        let i = self.bmi_below.iter().take_while(|&&t| bmi >= t).count();
-        let f = self.force_n.get(i).copied().unwrap_or(self.max_n);
-        self.clamp(f)
-    }
-
-    pub fn clamp(&self, force_n: f64) -> f64 {
-        force_n.clamp(self.min_n, self.max_n)
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        let (lo, hi) = FORCE_CLAMP_N;
-        if !(self.min_n >= lo && self.max_n <= hi && self.min_n <= self.max_n) {
-            return Err(invalid(
-                "force_policy.min_n",
-                format!("min_n ≤ max_n inside [{lo}, {hi}] N"),
-            ));
-        }
-        if self.force_n.len() != self.bmi_below.len() + 1 {
-            return Err(invalid(
-                "force_policy.force_n",
-                "needs one more entry than bmi_below",
-            ));
-        }
-        if !self.bmi_below.windows(2).all(|w| w[0] < w[1])
-            || !self.bmi_below.iter().all(|b| b.is_finite())
-        {
-            return Err(invalid(
-                "force_policy.bmi_below",
-                "thresholds must be finite and increasing",
-            ));
-        }
-        if !self.force_n.iter().all(|f| f.is_finite()) {
-            return Err(invalid("force_policy.force_n", "forces must be finite"));
-        }
-        Ok(())
     }
 }
 
@@ -212,10 +150,7 @@ impl ServerConfig {
 
     /// The control loop's period for the configured actuation, s.
     pub fn control_period_s(&self) -> f64 {
-        match self.actuation.as_str() {
-            "torque" => control::hardware::Actuation::Torque.period_s(),
-            _ => control::hardware::Actuation::Servo.period_s(),
-        }
+        self.actuation.period_s()
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -225,10 +160,8 @@ impl ServerConfig {
         if !(self.session_hours > 0.0 && self.session_hours <= 24.0 * 30.0) {
             return Err(invalid("session_hours", "must be in (0, 720]"));
         }
-        if !matches!(self.speed.as_str(), "realtime" | "max") {
-            return Err(invalid("speed", "realtime or max"));
-        }
-        if !matches!(self.actuation.as_str(), "servo" | "torque") {
+        // A scanning server drives the arm; manual mode is a demonstration's, entered by it.
+        if self.actuation == Actuation::Manual {
             return Err(invalid("actuation", "servo or torque"));
         }
         if self.rt_priority > 99 {
@@ -249,7 +182,9 @@ impl ServerConfig {
         if self.command_timeout_ms == 0 {
             return Err(invalid("command_timeout_ms", "must be positive"));
         }
-        self.force_policy.validate()
+        self.force_policy
+            .validate()
+            .map_err(|e| invalid(e.field, e.reason))
     }
 }
 

@@ -130,7 +130,7 @@ fn start_recorder(state: &AppState) -> Option<Recorder> {
     match Recorder::start(
         state.cfg.data_dir.clone(),
         state.cfg.control_period_s(),
-        state.cfg.speed == "max",
+        state.cfg.speed == control::rt::Speed::Max,
         state.metrics.recording_dropped.clone(),
     ) {
         Ok(r) => Some(r),

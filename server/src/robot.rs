@@ -268,17 +268,10 @@ pub mod service {
             .map_err(|e| format!("{}: {e}", cfg.urdf.display()))?;
         let phantom = control::phantom::Phantom::from_file(&cfg.phantom)
             .map_err(|e| format!("{}: {e}", cfg.phantom.display()))?;
-        let actuation = match cfg.actuation.as_str() {
-            "torque" => control::hardware::Actuation::Torque,
-            _ => control::hardware::Actuation::Servo,
-        };
-        let mut sc = ServiceConfig::new(model, phantom, actuation);
+        let mut sc = ServiceConfig::new(model, phantom, cfg.actuation);
         sc.controller = controller;
         sc.sim = sim;
-        sc.speed = match cfg.speed.as_str() {
-            "max" => control::rt::Speed::Max,
-            _ => control::rt::Speed::Realtime,
-        };
+        sc.speed = cfg.speed;
         sc.rt_priority = (cfg.rt_priority > 0).then_some(cfg.rt_priority);
         if cfg.heartbeat_timeout_s > 0.0 {
             sc.heartbeat_timeout_s = cfg.heartbeat_timeout_s;

@@ -245,7 +245,8 @@ impl SimulatedExpert {
         let force_n = if hand.force_n > 0.0 {
             hand.force_n
         } else {
-            crate::guidance::force_for_bmi(phantom.bmi())
+            // A simulated person presses as the default BMI policy says.
+            crate::guidance::ForcePolicy::default().force_for_bmi(phantom.bmi())
         };
         let nominal: UnitQuaternion<f64> =
             nalgebra::Rotation3::from_matrix_unchecked(phantom.nominal_rotation()).into();

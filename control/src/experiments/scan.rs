@@ -14,7 +14,7 @@
 
 use crate::controller::{ControllerConfig, Fault};
 use crate::detector::{Detection, DetectorConfig};
-use crate::guidance::{force_for_bmi, GuidanceConfig};
+use crate::guidance::{ForcePolicy, GuidanceConfig};
 use crate::hardware::Actuation;
 use crate::inject::Plan;
 use crate::lfd::schedule::GainSchedule;
@@ -36,8 +36,10 @@ pub struct ScanSetup {
     pub actuation: Actuation,
     pub speed: Speed,
     pub seed: u64,
-    /// Force setpoint, N (`None`: from the phantom's BMI).
+    /// Force setpoint, N (`None`: from the phantom's BMI by `force_policy`).
     pub force_n: Option<f64>,
+    /// The BMI → force policy (the configuration file's `[server.force_policy]`, as the server's).
+    pub force_policy: ForcePolicy,
     /// Length of the sweep along the spine from the start, m (`None`: to T1).
     pub length_m: Option<f64>,
     /// Lateral error of the start point from the spinous-process line, m (toward the patient's right).
@@ -70,6 +72,7 @@ impl ScanSetup {
             speed: Speed::Max,
             seed: 1,
             force_n: None,
+            force_policy: ForcePolicy::default(),
             length_m: None,
             start_lateral_m: 0.005,
             start_s_m: 0.0,
@@ -179,7 +182,7 @@ fn run_inner(
 ) -> Result<ScanOutcome, ScanError> {
     let force_n = setup
         .force_n
-        .unwrap_or_else(|| force_for_bmi(phantom.bmi()));
+        .unwrap_or_else(|| setup.force_policy.force_for_bmi(phantom.bmi()));
     let mut cfg = ServiceConfig::new(model.clone(), phantom.clone(), setup.actuation);
     cfg.speed = setup.speed;
     cfg.rt_priority = setup.rt_priority;

@@ -14,7 +14,9 @@ use super::telemetry::Activity;
 use super::{ScanRequest, ServiceConfig, ABORT_CODE};
 use crate::controller::{Fault, Reference};
 use crate::detector::SpinousDetector;
-use crate::guidance::Guidance;
+use crate::guidance::{
+    force_setpoint_ok, sweep_speed_ok, Guidance, FORCE_SETPOINT_N, SWEEP_SPEED_M_PER_S,
+};
 use crate::lfd::schedule::{GainSchedule, ScheduleInput};
 use crate::phantom::{Phantom, ProbePlacement};
 use crate::ultrasound::UltrasoundRenderer;
@@ -104,15 +106,17 @@ impl ScanTask {
     /// Prepare (the caller's thread): checks the request and builds everything the loop needs.
     pub(super) fn new(cfg: &ServiceConfig, req: ScanRequest) -> Result<Self, String> {
         let phantom = &cfg.phantom;
-        if !(3.0..=20.0).contains(&req.force_n) || !req.force_n.is_finite() {
+        if !force_setpoint_ok(req.force_n) {
+            let (lo, hi) = FORCE_SETPOINT_N;
             return Err(format!(
-                "force setpoint {} N is outside [3, 20] N",
+                "force setpoint {} N is outside [{lo}, {hi}] N",
                 req.force_n
             ));
         }
-        if !(req.speed_m_per_s > 0.0 && req.speed_m_per_s <= 0.02) {
+        if !sweep_speed_ok(req.speed_m_per_s) {
+            let (lo, hi) = SWEEP_SPEED_M_PER_S;
             return Err(format!(
-                "speed {} m/s is outside (0, 0.02] m/s",
+                "speed {} m/s is outside [{lo}, {hi}] m/s",
                 req.speed_m_per_s
             ));
         }

@@ -295,10 +295,11 @@ pub async fn create(
     let speed = req.speed_mm_s.unwrap_or(3.0);
     let start_mm = req.start_mm.unwrap_or(0.0);
     let mut f = Fields::default();
+    let (lo, hi) = control::guidance::SWEEP_SPEED_M_PER_S;
     f.check(
-        speed.is_finite() && speed > 0.0 && speed <= 10.0,
+        control::guidance::sweep_speed_ok(speed / 1000.0),
         "speed_mm_s",
-        "must be in (0, 10] mm/s",
+        &format!("must be in [{}, {}] mm/s", lo * 1e3, hi * 1e3),
     );
     f.check(
         (0.0..=400.0).contains(&start_mm),
@@ -528,7 +529,8 @@ pub async fn start(
         length_m: scan.length_mm.map(|l| l / 1000.0),
         profile_json,
         // A simulated clock has no operator to watch it.
-        heartbeat: state.cfg.heartbeat_timeout_s > 0.0 && state.cfg.speed != "max",
+        heartbeat: state.cfg.heartbeat_timeout_s > 0.0
+            && state.cfg.speed != control::rt::Speed::Max,
     };
     let robot = state.robot.clone();
     let timeout = Duration::from_millis(state.cfg.command_timeout_ms);

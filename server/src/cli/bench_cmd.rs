@@ -78,7 +78,7 @@ pub fn run(a: BenchArgs) -> Result<(), CliError> {
     cfg.data_dir = dir.clone();
     cfg.database = dir.join("bench.db");
     cfg.bind = "127.0.0.1:0".into();
-    cfg.speed = "realtime".into();
+    cfg.speed = control::rt::Speed::Realtime;
     // The benchmark's WebSocket clients are not an operator's console.
     cfg.heartbeat_timeout_s = 0.0;
     cfg.rt_priority = a.rt_priority;

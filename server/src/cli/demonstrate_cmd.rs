@@ -68,8 +68,13 @@ pub fn run(a: DemonstrateArgs) -> Result<(), CliError> {
     if a.length_mm.is_some_and(|l| l.is_nan() || l <= 0.0) {
         return Err(CliError::Usage("--length-mm must be positive".into()));
     }
-    if a.force.is_some_and(|f| !(3.0..=20.0).contains(&f)) {
-        return Err(CliError::Usage("--force must be within [3, 20] N".into()));
+    if a.force
+        .is_some_and(|f| !control::guidance::force_setpoint_ok(f))
+    {
+        let (lo, hi) = control::guidance::FORCE_SETPOINT_N;
+        return Err(CliError::Usage(format!(
+            "--force must be within [{lo}, {hi}] N"
+        )));
     }
     hand.validate()
         .map_err(|e| CliError::Usage(format!("--speed-mm-s/--length-mm: {e}")))?;

@@ -4,6 +4,7 @@
 use super::{print_json, CliError};
 use anyhow::Context;
 use control::experiments::scan::{self, ScanOutcome, ScanSetup};
+use control::guidance;
 use control::hardware::Actuation;
 use control::model::RobotModel;
 use control::phantom::Phantom;
@@ -27,7 +28,8 @@ pub struct ScanArgs {
     /// Seed of the plant's model error, the sensor's noise and the speckle.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Contact-force setpoint, N (default: from the phantom's BMI).
+    /// Contact-force setpoint, N (default: from the phantom's BMI by the `[server.force_policy]`
+    /// table of `--config`, else the built-in policy, which `config/default.toml` lists).
     #[arg(long)]
     force: Option<f64>,
     /// Speed up the spine, mm/s (default 3, at most 10).
@@ -82,16 +84,20 @@ fn parse_injection(s: &str) -> Result<control::inject::Injection, String> {
 }
 
 pub fn run(a: ScanArgs) -> Result<(), CliError> {
-    if !(a.speed_mm_s > 0.0 && a.speed_mm_s <= 10.0) {
+    if !guidance::sweep_speed_ok(a.speed_mm_s / 1000.0) {
+        let (lo, hi) = guidance::SWEEP_SPEED_M_PER_S;
         return Err(CliError::Usage(format!(
-            "--speed-mm-s: {} is outside (0, 10]",
-            a.speed_mm_s
+            "--speed-mm-s: {} is outside [{}, {}]",
+            a.speed_mm_s,
+            lo * 1e3,
+            hi * 1e3
         )));
     }
     if let Some(f) = a.force {
-        if !(3.0..=20.0).contains(&f) {
+        if !guidance::force_setpoint_ok(f) {
+            let (lo, hi) = guidance::FORCE_SETPOINT_N;
             return Err(CliError::Usage(format!(
-                "--force: {f} N is outside [3, 20] N"
+                "--force: {f} N is outside [{lo}, {hi}] N"
             )));
         }
     }
@@ -124,6 +130,12 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(format!("{}: {e}", path.display())))?;
         calibration = ProbeCalibration::table_in(&text)
             .map_err(|e| CliError::Usage(format!("{}: {e}", path.display())))?;
+        // The force from the phantom's BMI by the same policy the server reads from this file.
+        let base = path.parent().unwrap_or(Path::new("."));
+        setup.force_policy =
+            spinesweep_server::config::ServerConfig::from_config_file_str(&text, base)
+                .map_err(|e| CliError::Usage(format!("{}: {e}", path.display())))?
+                .force_policy;
     }
     let on_drivers = !hardware.is_simulated();
     // A real probe's frames are placed by its measured calibration, never the simulated one.
