@@ -22,6 +22,7 @@
 //! force bound, and prints the figures. The freshness bounds are relaxed (100 ms, 200 ms) as in
 //! `hw_loop.rs`: on a loaded machine the 30 ms defaults fault the run (correctly); `hw_xarm.rs` and
 //! `hw_ft300.rs` check them.
+#![cfg(feature = "emulators")]
 use control::experiments::board::{self, BoardSetup, ForceProfile};
 use control::hardware::{Actuation, Arm, ForceSensor, Hardware, Truth};
 use control::hw::config::{DriverHardware, HardwareConfig};

@@ -3,6 +3,7 @@
 //! Identification, the 100 Hz stream, host zeroing, the stop sequence, and injected faults (bit
 //! flips, dropped bytes, bias drift, saturation, a sensor that goes silent). Every loop is bounded
 //! in count and wall time.
+#![cfg(feature = "emulators")]
 use control::hardware::{CycleStatus, ForceSensor, WrenchSample};
 use control::hw::ft300_driver::{Ft300Config, Ft300Driver};
 use control::hw::ft300_emulator::{

@@ -3,6 +3,7 @@
 //! simulated arm's sensor; the real drivers then run under the real-time loop (`control::rt`, wall
 //! clock, 250 Hz) while it streams servo targets. Bounded: 375 ticks. The freshness bounds are
 //! relaxed here (100 ms, 200 ms): other tests check them; this one checks the loop.
+#![cfg(feature = "emulators")]
 use control::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, ForceSensor, Hardware, WrenchSample,
     MAX_JOINTS,

@@ -2,6 +2,7 @@
 //! thread and must not touch the heap: a counting global allocator checks it while the drivers
 //! stream to the virtual xArm (loopback TCP) and read the virtual FT300 (a pty). Allocations by
 //! the drivers' own I/O threads are not counted (the count is per thread), only the loop's.
+#![cfg(feature = "emulators")]
 
 use control::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, ForceSensor, WrenchSample, MAX_JOINTS,

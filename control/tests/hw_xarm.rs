@@ -2,6 +2,7 @@
 //! servo streaming moves the simulated arm, the arm's refusals reach the loop as device errors,
 //! and injected faults (silent reports, slow or lost replies) become faults within their bounds.
 //! Every loop here is bounded in count and in wall time.
+#![cfg(feature = "emulators")]
 use control::hardware::{Actuation, Arm, ArmCommand, ArmState, CycleStatus, MAX_JOINTS};
 use control::hw::xarm_driver::{XArmConfig, XArmDriver};
 use control::hw::xarm_emulator::{board_start, XArmEmulator, XArmEmulatorConfig, XArmFaults};

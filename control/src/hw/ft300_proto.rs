@@ -1,7 +1,7 @@
 //! The Robotiq FT300's serial protocol: Modbus RTU requests and replies, CRC-16/Modbus, and the
 //! 100 Hz data stream with a parser that resynchronises after corrupt or lost bytes. Pure codecs,
 //! shared by the driver ([`super::ft300_driver`]) and the virtual sensor
-//! ([`super::ft300_emulator`]); nothing here does I/O or allocates.
+//! (`super::ft300_emulator`); nothing here does I/O or allocates.
 //!
 //! Checked against Robotiq's own Linux driver (`robotiq_ft_sensor/src/rq_sensor_com.cpp` of the ROS
 //! `robotiq` package): slave 9 at 19200 baud 8N1; FC03 reads of the firmware version (500, the first

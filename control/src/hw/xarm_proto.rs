@@ -1,6 +1,6 @@
 //! The xArm controller's private TCP protocol: pure codecs for its command frames and its report
 //! frames, shared by the driver ([`super::xarm_driver`]) and the virtual arm
-//! ([`super::xarm_emulator`]). Nothing here does I/O or allocates.
+//! (`super::xarm_emulator`). Nothing here does I/O or allocates.
 //!
 //! Checked against UFACTORY's Python SDK 1.18.4 (`xarm/core/wrapper/uxbus_cmd_tcp.py`:
 //! `send_modbus_request`, `recv_modbus_response`, `check_private_protocol`;

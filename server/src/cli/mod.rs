@@ -1,6 +1,7 @@
 //! Command-line subcommands.
 mod bench_cmd;
 mod demonstrate_cmd;
+#[cfg(feature = "emulators")]
 mod emulate_cmd;
 mod eval_cmd;
 mod export_cmd;
@@ -45,6 +46,7 @@ enum Command {
     /// Evaluate a component on simulated data with known truth (the spinous-process detector).
     Eval(eval_cmd::EvalArgs),
     /// Virtual devices that speak the real wire protocols (xArm, FT300), for driver tests.
+    #[cfg(feature = "emulators")]
     Emulate(emulate_cmd::EmulateArgs),
     /// Run the scanning server: HTTP API, operator console, live streams, records.
     Serve(serve_cmd::ServeArgs),
@@ -82,6 +84,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Gmr(a) => learn_cmd::run_gmr(a),
         Command::Reconstruct(a) => reconstruct_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
+        #[cfg(feature = "emulators")]
         Command::Emulate(a) => emulate_cmd::run(a),
         Command::Serve(a) => serve_cmd::run(a),
         Command::User(a) => user_cmd::run_user(a),
