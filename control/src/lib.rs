@@ -5,6 +5,7 @@
 // them as iterator chains would hide that correspondence.
 #![allow(clippy::needless_range_loop)]
 pub mod controller;
+pub mod demonstration;
 pub mod detector;
 pub mod experiments;
 pub mod guidance;

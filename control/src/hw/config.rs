@@ -135,8 +135,8 @@ impl HardwareConfig {
     /// where those are looser (the drivers fault first otherwise, with the same cause).
     pub fn loop_watchdog(
         &self,
-        base: crate::experiments::Watchdog,
-    ) -> Result<crate::experiments::Watchdog, HardwareConfigError> {
+        base: crate::service::Watchdog,
+    ) -> Result<crate::service::Watchdog, HardwareConfigError> {
         let xarm = self.xarm_config()?;
         let mut w = base;
         w.arm_timeout_s = w

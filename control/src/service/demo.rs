@@ -20,7 +20,7 @@ use super::scan::{min_jerk, transit_duration, PARK_HEIGHT_M};
 use super::telemetry::Activity;
 use super::ServiceConfig;
 use crate::controller::{NormalReference, Reference};
-use crate::experiments::demonstrate::{
+use crate::demonstration::{
     self, DemoSummary, HandConfig, HandStep, Recorder, SimulatedExpert, ZERO_S,
 };
 use crate::hardware::{Actuation, Hardware};
@@ -154,7 +154,7 @@ impl DemoTask {
             .model
             .frame_id(&cfg.controller.probe_frame)
             .ok_or_else(|| format!("no frame '{}'", cfg.controller.probe_frame))?;
-        let start_pose = demonstrate::start_pose(&cfg.phantom);
+        let start_pose = demonstration::start_pose(&cfg.phantom);
         let above_pose = cfg.phantom.probe_pose(&ProbePlacement {
             press_m: -PARK_HEIGHT_M,
             ..Default::default()
