@@ -42,6 +42,13 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+mod config;
+mod serve;
+
+pub use config::{board_start, ArmStatus, Endpoints, XArmEmulatorConfig, XArmFaults};
+
+use serve::{bind_unix, lock, serve_commands, serve_reports, Channel, Listener};
+
 /// The version text the virtual arm reports (under 40 bytes: the SDK cuts it at the first NUL and
 /// drops the last character when there is none): 6 axes, type 6 (xArm 6), a 1300-series serial, and
 /// firmware 2.3.0 (so the SDK sends `set_mode`'s detection parameter and `vc_set_joint_velocity`'s
@@ -49,94 +56,6 @@ use std::time::{Duration, Instant};
 pub const VERSION: &str = "6,6,XI1300EMU0001,AC1300EMU0001,v2.3.0";
 /// Largest TCP step between two servo targets (UFACTORY: "no more than 10 mm").
 pub const MAX_SERVO_STEP_M: f64 = 0.010;
-
-/// Faults to inject.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct XArmFaults {
-    /// Every command reply is sent this late, s.
-    pub reply_delay_s: f64,
-    /// Every `n`-th command reply is not sent at all (0: none).
-    pub drop_reply_every: u32,
-    /// The report channels go silent this long after start, s.
-    pub reports_stop_after_s: Option<f64>,
-    /// Each report is delayed by a uniform random time in `[0, jitter]`, s.
-    pub report_jitter_s: f64,
-}
-
-/// Where and how the virtual arm listens.
-#[derive(Debug, Clone, PartialEq)]
-pub struct XArmEmulatorConfig {
-    /// Loopback address for TCP (`None`: no TCP, Unix sockets only).
-    pub bind: Option<IpAddr>,
-    /// TCP ports (0: any free port; see [`XArmEmulator::endpoints`]).
-    pub command_port: u16,
-    pub report_port: u16,
-    /// The rich report channel (the SDK's default `report_type`).
-    pub rich_port: u16,
-    /// Serve `DIR/xarmcontroller_uds_<port>` for each of the three ports (which must then be
-    /// nonzero: they name the sockets).
-    pub uds_dir: Option<PathBuf>,
-    /// Physics tick, s (the servo executes at 250 Hz).
-    pub tick_s: f64,
-    pub faults: XArmFaults,
-    /// The frame reported as the TCP.
-    pub tcp_frame: String,
-    pub seed: u64,
-}
-
-impl Default for XArmEmulatorConfig {
-    fn default() -> Self {
-        Self {
-            bind: Some(IpAddr::from([127, 0, 0, 1])),
-            command_port: 502,
-            report_port: 30003,
-            rich_port: 30002,
-            uds_dir: None,
-            tick_s: 0.004,
-            faults: XArmFaults::default(),
-            tcp_frame: "probe".into(),
-            seed: 1,
-        }
-    }
-}
-
-impl XArmEmulatorConfig {
-    /// Loopback TCP on ports the OS picks (read them back from [`XArmEmulator::endpoints`]): what
-    /// tests run beside each other need.
-    pub fn loopback_any_ports() -> Self {
-        Self {
-            bind: Some(IpAddr::from([127, 0, 0, 1])),
-            command_port: 0,
-            report_port: 0,
-            rich_port: 0,
-            ..Self::default()
-        }
-    }
-}
-
-/// What the virtual arm listens on.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
-pub struct Endpoints {
-    pub command: Option<SocketAddr>,
-    pub report: Option<SocketAddr>,
-    pub rich: Option<SocketAddr>,
-    pub uds: Vec<PathBuf>,
-}
-
-/// A snapshot of the virtual arm, for tests and the command line.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ArmStatus {
-    pub t: f64,
-    pub q: [f64; MAX_JOINTS],
-    pub state: u8,
-    pub mode: u8,
-    pub enabled: bool,
-    pub error_code: u8,
-    pub warn_code: u8,
-    pub servo_targets: u64,
-    pub requests: u64,
-    pub truth: Option<Truth>,
-}
 
 /// The arm and its controller's state machine.
 pub struct ArmCore {
@@ -171,17 +90,6 @@ pub struct ArmCore {
     last_slot: f64,
     /// Notified when the simulated FT300 has taken a new sample (waited on with the core's lock).
     sensor_signal: Arc<Condvar>,
-}
-
-impl std::fmt::Debug for ArmCore {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ArmCore")
-            .field("t", &self.t)
-            .field("state", &self.state)
-            .field("mode", &self.mode)
-            .field("error", &self.error)
-            .finish_non_exhaustive()
-    }
 }
 
 /// The outcome of one request.
@@ -650,40 +558,6 @@ impl ArmCore {
     }
 }
 
-fn lock(core: &Mutex<ArmCore>) -> MutexGuard<'_, ArmCore> {
-    core.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-enum Listener {
-    Tcp(TcpListener),
-    Unix(UnixListener, PathBuf),
-}
-
-impl Listener {
-    fn accept(&self) -> io::Result<Conn> {
-        match self {
-            Listener::Tcp(l) => {
-                let (s, _) = l.accept()?;
-                s.set_nonblocking(false)?;
-                s.set_nodelay(true)?;
-                Ok(Conn::Tcp(s))
-            }
-            Listener::Unix(l, _) => {
-                let (s, _) = l.accept()?;
-                s.set_nonblocking(false)?;
-                Ok(Conn::Unix(s))
-            }
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Channel {
-    Command,
-    Real,
-    Rich,
-}
-
 /// The running virtual arm. Dropping it (or [`XArmEmulator::shutdown`]) stops every thread and
 /// removes its Unix sockets.
 pub struct XArmEmulator {
@@ -692,28 +566,6 @@ pub struct XArmEmulator {
     threads: Vec<JoinHandle<()>>,
     conns: Arc<Mutex<Vec<JoinHandle<()>>>>,
     endpoints: Endpoints,
-}
-
-impl std::fmt::Debug for XArmEmulator {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("XArmEmulator")
-            .field("endpoints", &self.endpoints)
-            .finish_non_exhaustive()
-    }
-}
-
-/// Binds a Unix socket, replacing a stale file but never one a live server answers on.
-fn bind_unix(path: &PathBuf) -> io::Result<UnixListener> {
-    if path.exists() {
-        if std::os::unix::net::UnixStream::connect(path).is_ok() {
-            return Err(io::Error::new(
-                io::ErrorKind::AddrInUse,
-                format!("{} is served by another process", path.display()),
-            ));
-        }
-        std::fs::remove_file(path)?;
-    }
-    UnixListener::bind(path)
 }
 
 impl XArmEmulator {
@@ -927,152 +779,4 @@ impl Drop for XArmEmulator {
     fn drop(&mut self) {
         self.stop_all();
     }
-}
-
-fn serve_commands(
-    mut conn: Conn,
-    core: &Mutex<ArmCore>,
-    stop: &AtomicBool,
-    faults: &XArmFaults,
-    drops: &AtomicU64,
-) {
-    let mut asm = FrameAssembler::new(FrameKind::Command);
-    let mut frame = vec![0u8; MAX_FRAME];
-    let mut data = vec![0u8; 512];
-    let mut out = vec![0u8; MAX_FRAME];
-    if conn
-        .set_read_timeout(Some(Duration::from_millis(50)))
-        .is_err()
-    {
-        return;
-    }
-    while !stop.load(Ordering::Acquire) {
-        match conn.read(asm.spare()) {
-            Ok(0) => return,
-            Ok(k) => asm.filled(k),
-            Err(e) if net::is_timeout(&e) => continue,
-            Err(_) => return,
-        }
-        loop {
-            let n = match asm.next_frame(&mut frame) {
-                Ok(Some(n)) => n,
-                Ok(None) => break,
-                // A corrupt stream cannot be resynchronised: drop the client, as the arm would.
-                Err(_) => return,
-            };
-            let Ok(req) = proto::parse_request(&frame[..n]) else {
-                return;
-            };
-            let len = if req.prot_id == proto::PROTOCOL_HEARTBEAT {
-                out[..n].copy_from_slice(&frame[..n]);
-                n
-            } else {
-                let Answer::Reply { status, len } =
-                    lock(core).handle(req.register, req.params, &mut data);
-                match proto::encode_reply(
-                    &mut out,
-                    req.trans_id,
-                    req.prot_id,
-                    req.register,
-                    status,
-                    &data[..len],
-                ) {
-                    Ok(l) => l,
-                    Err(_) => return,
-                }
-            };
-            if faults.drop_reply_every > 0 {
-                let k = drops.fetch_add(1, Ordering::Relaxed) + 1;
-                if k % u64::from(faults.drop_reply_every) == 0 {
-                    continue;
-                }
-            }
-            if faults.reply_delay_s > 0.0 {
-                std::thread::sleep(Duration::from_secs_f64(faults.reply_delay_s));
-            }
-            if conn.write_all(&out[..len]).is_err() {
-                return;
-            }
-        }
-    }
-}
-
-fn serve_reports(
-    mut conn: Conn,
-    core: &Mutex<ArmCore>,
-    stop: &AtomicBool,
-    faults: &XArmFaults,
-    ch: Channel,
-    start: Instant,
-    mut rng: Rng,
-) {
-    let period = Duration::from_secs_f64(if ch == Channel::Real { 0.01 } else { 0.2 });
-    let mut real = [0u8; REAL_REPORT_LEN];
-    let mut rich = [0u8; RICH_REPORT_LEN];
-    let _ = conn.set_write_timeout(Some(Duration::from_millis(500)));
-    let mut deadline = Instant::now();
-    while !stop.load(Ordering::Acquire) {
-        let silent = faults
-            .reports_stop_after_s
-            .is_some_and(|s| start.elapsed().as_secs_f64() > s);
-        if !silent {
-            let bytes: &[u8] = {
-                let c = lock(core);
-                let r = c.report();
-                if ch == Channel::Real {
-                    proto::encode_real_report(&mut real, &r);
-                    &real
-                } else {
-                    proto::encode_rich_report(&mut rich, &r, &c.rich_info());
-                    &rich
-                }
-            };
-            if faults.report_jitter_s > 0.0 {
-                std::thread::sleep(Duration::from_secs_f64(
-                    rng.uniform() * faults.report_jitter_s,
-                ));
-            }
-            if conn.write_all(bytes).is_err() {
-                return;
-            }
-        }
-        deadline += period;
-        let now = Instant::now();
-        if deadline > now {
-            std::thread::sleep(deadline - now);
-        } else {
-            deadline = now;
-        }
-    }
-}
-
-/// The board experiment's start configuration (as `experiments::board` computes it with its
-/// defaults: probe square to the board `x = 0.45 m`, 5 mm in front of it, at `z = 0.15 m` less one
-/// pre-roll distance), and the board, so that a virtual arm can start where the experiment expects
-/// the arm to be.
-pub fn board_start(model: &RobotModel) -> Result<(Vec<f64>, crate::sim::FlatBoard), String> {
-    use crate::experiments::board::paper_rotation;
-    use crate::sim::{ContactMaterial, FlatBoard};
-    use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
-    let board_x = 0.45;
-    // The board experiment's pre-roll: 0.3 s accelerating to 0.05 m/s covers 7.5 mm.
-    let preroll_m = 0.5 * 0.05 * 0.3;
-    let start = Vector3::new(board_x - 0.005, 0.0, 0.15 - preroll_m);
-    let pose = Isometry3::from_parts(
-        Translation3::from(start),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(paper_rotation())),
-    );
-    let probe = model
-        .frame_id("probe")
-        .ok_or("the model has no frame 'probe'")?;
-    let seed = [0.0, -0.3, -1.2, 0.0, 1.5, 0.0];
-    let n = model.nv().min(seed.len());
-    let q0 = crate::ik::solve(model, probe, &pose, &seed[..n]).map_err(|e| e.to_string())?;
-    let board = FlatBoard::new(
-        Vector3::new(board_x, 0.0, 0.0),
-        -Vector3::x(),
-        ContactMaterial::rigid_board(),
-    )
-    .ok_or("bad board")?;
-    Ok((q0, board))
 }

@@ -50,11 +50,15 @@ use super::{SimConfig, SimError};
 use crate::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, HardwareError, Truth, MAX_JOINTS,
 };
-use crate::model::{
-    cholesky_in_place, cholesky_solve_in_place, skew, FrameId, ModelData, RobotModel,
-};
+use crate::model::{cholesky_in_place, cholesky_solve_in_place, FrameId, ModelData, RobotModel};
 use crate::rng::Rng;
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix6, Vector3, Vector6};
+
+mod build;
+mod servo;
+
+use build::*;
+use servo::*;
 
 /// Configuration of the arm: model perturbation, joint friction, the arm's internal controllers.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -113,126 +117,6 @@ impl Default for PlantConfig {
             servo_latency_s: 0.004,
             servo_velocity_feedforward: true,
             manual_friction_compensation: 0.5,
-        }
-    }
-}
-
-/// A movement of the whole surface: from `from` by `by`, over `duration_s` from `t0` (plant time),
-/// along the smooth step `3x² − 2x³` (zero velocity at both ends).
-#[derive(Debug, Clone, Copy, Default)]
-struct SurfaceMotion {
-    from: Vector3<f64>,
-    by: Vector3<f64>,
-    t0: f64,
-    duration_s: f64,
-}
-
-impl SurfaceMotion {
-    /// Shift from the configured place and velocity at time `t`.
-    fn at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
-        let (s, ds) = if self.duration_s > 0.0 {
-            let x = ((t - self.t0) / self.duration_s).clamp(0.0, 1.0);
-            (
-                x * x * (3.0 - 2.0 * x),
-                6.0 * x * (1.0 - x) / self.duration_s,
-            )
-        } else {
-            // At once.
-            (if t >= self.t0 { 1.0 } else { 0.0 }, 0.0)
-        };
-        (self.from + self.by * s, self.by * ds)
-    }
-}
-
-/// Servo targets in flight (written, not yet active). More than enough for a 4 ms latency at any
-/// sane write rate; when full, the oldest pending target is dropped.
-const SERVO_QUEUE: usize = 16;
-
-/// A loop clock jump larger than this in one `read` is a fault, not something to integrate through.
-const MAX_CATCH_UP_S: f64 = 60.0;
-
-#[derive(Debug, Clone, Copy)]
-struct ServoTarget {
-    active_at: f64,
-    written_at: f64,
-    q: [f64; MAX_JOINTS],
-}
-
-/// The arm's joint position servo: the active target and the targets still in flight.
-#[derive(Debug, Clone)]
-struct Servo {
-    queue: [ServoTarget; SERVO_QUEUE],
-    head: usize,
-    len: usize,
-    target: [f64; MAX_JOINTS],
-    target_velocity: [f64; MAX_JOINTS],
-    /// Write time of the active target.
-    written_at: f64,
-    /// The velocity feedforward lapses after one write interval without a new target.
-    feedforward_until: f64,
-}
-
-impl Servo {
-    fn new(q: &[f64]) -> Self {
-        let mut s = Self {
-            queue: [ServoTarget {
-                active_at: 0.0,
-                written_at: 0.0,
-                q: [0.0; MAX_JOINTS],
-            }; SERVO_QUEUE],
-            head: 0,
-            len: 0,
-            target: [0.0; MAX_JOINTS],
-            target_velocity: [0.0; MAX_JOINTS],
-            written_at: f64::NEG_INFINITY,
-            feedforward_until: f64::NEG_INFINITY,
-        };
-        s.hold(q);
-        s
-    }
-
-    /// Drops everything in flight and holds `q`.
-    fn hold(&mut self, q: &[f64]) {
-        self.len = 0;
-        self.target[..q.len()].copy_from_slice(q);
-        self.target_velocity = [0.0; MAX_JOINTS];
-        self.written_at = f64::NEG_INFINITY;
-        self.feedforward_until = f64::NEG_INFINITY;
-    }
-
-    fn push(&mut self, t: f64, latency: f64, q: &[f64]) {
-        if self.len == SERVO_QUEUE {
-            self.head = (self.head + 1) % SERVO_QUEUE;
-            self.len -= 1;
-        }
-        let slot = (self.head + self.len) % SERVO_QUEUE;
-        self.queue[slot].active_at = t + latency;
-        self.queue[slot].written_at = t;
-        self.queue[slot].q[..q.len()].copy_from_slice(q);
-        self.len += 1;
-    }
-
-    /// Makes every target due by time `t` active, in order.
-    fn activate_due(&mut self, t: f64, n: usize) {
-        while self.len > 0 && self.queue[self.head].active_at <= t {
-            let next = self.queue[self.head];
-            self.head = (self.head + 1) % SERVO_QUEUE;
-            self.len -= 1;
-            let dt = next.written_at - self.written_at;
-            for i in 0..n {
-                self.target_velocity[i] = if dt > 1e-6 && dt.is_finite() {
-                    (next.q[i] - self.target[i]) / dt
-                } else {
-                    0.0
-                };
-                self.target[i] = next.q[i];
-            }
-            self.feedforward_until = if dt > 1e-6 && dt.is_finite() {
-                t + dt
-            } else {
-                f64::NEG_INFINITY
-            };
-            self.written_at = next.written_at;
         }
     }
 }
@@ -892,124 +776,4 @@ impl Arm for Plant {
             _ => CycleStatus::DeviceError(super::ERR_COMMAND_MISMATCH),
         }
     }
-}
-
-/// `F_c tanh(q̇/ε)/q̇`, the Coulomb friction's secant slope (its limit `F_c/ε` at rest).
-fn coulomb_secant(f_c: f64, eps: f64, qd: f64) -> f64 {
-    let x = qd / eps;
-    if x.abs() < 1e-6 {
-        f_c / eps
-    } else {
-        f_c * x.tanh() / qd
-    }
-}
-
-/// `J v` for a 6×n Jacobian, without allocating.
-fn mul_jac(jac: &DMatrix<f64>, v: &DVector<f64>) -> Vector6<f64> {
-    let mut out = Vector6::zeros();
-    for r in 0..6 {
-        let mut s = 0.0;
-        for c in 0..jac.ncols() {
-            s += jac[(r, c)] * v[c];
-        }
-        out[r] = s;
-    }
-    out
-}
-
-/// `A += Jᵀ X J` without allocating (`tmp` is 6×n).
-fn add_jt_x_j(a: &mut DMatrix<f64>, jac: &DMatrix<f64>, x: &Matrix6<f64>, tmp: &mut DMatrix<f64>) {
-    let n = jac.ncols();
-    for r in 0..6 {
-        for c in 0..n {
-            let mut s = 0.0;
-            for k in 0..6 {
-                s += x[(r, k)] * jac[(k, c)];
-            }
-            tmp[(r, c)] = s;
-        }
-    }
-    for i in 0..n {
-        for j in 0..n {
-            let mut s = 0.0;
-            for r in 0..6 {
-                s += jac[(r, i)] * tmp[(r, j)];
-            }
-            a[(i, j)] += s;
-        }
-    }
-}
-
-fn set_scale(model: &mut RobotModel, field: &str, link: &str, s: f64) -> Result<(), SimError> {
-    if model.link_mass(link).is_none() {
-        return Err(SimError::UnknownLink {
-            field: field.into(),
-            link: link.into(),
-        });
-    }
-    model
-        .set_link_mass_scale(link, s)
-        .map_err(|_| SimError::UnknownLink {
-            field: field.into(),
-            link: link.into(),
-        })
-}
-
-fn frame(model: &RobotModel, field: &str, name: &str) -> Result<FrameId, SimError> {
-    model.frame_id(name).ok_or_else(|| SimError::UnknownFrame {
-        field: field.into(),
-        frame: name.into(),
-    })
-}
-
-/// The inertia of the links beyond the sensing plane, with the plant's masses, in the sensor frame:
-/// the body's inertia with and without those links differ by exactly theirs (inertias about a common
-/// origin add).
-fn distal_tool(
-    model: &RobotModel,
-    sensor: FrameId,
-    links: &[String],
-) -> Result<DistalTool, SimError> {
-    let body = model
-        .frame(sensor)
-        .body
-        .ok_or_else(|| SimError::UnknownFrame {
-            field: "ft300.sensor_frame".into(),
-            frame: model.frame(sensor).name.clone(),
-        })?;
-    let mut stripped = model.clone();
-    for link in links {
-        let id = frame(model, "ft300.distal_links", link)?;
-        if model.frame(id).body != Some(body) {
-            return Err(SimError::InvalidConfig {
-                field: "ft300.distal_links".into(),
-                reason: format!(
-                    "link '{link}' is not rigidly attached to the sensor's body; the FT300 model \
-                     needs a rigid distal tool"
-                ),
-            });
-        }
-        if stripped.link_mass(link).is_some() {
-            stripped
-                .set_link_mass_scale(link, 0.0)
-                .map_err(|_| SimError::UnknownLink {
-                    field: "ft300.distal_links".into(),
-                    link: link.clone(),
-                })?;
-        }
-    }
-    let tool = model
-        .body_inertia(body)
-        .add(&stripped.body_inertia(body).scaled(-1.0));
-    let placement = model.frame(sensor).placement;
-    let r = placement.rotation.to_rotation_matrix().into_inner();
-    let p = placement.translation.vector;
-    let com_body = tool.com();
-    let cx = skew(&com_body);
-    let i_com_body: Matrix3<f64> = tool.rot_origin + tool.mass * cx * cx;
-    Ok(DistalTool {
-        mass_kg: tool.mass,
-        com_m: r.transpose() * (com_body - p),
-        inertia_com_kg_m2: r.transpose() * i_com_body * r,
-    })
 }
