@@ -301,7 +301,7 @@ pub mod service {
             );
         }
         if hardware.is_simulated() {
-            return RobotService::start(sc);
+            return RobotService::start(sc).map_err(|e| e.to_string());
         }
         sc.watchdog = hardware
             .loop_watchdog(sc.watchdog)
@@ -310,7 +310,7 @@ pub mod service {
             .open()
             .map_err(|e| format!("opening the [hardware] backend: {e}"))?
             .ok_or_else(|| "[hardware] is the simulator".to_string())?;
-        RobotService::start_on(sc, Box::new(hw))
+        RobotService::start_on(sc, Box::new(hw)).map_err(|e| e.to_string())
     }
 
     struct Cursor(TelemetryCursor);

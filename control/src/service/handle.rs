@@ -13,7 +13,7 @@ use super::task::ScanTask;
 use super::telemetry::{TelemetryCursor, TelemetryRing};
 use super::{
     calibration_loaded, Ack, Backend, Command, CommandError, DemoRequest, Internal, ScanRequest,
-    ServiceConfig, ServiceEvent,
+    ServiceConfig, ServiceError, ServiceEvent,
 };
 use crate::controller::{Controller, ControllerError};
 use crate::hardware::{Actuation, Hardware};
@@ -89,7 +89,7 @@ struct Links {
 
 impl RobotService {
     /// Starts the loop on the embedded simulator, the probe parked 8 cm above L5.
-    pub fn start(cfg: ServiceConfig) -> Result<Self, String> {
+    pub fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
         Self::launch(cfg, None, None, |hw, _| hw)
     }
 
@@ -98,7 +98,7 @@ impl RobotService {
     /// actuation: the xArm has no torque interface and runs on the wall clock. There is no ground
     /// truth then: frames are rendered, and errors measured, at the probe pose of the model at the
     /// measured joints, and force figures come from the measured force.
-    pub fn start_on(cfg: ServiceConfig, hardware: Backend) -> Result<Self, String> {
+    pub fn start_on(cfg: ServiceConfig, hardware: Backend) -> Result<Self, ServiceError> {
         Self::launch(cfg, None, Some(hardware), |hw, _| hw)
     }
 
@@ -131,7 +131,8 @@ impl RobotService {
     ) -> Result<Self, CommandError> {
         calibration_loaded(&cfg)?;
         let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
-        Self::launch(cfg, Some(Box::new(task)), hardware, wrap).map_err(CommandError::Invalid)
+        Self::launch(cfg, Some(Box::new(task)), hardware, wrap)
+            .map_err(|e| CommandError::Invalid(e.to_string()))
     }
 
     fn launch(
@@ -139,9 +140,9 @@ impl RobotService {
         task: Option<Box<ScanTask>>,
         hardware: Option<Backend>,
         wrap: impl FnOnce(Backend, Operator) -> Backend,
-    ) -> Result<Self, String> {
-        cfg.guidance.validate()?;
-        cfg.ultrasound.validate()?;
+    ) -> Result<Self, ServiceError> {
+        cfg.guidance.validate().map_err(ServiceError::Config)?;
+        cfg.ultrasound.validate().map_err(ServiceError::Config)?;
         let (q0, hold, hw) = prepare_backend(&cfg, hardware)?;
         let controller = prepare_controller(&cfg, &q0)?;
         let links = Links {
@@ -160,18 +161,24 @@ impl RobotService {
         );
         let (ev_tx, ev_rx) = sync_channel(cfg.frame_pool + 8);
         let (free_tx, free_rx) = sync_channel(cfg.frame_pool);
-        let geometry = *UltrasoundRenderer::new(&cfg.phantom, cfg.ultrasound)?.geometry();
+        let geometry = *UltrasoundRenderer::new(&cfg.phantom, cfg.ultrasound)
+            .map_err(ServiceError::Config)?
+            .geometry();
         for _ in 0..cfg.frame_pool {
             free_tx
                 .try_send(Frame::new(&geometry))
-                .map_err(|_| "frame pool".to_string())?;
+                .map_err(|_| ServiceError::Config("the frame pool".into()))?;
         }
         let Imager {
             to: imager_tx,
             from: imaged_rx,
             thread: imager_thread,
-        } = imaging::spawn(free_rx, cfg.speed == Speed::Max)
-            .map_err(|e| format!("cannot start the ultrasound thread: {e}"))?;
+        } = imaging::spawn(free_rx, cfg.speed == Speed::Max).map_err(|source| {
+            ServiceError::Thread {
+                thread: "ultrasound",
+                source,
+            }
+        })?;
         let recorder_progress = Arc::new(AtomicU64::new(u64::MAX));
         let Links {
             commands: (cmd_tx, cmd_rx),
@@ -208,8 +215,12 @@ impl RobotService {
             last_tick: None,
         };
         let period = cfg.actuation.period_s();
-        let handle = rt::spawn(period, cfg.speed, u64::MAX, cfg.rt_priority, hw, cycle)
-            .map_err(|e| format!("cannot start the real-time thread: {e}"))?;
+        let handle = rt::spawn(period, cfg.speed, u64::MAX, cfg.rt_priority, hw, cycle).map_err(
+            |source| ServiceError::Thread {
+                thread: "real-time",
+                source,
+            },
+        )?;
         Ok(Self {
             cfg,
             commands: cmd_tx,
@@ -370,12 +381,15 @@ impl Drop for RobotService {
 fn prepare_backend(
     cfg: &ServiceConfig,
     hardware: Option<Backend>,
-) -> Result<(Vec<f64>, Isometry3<f64>, Backend), String> {
+) -> Result<(Vec<f64>, Isometry3<f64>, Backend), ServiceError> {
     let model = &cfg.model;
     let probe = model
         .frame_id(&cfg.controller.probe_frame)
-        .ok_or_else(|| format!("no frame '{}'", cfg.controller.probe_frame))?;
-    let reach = cfg.phantom.reach_report(model, probe)?;
+        .ok_or_else(|| ServiceError::NoProbeFrame(cfg.controller.probe_frame.clone()))?;
+    let reach = cfg
+        .phantom
+        .reach_report(model, probe)
+        .map_err(ServiceError::Unreachable)?;
     let park = cfg.phantom.probe_pose(&ProbePlacement {
         press_m: -PARK_HEIGHT_M,
         ..Default::default()
@@ -388,7 +402,7 @@ fn prepare_backend(
                 .cloned()
                 .unwrap_or_else(|| vec![0.0; model.nv()]);
             let q0 = crate::ik::solve(model, probe, &park, &seed_q)
-                .map_err(|e| format!("park pose unreachable: {e}"))?;
+                .map_err(|e| ServiceError::Unreachable(format!("park pose unreachable: {e}")))?;
             let sim = Simulator::new(
                 model,
                 &cfg.sim,
@@ -397,22 +411,17 @@ fn prepare_backend(
                 cfg.actuation,
                 cfg.seed,
             )
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| ServiceError::Config(e.to_string()))?;
             Ok((q0, park, Box::new(sim)))
         }
         Some(mut hw) => {
             if cfg.speed != Speed::Realtime {
-                return Err("the drivers run on the wall clock: use speed realtime".into());
+                return Err(ServiceError::DriversNeedRealtime);
             }
             if cfg.actuation != Actuation::Servo {
-                return Err(format!(
-                    "the arm is driven in servo mode; {:?} actuation needs the simulator",
-                    cfg.actuation
-                ));
+                return Err(ServiceError::DriversNeedServo(cfg.actuation));
             }
-            hw.arm()
-                .activate(cfg.actuation)
-                .map_err(|e| format!("cannot activate the arm: {e}"))?;
+            hw.arm().activate(cfg.actuation)?;
             let q0 = first_state(hw.as_mut(), model.nv())?;
             let mut data = crate::model::ModelData::new(model);
             model.forward_kinematics(&mut data, &q0);
@@ -424,20 +433,20 @@ fn prepare_backend(
 
 /// The controller, holding its posture at `q0`; the contact stiffness it assumes is the phantom's
 /// unless configured.
-fn prepare_controller(cfg: &ServiceConfig, q0: &[f64]) -> Result<Controller, String> {
+fn prepare_controller(cfg: &ServiceConfig, q0: &[f64]) -> Result<Controller, ServiceError> {
     let mut controller_cfg = cfg.controller.clone();
     if controller_cfg.admittance.stiffness_estimate_n_per_m <= 0.0 {
         controller_cfg.admittance.stiffness_estimate_n_per_m =
             cfg.phantom.material().stiffness_n_per_m;
     }
     let mut controller = Controller::new(cfg.model.clone(), controller_cfg, cfg.actuation, q0)
-        .map_err(|e: ControllerError| e.to_string())?;
+        .map_err(|e: ControllerError| ServiceError::Config(e.to_string()))?;
     controller.set_posture(q0);
     Ok(controller)
 }
 
 /// The arm's first state on the drivers: its report thread may need a few periods after activation.
-fn first_state(hw: &mut dyn Hardware, joints: usize) -> Result<Vec<f64>, String> {
+fn first_state(hw: &mut dyn Hardware, joints: usize) -> Result<Vec<f64>, ServiceError> {
     let mut state = crate::hardware::ArmState::new(joints);
     let mut last = crate::hardware::CycleStatus::Stale;
     for _ in 0..100 {
@@ -447,7 +456,7 @@ fn first_state(hw: &mut dyn Hardware, joints: usize) -> Result<Vec<f64>, String>
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    Err(format!("the arm sent no state within 1 s ({last:?})"))
+    Err(ServiceError::NoArmState(last))
 }
 
 /// `SyncSender::send` with a deadline (std has none): retries `try_send` until it fits. The slot is

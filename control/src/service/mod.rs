@@ -199,6 +199,32 @@ impl ScanRequest {
     }
 }
 
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// A table of the configuration (guidance, ultrasound, controller, simulator) is not usable.
+    #[error("{0}")]
+    Config(String),
+    #[error("no frame '{0}' in the robot model")]
+    NoProbeFrame(String),
+    /// The phantom's back is out of the arm's reach, or the park pose above it is.
+    #[error("{0}")]
+    Unreachable(String),
+    #[error("the drivers run on the wall clock: use speed realtime")]
+    DriversNeedRealtime,
+    #[error("the arm is driven in servo mode; {0:?} actuation needs the simulator")]
+    DriversNeedServo(Actuation),
+    #[error("cannot activate the arm: {0}")]
+    Activate(#[from] crate::hardware::HardwareError),
+    #[error("the arm sent no state within 1 s ({0:?})")]
+    NoArmState(crate::hardware::CycleStatus),
+    #[error("cannot start the {thread} thread: {source}")]
+    Thread {
+        thread: &'static str,
+        source: std::io::Error,
+    },
+}
+
 /// Why a command was not carried out.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CommandError {

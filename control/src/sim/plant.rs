@@ -528,7 +528,6 @@ impl Plant {
         self.probe_pose = *self.data.frame_pose();
         let twist = mul_jac(&self.jac, &self.qd);
         self.evaluate_contact(twist);
-        let external = self.contact_state.wrench + self.hand_wrench;
 
         let needs_gravity = !matches!(
             (self.actuation, self.torque_command),
@@ -540,15 +539,41 @@ impl Plant {
                 .gravity_torques(&mut self.data, self.q.as_slice());
         }
 
-        // The part of the system that does not depend on the servo's active set:
-        // M + h (1 − c_m)(b + D_s) + contact, and the explicit forces without the motor torque.
+        self.assemble(t, twist, needs_gravity);
+        let servo = self.actuation == Actuation::Servo;
+        if !self.solve_active_set(servo) {
+            return false;
+        }
+        if servo {
+            self.settle_servo();
+        }
+        for i in 0..n {
+            self.qdd[i] = self.rhs[i] / h;
+        }
+        if self.ft.due(t, 0.5 * h) {
+            self.sample_sensor(t);
+        }
+        for i in 0..n {
+            self.qd[i] += self.rhs[i];
+            self.q[i] += h * self.qd[i];
+        }
+        self.steps += 1;
+        self.q.iter().chain(self.qd.iter()).all(|x| x.is_finite())
+    }
+
+    /// The part of the substep's system that does not depend on the servo's active set:
+    /// `M + h (1 − c_m)(b + D_s)` + contact, the explicit forces without the motor torque, and the
+    /// motor torque (for the servo its start-of-step value).
+    fn assemble(&mut self, t: f64, twist: Vector6<f64>, needs_gravity: bool) {
+        let n = self.n;
+        let h = self.h;
+        let external = self.contact_state.wrench + self.hand_wrench;
         self.system_base.copy_from(self.data.mass_matrix());
         let ff_active = self.servo_feedforward && t < self.servo.feedforward_until;
         let friction_scale = match self.actuation {
             Actuation::Manual => 1.0 - self.manual_compensation,
             _ => 1.0,
         };
-        let servo = self.actuation == Actuation::Servo;
         for i in 0..n {
             let qd = self.qd[i];
             let limit = self.effort[i];
@@ -600,8 +625,13 @@ impl Plant {
                 self.rhs_base[i] -= h * s;
             }
         }
+    }
 
-        // Solve; for the servo, repeat with newly saturated joints held at their limits.
+    /// Solves the substep's system for `Δq̇` (into `rhs`); for the servo, again with each newly
+    /// saturated joint held at its limit. `false` if the system is not positive definite.
+    fn solve_active_set(&mut self, servo: bool) -> bool {
+        let n = self.n;
+        let h = self.h;
         let passes = if servo { n + 1 } else { 1 };
         for _ in 0..passes {
             self.system.copy_from(&self.system_base);
@@ -642,31 +672,7 @@ impl Plant {
                 break;
             }
         }
-        if servo {
-            for i in 0..n {
-                if self.saturated[i] == 0.0 {
-                    let e = self.servo.target[i] - self.q[i];
-                    self.tau_motor[i] -=
-                        self.kd[i] * self.rhs[i] + h * self.kp[i] * (self.qd[i] + self.rhs[i]);
-                    // The integral is explicit (it is slow); it only integrates unsaturated.
-                    self.servo_integral[i] += h * e;
-                } else {
-                    self.tau_motor[i] = self.saturated[i] * self.effort[i];
-                }
-            }
-        }
-        for i in 0..n {
-            self.qdd[i] = self.rhs[i] / h;
-        }
-        if self.ft.due(t, 0.5 * h) {
-            self.sample_sensor(t);
-        }
-        for i in 0..n {
-            self.qd[i] += self.rhs[i];
-            self.q[i] += h * self.qd[i];
-        }
-        self.steps += 1;
-        self.q.iter().chain(self.qd.iter()).all(|x| x.is_finite())
+        true
     }
 
     /// Takes an FT300 sample of the current state with the accelerations in `qdd` and the external

@@ -123,3 +123,22 @@ impl Servo {
         }
     }
 }
+
+impl super::Plant {
+    /// The servo's motor torque as the implicit step applied it, and its integral.
+    pub(super) fn settle_servo(&mut self) {
+        let n = self.n;
+        let h = self.h;
+        for i in 0..n {
+            if self.saturated[i] == 0.0 {
+                let e = self.servo.target[i] - self.q[i];
+                self.tau_motor[i] -=
+                    self.kd[i] * self.rhs[i] + h * self.kp[i] * (self.qd[i] + self.rhs[i]);
+                // The integral is explicit (it is slow); it only integrates unsaturated.
+                self.servo_integral[i] += h * e;
+            } else {
+                self.tau_motor[i] = self.saturated[i] * self.effort[i];
+            }
+        }
+    }
+}
