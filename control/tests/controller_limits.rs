@@ -372,7 +372,7 @@ fn the_configuration_is_refused_outside_the_rules_naming_the_field() {
         ),
     ] {
         let e = ok(text).expect_err(text);
-        assert!(e.contains(field), "{text}: {e}");
+        assert!(e.to_string().contains(field), "{text}: {e}");
     }
 }
 

@@ -25,6 +25,17 @@ use clarabel::solver::{
 };
 use nalgebra::{DMatrix, DVector};
 
+/// Why the solver could not be built (set-up, not real-time).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum QpSetupError {
+    #[error("clarabel settings: {0}")]
+    Settings(String),
+    #[error("clarabel: {0}")]
+    Solver(String),
+    #[error("first QP: {0:?}")]
+    FirstProblem(QpFailure),
+}
+
 /// Why the QP did not give a usable solution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum QpFailure {
@@ -121,11 +132,13 @@ pub struct InnerQp {
     objective: f64,
     /// `μ/√2` of the last problem's friction pyramid.
     mu_p: f64,
+    /// Fault injection's hook: the next solve's pressing-force bounds cross.
+    fail_next: bool,
 }
 
 impl InnerQp {
     /// Builds the solver for `n` joints and `n_c` contact forces from a first problem.
-    pub fn new(n: usize, nc: usize, first: &QpInputs) -> Result<Self, String> {
+    pub fn new(n: usize, nc: usize, first: &QpInputs) -> Result<Self, QpSetupError> {
         let m = n + nc;
         let nv = n + 6;
         let n_pyr = if nc == 3 { 4 } else { 0 };
@@ -187,7 +200,7 @@ impl InnerQp {
             .input_sparse_dropzeros(false)
             .max_iter(60)
             .build()
-            .map_err(|e| format!("clarabel settings: {e}"))?;
+            .map_err(|e| QpSetupError::Settings(e.to_string()))?;
         let mut me = Self {
             n,
             nc,
@@ -215,14 +228,15 @@ impl InnerQp {
                 &[SupportedConeT::NonnegativeConeT(1)],
                 DefaultSettings::default(),
             )
-            .map_err(|e| format!("clarabel: {e}"))?,
+            .map_err(|e| QpSetupError::Solver(e.to_string()))?,
             u: vec![0.0; m],
             status: QpStatus::Other,
             iterations: 0,
             objective: 0.0,
             mu_p: 0.0,
+            fail_next: false,
         };
-        me.build(first).map_err(|e| format!("first QP: {e:?}"))?;
+        me.build(first).map_err(QpSetupError::FirstProblem)?;
         let p_csc = CscMatrix {
             nzval: me.p_vals.clone(),
             ..p_csc
@@ -232,7 +246,7 @@ impl InnerQp {
             ..a_csc
         };
         me.solver = DefaultSolver::new(&p_csc, &me.q, &a_csc, &me.b_con, &cones, settings)
-            .map_err(|e| format!("clarabel: {e}"))?;
+            .map_err(|e| QpSetupError::Solver(e.to_string()))?;
         me.keep_solver_timers();
         Ok(me)
     }
@@ -386,6 +400,10 @@ impl InnerQp {
             self.b_con[nc + j] = x.u_max[j];
             self.b_con[nc + m + j] = -x.u_min[j];
         }
+        if std::mem::take(&mut self.fail_next) {
+            // f_max + 1 ≤ f_c ≤ f_max: no solution, and Clarabel finds none.
+            self.b_con[nc + 2 * m - 1] = -(x.u_max[m - 1] + 1.0);
+        }
         for r in nc + 2 * m..self.n_con {
             self.b_con[r] = 0.0;
         }
@@ -426,6 +444,18 @@ impl InnerQp {
         }
         self.u.copy_from_slice(&sol.x);
         Ok(())
+    }
+
+    /// Fault injection's solver-failure hook: the next solve is given crossing bounds on the
+    /// pressing force (`f_max + 1 ≤ f_c ≤ f_max`), so that Clarabel finds it infeasible and the
+    /// failure path runs exactly as for a real one. The bounds are the caller's again after it.
+    pub fn fail_next_solve(&mut self) {
+        self.fail_next = true;
+    }
+
+    /// The pressing force of the last solution, N (the last entry of `u`).
+    pub fn pressing_force_n(&self) -> f64 {
+        self.u[self.m - 1]
     }
 
     /// The last solution `u = [τ; f_c]`.
