@@ -183,18 +183,32 @@ impl InnerQp {
                 SupportedConeT::NonnegativeConeT(2 * m),
             ]
         };
-        // Clarabel's defaults, but for two measured choices. Ruiz equilibration off: these
-        // problems are small and their scale is set by the task weights on purpose, and
-        // equilibrating them took 9.3 interior-point iterations per tick on the board run against
-        // 5.3 without (`cargo bench --bench tick`, `qp_iterations_mean`), with the same board
-        // figures to the fourth digit. Gap and feasibility tolerances 1e-7 instead of 1e-8: a
-        // newton-metre torque and a newton force solved to 1e-7 relative is far below the
-        // sensor's 0.01 N resolution, and saves about 0.4 iterations more.
+        // Clarabel's defaults, but for these measured choices (the controller's own QPs along
+        // 3,000 ticks of the board run replayed through Clarabel, medians per solve on this
+        // machine; `controller_qp` checks the KKT residuals of the solutions either way):
+        // - Ruiz equilibration off: these problems are small and their scale is set by the task
+        //   weights on purpose; equilibrating them took 9.3 interior-point iterations per tick
+        //   against 5.5 without, with the same board figures to the fourth digit.
+        // - Gap and feasibility tolerances 1e-7 instead of 1e-8: a newton-metre torque and a
+        //   newton force solved to 1e-7 relative is far below the sensor's 0.01 N resolution, and
+        //   saves about 0.4 iterations more.
+        // - No iterative refinement of the KKT solves: each of the two solves per iteration
+        //   otherwise takes one refinement step (a residual and a second solve) for directions
+        //   the next iteration corrects anyway: 34.5 → 26.5 µs per solve, the same iterations,
+        //   the equality residual 2e-13 instead of 8e-14 relative (the test bound is 1e-7).
+        // - Steps to 0.999 of the way to the cone's boundary instead of 0.99: 5.5 → 4.7
+        //   iterations, 26.5 → 22.6 µs.
+        // The direct solver stays QDLDL ("auto" picks it; faer is for large problems), presolve
+        // stays off (it removes infinite bounds, which these problems have none of, and forbids
+        // data updates), and the data are updated in place every tick (`update_P/q/A/b`).
         let settings: DefaultSettings<f64> = DefaultSettingsBuilder::default()
             .equilibrate_enable(false)
             .tol_gap_abs(1e-7)
             .tol_gap_rel(1e-7)
             .tol_feas(1e-7)
+            .iterative_refinement_enable(false)
+            .max_step_fraction(0.999)
+            .direct_solve_method("qdldl".to_string())
             .verbose(false)
             .presolve_enable(false)
             .input_sparse_dropzeros(false)
