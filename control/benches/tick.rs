@@ -2,17 +2,20 @@
 //! on a rigid board in the embedded simulator (the board experiment's setup).
 //!
 //! - `tick/torque_contact`: `Controller::tick` (model terms, contact maps, force estimate, outer
-//!   loop, inner QP built and solved with Clarabel). Between two timed ticks the simulator advances
-//!   1 ms in closed loop (untimed), so every tick sees a new, realistic state: the probe slides up and
-//!   down the board while pressing 10 ± 5 N.
-//! - `tick/qp_solve`: `InnerQp::solve` alone (build + Clarabel solve) on inputs recorded along the
-//!   same trajectory. The controller's own QP inputs are private, so they are rebuilt here from public
-//!   API: `M⁻¹`, `J_c`, `J_u`, `J̇q̇` and `c + g` exactly as the controller computes them, the contact
-//!   wrench from the simulator's ground truth, and a simplified outer loop (no disturbance observer,
+//!   loop, inner QP built and solved: in closed form when no bound binds, else with Clarabel).
+//!   Between two timed ticks the simulator advances 1 ms in closed loop (untimed), so every tick
+//!   sees a new, realistic state: the probe slides up and down the board while pressing 10 ± 5 N.
+//! - `tick/qp_solve`: `InnerQp::solve` alone (build, then the closed form, or Clarabel when a bound
+//!   binds) on inputs recorded along the same trajectory; `tick/qp_solve_clarabel`: the same with
+//!   the closed form off, so that Clarabel solves every one (its cost when an inequality binds).
+//!   The controller's own QP inputs are private, so they are rebuilt here from public API: `M⁻¹`,
+//!   `J_c`, `J_u`, `J̇q̇` and `c + g` exactly as the controller computes them, the contact wrench
+//!   from the simulator's ground truth, and a simplified outer loop (no disturbance observer,
 //!   friction compensation or force integral). `P` and the constraint matrix are the controller's;
 //!   `q` and the right-hand sides differ slightly.
 //! - After criterion, the per-tick distribution (p50/p99/p99.9/max over 20 000 ticks, timed with
-//!   `Instant`) of both, printed as one line `tick-percentiles {json}` on stdout.
+//!   `Instant`) of the three, with the share of solutions the closed form gave, printed as one line
+//!   `tick-percentiles {json}` on stdout.
 //!
 //! `cargo bench -p spinesweep-control --bench tick`
 use control::controller::contact::ContactKind;
@@ -437,15 +440,18 @@ fn tick_benches(c: &mut Criterion) {
         dp < 1e-9,
         "rebuilt P differs from the controller's by {dp:e}"
     );
-    let mut i = 0;
-    group.bench_function("qp_solve", |b| {
-        b.iter(|| {
-            i = (i + 1) % snaps.len();
-            qp.solve(black_box(&rec.inputs(&snaps[i])))
-                .expect("QP solves");
-            black_box(qp.u());
-        })
-    });
+    for (name, closed_form) in [("qp_solve", true), ("qp_solve_clarabel", false)] {
+        qp.set_closed_form(closed_form);
+        let mut i = 0;
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                i = (i + 1) % snaps.len();
+                qp.solve(black_box(&rec.inputs(&snaps[i])))
+                    .expect("QP solves");
+                black_box(qp.u());
+            })
+        });
+    }
     group.finish();
 }
 
@@ -455,13 +461,15 @@ fn quantile_us(sorted: &[Duration], p: f64) -> f64 {
     sorted[idx].as_secs_f64() * 1e6
 }
 
-fn summary(mut d: Vec<Duration>, iterations: u64) -> String {
+/// One distribution as JSON; `iterations` and `closed_form` are totals over its solutions.
+fn summary(mut d: Vec<Duration>, iterations: u64, closed_form: u64) -> String {
     d.sort_unstable();
     let mean = d.iter().sum::<Duration>().as_secs_f64() * 1e6 / d.len() as f64;
     format!(
-        "{{\"n\": {}, \"qp_iterations_mean\": {:.2}, \"mean_us\": {:.2}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}}}",
+        "{{\"n\": {}, \"qp_iterations_mean\": {:.2}, \"closed_form_share\": {:.3}, \"mean_us\": {:.2}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}}}",
         d.len(),
         iterations as f64 / d.len() as f64,
+        closed_form as f64 / d.len() as f64,
         mean,
         quantile_us(&d, 0.5),
         quantile_us(&d, 0.99),
@@ -491,33 +499,40 @@ fn percentiles_on_this_thread(ticks: usize) {
     for _ in 0..200 {
         rig.step();
     }
-    let mut tick_iterations = 0u64;
+    let (mut tick_iterations, mut tick_closed) = (0u64, 0u64);
     let tick: Vec<Duration> = (0..ticks)
         .map(|_| {
             let dt = rig.step();
             tick_iterations += u64::from(rig.last_iterations);
+            tick_closed += u64::from(rig.controller.qp().solved_in_closed_form());
             dt
         })
         .collect();
 
     let (rec, snaps, _) = record_qp_inputs(2000);
     let mut qp = new_qp(&rec, &snaps[0]);
-    let mut qp_iterations = 0u64;
-    let solve: Vec<Duration> = (0..ticks)
-        .map(|k| {
-            let x = rec.inputs(&snaps[k % snaps.len()]);
-            let t0 = Instant::now();
-            qp.solve(black_box(&x)).expect("QP solves");
-            let dt = t0.elapsed();
-            black_box(qp.u());
-            qp_iterations += u64::from(qp.iterations());
-            dt
-        })
-        .collect();
+    let mut solves = |closed_form: bool| {
+        qp.set_closed_form(closed_form);
+        let (mut iterations, mut closed) = (0u64, 0u64);
+        let d: Vec<Duration> = (0..ticks)
+            .map(|k| {
+                let x = rec.inputs(&snaps[k % snaps.len()]);
+                let t0 = Instant::now();
+                qp.solve(black_box(&x)).expect("QP solves");
+                let dt = t0.elapsed();
+                black_box(qp.u());
+                iterations += u64::from(qp.iterations());
+                closed += u64::from(qp.solved_in_closed_form());
+                dt
+            })
+            .collect();
+        summary(d, iterations, closed)
+    };
+    let solve = solves(true);
+    let clarabel = solves(false);
     println!(
-        "tick-percentiles {{\"tick\": {}, \"qp_solve\": {}, \"realtime_policy\": {realtime}}}",
-        summary(tick, tick_iterations),
-        summary(solve, qp_iterations)
+        "tick-percentiles {{\"tick\": {}, \"qp_solve\": {solve}, \"qp_solve_clarabel\": {clarabel}, \"realtime_policy\": {realtime}}}",
+        summary(tick, tick_iterations, tick_closed),
     );
 }
 

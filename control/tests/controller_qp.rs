@@ -308,8 +308,27 @@ const TOL_OBJ_CLOSED_FORM: f64 = 1e-8;
 /// Runs a board sequence and checks every `every`-th solution; returns the worst figures and how
 /// many solutions with no active inequality were compared with the closed form.
 fn check_run(actuation: Actuation, cfg: ControllerConfig, every: u64) -> (Kkt, usize, usize) {
+    let (worst, checked, closed, by_controller) = check_run_with(actuation, cfg, every, true);
+    // The controller's own closed form took part (in contact, where no bound binds).
+    assert!(
+        by_controller > 0,
+        "{actuation:?}: no solution came from the closed form"
+    );
+    (worst, checked, closed)
+}
+
+/// As `check_run`, with the controller's closed form on or off (then Clarabel solves every
+/// tick); also returns how many checked solutions the controller took from its closed form.
+fn check_run_with(
+    actuation: Actuation,
+    cfg: ControllerConfig,
+    every: u64,
+    use_closed_form: bool,
+) -> (Kkt, usize, usize, usize) {
     let model = model();
     let mut rig = Rig::board(&model, actuation, cfg);
+    rig.ctrl.set_qp_closed_form(use_closed_form);
+    let mut by_controller = 0usize;
     let mut worst = Kkt::default();
     let (mut checked, mut closed_form) = (0usize, 0usize);
     let mut worst_closed = 0.0f64;
@@ -320,6 +339,7 @@ fn check_run(actuation: Actuation, cfg: ControllerConfig, every: u64) -> (Kkt, u
             return;
         }
         let qp = rig.ctrl.qp();
+        by_controller += usize::from(qp.solved_in_closed_form());
         let f = kkt(qp);
         let label = format!("{actuation:?} tick {} ({phase:?})", rig.k);
         assert!(f.eq <= TOL_FEAS, "{label}: equality residual {:e}", f.eq);
@@ -393,10 +413,10 @@ fn check_run(actuation: Actuation, cfg: ControllerConfig, every: u64) -> (Kkt, u
     );
     eprintln!(
         "{actuation:?}: {checked} solutions checked ({closed_form} against the closed form, worst \
-         relative objective difference {worst_closed:e}), worst {worst:?}; f_c range by phase \
-         {fc_by_phase:?}"
+         relative objective difference {worst_closed:e}; {by_controller} from the controller's \
+         closed form), worst {worst:?}; f_c range by phase {fc_by_phase:?}"
     );
-    (worst, checked, closed_form)
+    (worst, checked, closed_form, by_controller)
 }
 
 #[test]
@@ -407,6 +427,21 @@ fn torque_actuation_solutions_satisfy_kkt() {
         closed > 100,
         "only {closed} solutions compared with the closed form"
     );
+}
+
+/// Clarabel's own solutions, on every tick of the same runs (the closed form off): the KKT
+/// residuals stay within the same bounds.
+#[test]
+fn clarabel_solutions_satisfy_kkt_in_both_actuations() {
+    for (actuation, every) in [(Actuation::Torque, 7), (Actuation::Servo, 3)] {
+        let (_, checked, closed, by_controller) =
+            check_run_with(actuation, ControllerConfig::default(), every, false);
+        assert_eq!(by_controller, 0, "{actuation:?}: the closed form was off");
+        assert!(
+            checked > 100 && closed > 50,
+            "{actuation:?}: {checked}, {closed}"
+        );
+    }
 }
 
 #[test]

@@ -1,6 +1,7 @@
 //! Where targets may be sent: every joint inside its position limits less `joint_margin_rad`, and
 //! the probe origin inside the workspace box (base frame). A servo target is checked before it is
-//! sent (its forward kinematics in a workspace of its own); in torque actuation, where there is no
+//! sent (its forward kinematics in the controller's model data, which the next tick then starts
+//! from); in torque actuation, where there is no
 //! position target, the measured state is held to the same limits. A breach is a [`Fault`], never
 //! a clamp. Real-time: no allocation, no panic.
 
@@ -8,16 +9,14 @@ use super::config::LimitsConfig;
 use super::{ControllerError, Fault};
 use crate::hardware::MAX_JOINTS;
 use crate::model::{FrameId, ModelData, RobotModel};
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Vector3;
 
-/// The joint ranges and the box, and the forward kinematics of a target before it is sent.
+/// The joint ranges and the box.
 pub struct TargetLimits {
     /// Per joint, the range a target must stay in: position limits less the margin.
     joint_bounds: [(f64, f64); MAX_JOINTS],
     workspace_min_m: [f64; 3],
     workspace_max_m: [f64; 3],
-    /// Kept apart from the controller's model data (that is at the control state).
-    target_data: ModelData,
 }
 
 impl TargetLimits {
@@ -40,15 +39,16 @@ impl TargetLimits {
             joint_bounds,
             workspace_min_m: cfg.workspace_min_m,
             workspace_max_m: cfg.workspace_max_m,
-            target_data: ModelData::new(model),
         })
     }
 
     /// Whether a servo target may be sent: finite, every joint inside its limits less the margin,
-    /// and the probe origin at that target inside the workspace box.
+    /// and the probe origin at that target inside the workspace box. Leaves the forward
+    /// kinematics at `q` in `data`.
     pub fn check_target(
-        &mut self,
+        &self,
         model: &RobotModel,
+        data: &mut ModelData,
         probe: FrameId,
         q: &[f64],
     ) -> Result<(), Fault> {
@@ -56,19 +56,9 @@ impl TargetLimits {
             return Err(Fault::QpNonFiniteData);
         }
         self.check_joints(q)?;
-        let p = self.probe_pose_at(model, probe, q).translation.vector;
+        model.forward_kinematics(data, q);
+        let p = model.frame_pose(data, probe).translation.vector;
         self.check_workspace(&p)
-    }
-
-    /// The probe pose at joint positions `q` (forward kinematics in this checker's workspace).
-    pub fn probe_pose_at(
-        &mut self,
-        model: &RobotModel,
-        probe: FrameId,
-        q: &[f64],
-    ) -> Isometry3<f64> {
-        model.forward_kinematics(&mut self.target_data, q);
-        model.frame_pose(&self.target_data, probe)
     }
 
     /// Every joint of `q` inside its range.

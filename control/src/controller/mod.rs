@@ -11,7 +11,8 @@
 //! 4. the outer loop, task by task (`tasks/`): posture, free-motion position, orientation and
 //!    contact force fill their rows of `v*`, and the normal task sets `a_n` (damping in torque
 //!    actuation, the admittance law of `admittance.rs` in servo actuation);
-//! 5. the inner QP over `u = [τ; f_c]` (`qp.rs`: Clarabel built once, updated in place);
+//! 5. the inner QP over `u = [τ; f_c]` (`qp.rs`): solved in closed form when no inequality binds
+//!    (`equality_qp.rs`), otherwise by Clarabel, built once and updated in place;
 //! 6. the command: `τ` (torque), or the QP's joint accelerations integrated into a joint target
 //!    that is sent only inside the limits (servo: the model is evaluated on that commanded state).
 //!
@@ -35,6 +36,7 @@ pub mod admittance;
 pub mod config;
 pub mod contact;
 mod dls;
+pub mod equality_qp;
 pub mod fault;
 pub mod force;
 pub mod force_cap;
@@ -105,6 +107,9 @@ pub struct Controller {
     /// Servo actuation: the commanded state.
     q_cmd: [f64; MAX_JOINTS],
     qd_cmd: [f64; MAX_JOINTS],
+    /// `data` holds the forward kinematics at `q_cmd` (the target checked last tick, servo):
+    /// the next tick does not compute them again.
+    data_at_q_cmd: bool,
     started: bool,
     safe: Option<SafeState>,
     /// The safe state's resolved rate.
@@ -299,6 +304,7 @@ impl Controller {
             zero_report: None,
             q_cmd,
             qd_cmd: [0.0; MAX_JOINTS],
+            data_at_q_cmd: false,
             started: false,
             safe: None,
             safe_dls: DampedLeastSquares::new(),
@@ -338,6 +344,12 @@ impl Controller {
     /// The inner QP (for checks and benchmarks).
     pub fn qp(&self) -> &InnerQp {
         &self.qp
+    }
+
+    /// For checks and benchmarks: whether the QP tries its closed form before Clarabel (default
+    /// `true`; with `false` Clarabel solves every tick). Never allocates.
+    pub fn set_qp_closed_form(&mut self, enabled: bool) {
+        self.qp.set_closed_form(enabled);
     }
 
     /// Sets the posture reference `q_d` of the joint task.
@@ -402,6 +414,7 @@ impl Controller {
             && ft.wrench.iter().all(|v| v.is_finite());
         if !self.started {
             self.started = true;
+            self.data_at_q_cmd = false;
             if finite {
                 self.q_cmd[..n].copy_from_slice(arm.q());
                 self.qd_cmd[..n].fill(0.0);
@@ -471,7 +484,12 @@ impl Controller {
     /// The model terms and the contact maps at the control state; in torque actuation, where
     /// there is no position target to check, the measured state is held to the limits.
     fn evaluate_model(&mut self, q: &[f64], qd: &[f64]) -> Result<Isometry3<f64>, Fault> {
-        self.model.compute_all(&mut self.data, q, qd, self.probe);
+        if std::mem::take(&mut self.data_at_q_cmd) {
+            self.model
+                .compute_all_after_fk(&mut self.data, qd, self.probe);
+        } else {
+            self.model.compute_all(&mut self.data, q, qd, self.probe);
+        }
         let pose = *self.data.frame_pose();
         self.last_pose = pose;
         if self.actuation != Actuation::Servo {
@@ -610,9 +628,10 @@ impl Controller {
                     q_out[i] = self.q_cmd[i] + qd_out[i] * dt;
                 }
                 self.limits
-                    .check_target(&self.model, self.probe, &q_out[..n])?;
+                    .check_target(&self.model, &mut self.data, self.probe, &q_out[..n])?;
                 self.q_cmd = q_out;
                 self.qd_cmd = qd_out;
+                self.data_at_q_cmd = true;
                 *command = ArmCommand::Servo { n, q: q_out };
             }
             _ => {

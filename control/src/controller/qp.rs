@@ -13,17 +13,26 @@
 //! constrained directions: zero for METHOD.md's rigid contact, a damping term for a compliant one, or
 //! an admittance law in servo actuation.
 //!
-//! The Clarabel solver is built once from the first problem (so its equilibration fits the real data)
-//! and updated in place every tick, as Clarabel's `data_updating` allows. Our code allocates nothing
-//! per tick; Clarabel 0.11.1 itself makes one small allocation per solve (its timers rebuild a
-//! nested map on every `solve()`, and they cannot be switched off; `controller_no_alloc` pins this
+//! Each tick the problem is first solved with its inequalities left out, in closed form
+//! (`equality_qp.rs`): when that minimiser satisfies every bound and the pyramid, it is the QP's
+//! solution (all KKT conditions hold with zero multipliers on the inequalities; it is checked
+//! against the contact rows too). In contact, pressing well inside `[0, f_max]` with torques inside
+//! their limits, that is the usual case. Otherwise an inequality binds and Clarabel solves it.
+//!
+//! The Clarabel solver is built once from the first problem and updated in place whenever it is
+//! needed, as Clarabel's `data_updating` allows. Nothing here allocates per tick (Clarabel's solve
+//! timers are kept from allocating, see `keep_solver_timers`; `controller_no_alloc` pins this
 //! down). A solver status other than `Solved` is returned as data, never a panic.
 
+use super::equality_qp::EqualityQp;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use nalgebra::{DMatrix, DVector};
+
+/// How far the closed-form solution may miss a contact row, relative to the row's size.
+const EQUALITY_TOL: f64 = 1e-9;
 
 /// Why the solver could not be built (set-up, not real-time).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -134,6 +143,13 @@ pub struct InnerQp {
     mu_p: f64,
     /// Fault injection's hook: the next solve's pressing-force bounds cross.
     fail_next: bool,
+    /// The closed form with the inequalities left out, its candidate, and the last solution's
+    /// multipliers (Clarabel's `z`, or `[λ; 0]` from the closed form).
+    equality: EqualityQp,
+    candidate: Vec<f64>,
+    dual: Vec<f64>,
+    closed_form: bool,
+    closed_form_enabled: bool,
 }
 
 impl InnerQp {
@@ -249,6 +265,11 @@ impl InnerQp {
             objective: 0.0,
             mu_p: 0.0,
             fail_next: false,
+            equality: EqualityQp::new(m, nc),
+            candidate: vec![0.0; m],
+            dual: vec![0.0; n_con],
+            closed_form: false,
+            closed_form_enabled: true,
         };
         me.build(first).map_err(QpSetupError::FirstProblem)?;
         let p_csc = CscMatrix {
@@ -262,6 +283,9 @@ impl InnerQp {
         me.solver = DefaultSolver::new(&p_csc, &me.q, &a_csc, &me.b_con, &cones, settings)
             .map_err(|e| QpSetupError::Solver(e.to_string()))?;
         me.keep_solver_timers();
+        // One solve now, so that the timers' maps exist before the loop: most ticks need no
+        // Clarabel solve, and the first one may come late (the status of this one is not used).
+        me.solver.solve();
         Ok(me)
     }
 
@@ -438,6 +462,10 @@ impl InnerQp {
     /// Builds and solves this tick's QP; on success the solution is in [`u`](Self::u).
     pub fn solve(&mut self, x: &QpInputs) -> Result<(), QpFailure> {
         self.build(x)?;
+        self.closed_form = self.closed_form_enabled && self.solve_without_inequalities();
+        if self.closed_form {
+            return Ok(());
+        }
         let updated = self
             .solver
             .update_P(&self.p_vals)
@@ -457,7 +485,81 @@ impl InnerQp {
             return Err(QpFailure::Status(self.status));
         }
         self.u.copy_from_slice(&sol.x);
+        self.dual.copy_from_slice(&sol.z);
         Ok(())
+    }
+
+    /// The closed-form minimiser with the inequalities left out, taken as the solution when it
+    /// meets the contact rows and satisfies every inequality.
+    fn solve_without_inequalities(&mut self) -> bool {
+        let nc = self.nc;
+        let mut lambda = [0.0; 3];
+        let solved = self.equality.solve(
+            &self.p,
+            &self.q,
+            &self.eq_row,
+            &self.b_con[..nc],
+            &mut self.candidate,
+            &mut lambda[..nc],
+        );
+        if !(solved && self.meets_contact_rows() && self.within_inequalities()) {
+            return false;
+        }
+        self.u.copy_from_slice(&self.candidate);
+        self.dual.fill(0.0);
+        self.dual[..nc].copy_from_slice(&lambda[..nc]);
+        self.status = QpStatus::Solved;
+        self.iterations = 0;
+        let u = &self.u;
+        let mut objective = 0.0;
+        for i in 0..self.m {
+            let mut pu = 0.0;
+            for j in 0..self.m {
+                pu += self.p[(i, j)] * u[j];
+            }
+            objective += u[i] * (0.5 * pu + self.q[i]);
+        }
+        self.objective = objective;
+        true
+    }
+
+    /// The candidate on the contact rows `E u = d`, to `EQUALITY_TOL` of each row's size.
+    fn meets_contact_rows(&self) -> bool {
+        let u = &self.candidate;
+        (0..self.nc).all(|c| {
+            let (mut eu, mut size) = (0.0, self.b_con[c].abs());
+            for j in 0..self.m {
+                eu += self.eq_row[(c, j)] * u[j];
+                size += (self.eq_row[(c, j)] * u[j]).abs();
+            }
+            (eu - self.b_con[c]).abs() <= EQUALITY_TOL * size.max(1.0)
+        })
+    }
+
+    /// The candidate inside the bounds (as this tick's constraint data state them) and, for
+    /// `n_c = 3`, inside the friction pyramid `|f_x|, |f_y| ≤ μ/√2 · f_n`.
+    fn within_inequalities(&self) -> bool {
+        let (n, nc, m) = (self.n, self.nc, self.m);
+        let u = &self.candidate;
+        let bounded = (0..m).all(|j| u[j] <= self.b_con[nc + j] && -u[j] <= self.b_con[nc + m + j]);
+        if !bounded || nc != 3 {
+            return bounded;
+        }
+        let limit = self.mu_p * u[n + 2];
+        [u[n], -u[n], u[n + 1], -u[n + 1]]
+            .iter()
+            .all(|f| *f <= limit)
+    }
+
+    /// For checks and benchmarks: with `false`, every problem goes to Clarabel (as before the
+    /// closed form existed); `true` (the default) tries the closed form first.
+    pub fn set_closed_form(&mut self, enabled: bool) {
+        self.closed_form_enabled = enabled;
+    }
+
+    /// Whether the last solution came from the closed form (no inequality bound), not Clarabel.
+    pub fn solved_in_closed_form(&self) -> bool {
+        self.closed_form
     }
 
     /// Fault injection's solver-failure hook: the next solve is given crossing bounds on the
@@ -487,6 +589,7 @@ impl InnerQp {
     pub fn status(&self) -> QpStatus {
         self.status
     }
+    /// Clarabel's interior-point iterations for the last solution (0: the closed form).
     pub fn iterations(&self) -> u32 {
         self.iterations
     }
@@ -522,6 +625,6 @@ impl InnerQp {
     }
     /// The dual solution `z` (Clarabel's sign convention: `P u + q + Aᵀ z = 0`).
     pub fn dual(&self) -> &[f64] {
-        &self.solver.solution.z
+        &self.dual
     }
 }

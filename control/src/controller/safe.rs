@@ -75,6 +75,8 @@ impl Controller {
         fault: Option<Fault>,
         state_ok: bool,
     ) -> TickReport {
+        // The model data serve the safe state's own poses; a running tick starts afresh.
+        self.data_at_q_cmd = false;
         let measured_force_n = self.last_measured_force;
         let report = move |pose, fault| TickReport {
             fault,
@@ -139,7 +141,8 @@ impl Controller {
         // in: the target is never deeper than the arm. (The torque-mode fallback is an impedance
         // about the target: following the arm would take its stiffness away.)
         let arm_is_out = self.actuation == Actuation::Servo && {
-            let p = self.limits.probe_pose_at(&self.model, self.probe, arm.q());
+            self.model.forward_kinematics(&mut self.data, arm.q());
+            let p = self.model.frame_pose(&self.data, self.probe);
             let measured_depth = axis.dot(&p.translation.vector);
             let out = measured_depth < depth && measured_depth >= floor;
             if out {
@@ -199,7 +202,7 @@ impl Controller {
         }
         match self
             .limits
-            .check_target(&self.model, self.probe, &q_out[..n])
+            .check_target(&self.model, &mut self.data, self.probe, &q_out[..n])
         {
             Ok(()) => {
                 self.q_cmd = q_out;

@@ -275,6 +275,12 @@ impl RobotModel {
     /// [`ModelData::mass_matrix`], [`ModelData::nle`]).
     pub fn compute_all(&self, d: &mut ModelData, q: &[f64], qd: &[f64], f: FrameId) {
         self.forward_kinematics(d, q);
+        self.compute_all_after_fk(d, qd, f);
+    }
+
+    /// [`compute_all`](Self::compute_all) when `d` already holds the forward kinematics at the
+    /// same `q` (a servo target checked before it was sent is the next tick's control state).
+    pub fn compute_all_after_fk(&self, d: &mut ModelData, qd: &[f64], f: FrameId) {
         self.velocity_pass(d, qd, None);
         d.djdq = self.frame_bias_from_pass(d, f);
         self.force_pass(d, true);
