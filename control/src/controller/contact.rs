@@ -162,14 +162,7 @@ impl ContactMaps {
         qd: &[f64],
     ) {
         let n = self.n;
-        let mut v = Vector3::zeros();
-        let mut w = Vector3::zeros();
-        for j in 0..n {
-            for k in 0..3 {
-                v[k] += jac[(k, j)] * qd[j];
-                w[k] += jac[(k + 3, j)] * qd[j];
-            }
-        }
+        let (v, w) = frame_velocity(jac, qd);
         let rt = r.transpose();
         let a = Vector3::new(djdq[0], djdq[1], djdq[2]) + v.cross(&w);
         let alpha = Vector3::new(djdq[3], djdq[4], djdq[5]);
@@ -216,4 +209,17 @@ impl ContactMaps {
             fu[k] = ax.sign * body_wrench[ax.index];
         }
     }
+}
+
+/// The world-aligned twist `J q̇ = (v, ω)` of the frame whose 6 × n Jacobian is `jac`.
+pub fn frame_velocity(jac: &DMatrix<f64>, qd: &[f64]) -> (Vector3<f64>, Vector3<f64>) {
+    let mut v = Vector3::zeros();
+    let mut w = Vector3::zeros();
+    for (j, qd_j) in qd.iter().enumerate().take(jac.ncols()) {
+        for k in 0..3 {
+            v[k] += jac[(k, j)] * qd_j;
+            w[k] += jac[(k + 3, j)] * qd_j;
+        }
+    }
+    (v, w)
 }

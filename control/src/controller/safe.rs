@@ -6,6 +6,7 @@
 //! toward the patient: its depth along the held probe axis only decreases, and on the servo it
 //! follows the arm out when the arm is already farther out. Real-time: no allocation, no panic.
 
+use super::contact::frame_velocity;
 use super::{Controller, Fault, Mode, TickReport};
 use crate::hardware::{Actuation, ArmCommand, ArmState, MAX_JOINTS};
 use crate::so3;
@@ -234,14 +235,7 @@ impl Controller {
         let (n, sc) = (self.n, &self.cfg.safe);
         let jac = self.data.jacobian();
         let r = pose.rotation.to_rotation_matrix().into_inner();
-        let mut v = Vector3::zeros();
-        let mut w = Vector3::zeros();
-        for j in 0..n {
-            for k in 0..3 {
-                v[k] += jac[(k, j)] * qd[j];
-                w[k] += jac[(k + 3, j)] * qd[j];
-            }
-        }
+        let (v, w) = frame_velocity(jac, qd);
         let axis = target.rotation.column(2).into_owned();
         let e_p = target.position - pose.translation.vector;
         let e_r = -r * so3::orientation_error(&r, &target.rotation);

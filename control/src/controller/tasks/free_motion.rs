@@ -12,30 +12,61 @@ use crate::so3;
 use nalgebra::Vector3;
 use std::ops::Range;
 
-/// Probe position along the free linear directions.
-pub struct PositionTask {
+/// Which of the two free-motion tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FreeMotion {
+    /// `p̈*_u`, on the free linear directions.
+    Position,
+    /// `ω̇*_E`, on the free angular directions.
+    Orientation,
+}
+
+/// A free-motion task: the rows it owns, its weight, and per row the body axis (0..3 of the
+/// linear or the angular part of the twist).
+pub struct FreeMotionTask {
+    motion: FreeMotion,
     rows: Range<usize>,
     weight: f64,
-    /// Per row, the body axis (0..3).
     axes: [usize; 3],
 }
 
-impl PositionTask {
-    /// The task on `rows`, whose body axes are `axes[..]` (linear: 0..3).
-    pub fn new(rows: Range<usize>, weight: f64, axes: &[usize]) -> Self {
+impl FreeMotionTask {
+    /// The task on `rows`, whose twist indices (`[v; ω]`, 0..6) are `axes`, in order.
+    pub fn new(motion: FreeMotion, rows: Range<usize>, weight: f64, axes: &[usize]) -> Self {
         let mut own = [0; 3];
-        for (o, a) in own.iter_mut().zip(&axes[..rows.len()]) {
-            *o = *a;
+        for (o, a) in own.iter_mut().zip(axes) {
+            *o = a % 3;
         }
         Self {
+            motion,
             rows,
             weight,
             axes: own,
         }
     }
+
+    /// The task's law in probe axes, all three components.
+    fn desired(&self, x: &TaskState) -> Vector3<f64> {
+        let rt = x.rotation.transpose();
+        let (reference, gains, tw) = (x.reference, x.gains, &x.contact.body_twist);
+        match self.motion {
+            FreeMotion::Position => {
+                let e_p = rt * (x.position - reference.position);
+                let e_v = Vector3::new(tw[0], tw[1], tw[2]) - rt * reference.velocity;
+                let a_d = rt * reference.acceleration;
+                a_d - gains.ku_d * e_v - gains.ku_p * e_p
+            }
+            FreeMotion::Orientation => {
+                let e_r = so3::orientation_error(x.rotation, &reference.rotation);
+                let e_w = Vector3::new(tw[3], tw[4], tw[5]) - rt * reference.angular_velocity;
+                let wd_d = rt * reference.angular_acceleration;
+                wd_d - gains.kr_d * e_w - gains.kr_p * e_r
+            }
+        }
+    }
 }
 
-impl Task for PositionTask {
+impl Task for FreeMotionTask {
     fn rows(&self) -> Range<usize> {
         self.rows.clone()
     }
@@ -46,61 +77,7 @@ impl Task for PositionTask {
         if v_star.is_empty() {
             return;
         }
-        let rt = x.rotation.transpose();
-        let reference = x.reference;
-        let tw = &x.contact.body_twist;
-        let e_p = rt * (x.position - reference.position);
-        let e_v = Vector3::new(tw[0], tw[1], tw[2]) - rt * reference.velocity;
-        let a_d = rt * reference.acceleration;
-        let star = a_d - x.gains.ku_d * e_v - x.gains.ku_p * e_p;
-        for (v, &axis) in v_star.iter_mut().zip(&self.axes) {
-            *v = star[axis];
-        }
-    }
-}
-
-/// Probe orientation about the free angular directions.
-pub struct OrientationTask {
-    rows: Range<usize>,
-    weight: f64,
-    /// Per row, the angular body axis (0..3).
-    axes: [usize; 3],
-}
-
-impl OrientationTask {
-    /// The task on `rows`, whose twist axes are `axes[first free row..]` (angular: 3..6).
-    pub fn new(rows: Range<usize>, weight: f64, axes: &[usize]) -> Self {
-        let skip = axes.len() - rows.len();
-        let mut own = [0; 3];
-        for (o, a) in own.iter_mut().zip(&axes[skip..]) {
-            *o = *a - 3;
-        }
-        Self {
-            rows,
-            weight,
-            axes: own,
-        }
-    }
-}
-
-impl Task for OrientationTask {
-    fn rows(&self) -> Range<usize> {
-        self.rows.clone()
-    }
-    fn weight(&self) -> f64 {
-        self.weight
-    }
-    fn fill(&mut self, x: &TaskState, v_star: &mut [f64]) {
-        if v_star.is_empty() {
-            return;
-        }
-        let rt = x.rotation.transpose();
-        let reference = x.reference;
-        let tw = &x.contact.body_twist;
-        let e_r = so3::orientation_error(x.rotation, &reference.rotation);
-        let e_w = Vector3::new(tw[3], tw[4], tw[5]) - rt * reference.angular_velocity;
-        let wd_d = rt * reference.angular_acceleration;
-        let star = wd_d - x.gains.kr_d * e_w - x.gains.kr_p * e_r;
+        let star = self.desired(x);
         for (v, &axis) in v_star.iter_mut().zip(&self.axes) {
             *v = star[axis];
         }

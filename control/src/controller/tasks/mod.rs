@@ -21,7 +21,7 @@ mod normal;
 mod posture;
 
 pub use contact_force::ContactForceTask;
-pub use free_motion::{OrientationTask, PositionTask};
+pub use free_motion::{FreeMotion, FreeMotionTask};
 pub use normal::NormalTask;
 pub use posture::PostureTask;
 
@@ -71,8 +71,8 @@ pub trait Task {
 /// The tasks, `v*`, `W` and `a_n`, preallocated.
 pub struct OuterLoop {
     pub posture: PostureTask,
-    pub position: PositionTask,
-    pub orientation: OrientationTask,
+    pub position: FreeMotionTask,
+    pub orientation: FreeMotionTask,
     pub contact_force: ContactForceTask,
     pub normal: NormalTask,
     v_star: Vec<f64>,
@@ -102,8 +102,18 @@ impl OuterLoop {
         let free = n..n + nu;
         let mut me = Self {
             posture: PostureTask::new(&cfg.gains, cfg.weights[0], q0),
-            position: PositionTask::new(free.start..free.start + linear, cfg.weights[1], axes),
-            orientation: OrientationTask::new(free.start + linear..free.end, cfg.weights[2], axes),
+            position: FreeMotionTask::new(
+                FreeMotion::Position,
+                free.start..free.start + linear,
+                cfg.weights[1],
+                &axes[..linear],
+            ),
+            orientation: FreeMotionTask::new(
+                FreeMotion::Orientation,
+                free.start + linear..free.end,
+                cfg.weights[2],
+                &axes[linear..],
+            ),
             contact_force: ContactForceTask::new(
                 free.end..free.end + nc,
                 cfg.weights[3],
