@@ -307,7 +307,27 @@ impl InnerQp {
 
     /// Fills `A`, `b`, `P`, `q` and the constraint data from the inputs (no solve).
     fn build(&mut self, x: &QpInputs) -> Result<(), QpFailure> {
-        let (n, nc, m) = (self.n, self.nc, self.m);
+        self.build_task_map(x);
+        self.build_objective(x);
+        self.build_contact_rows(x);
+        self.build_constraint_data(x);
+        let finite = self
+            .p_vals
+            .iter()
+            .chain(&self.q)
+            .chain(&self.a_vals)
+            .chain(&self.b_con)
+            .all(|v| v.is_finite());
+        if finite {
+            Ok(())
+        } else {
+            Err(QpFailure::NonFiniteData)
+        }
+    }
+
+    /// `v = A u + b`: `Γ`, `M⁻¹ J_cᵀ`, `A` and `b`.
+    fn build_task_map(&mut self, x: &QpInputs) {
+        let (n, nc) = (self.n, self.nc);
         let nu = 6 - nc;
         // Γ = M⁻¹ (J_uᵀ f_u − c − g)
         for i in 0..n {
@@ -364,7 +384,11 @@ impl InnerQp {
         for c in 0..nc {
             self.b[n + nu + c] = 0.0;
         }
-        // P = Aᵀ W A, q = Aᵀ W (b − v*)
+    }
+
+    /// `P = Aᵀ W A` (and its upper triangle, Clarabel's), `q = Aᵀ W (b − v*)`.
+    fn build_objective(&mut self, x: &QpInputs) {
+        let m = self.m;
         for r in 0..self.nv {
             for j in 0..m {
                 self.wa[(r, j)] = x.weights[r] * self.a[(r, j)];
@@ -385,6 +409,11 @@ impl InnerQp {
                 k += 1;
             }
         }
+    }
+
+    /// The contact constraint's rows and right-hand side.
+    fn build_contact_rows(&mut self, x: &QpInputs) {
+        let (n, nc) = (self.n, self.nc);
         // Contact constraint rows: [J_c M⁻¹, J_c M⁻¹ J_cᵀ] u = a_n − J̇_c q̇ − J_c Γ.
         for c in 0..nc {
             for j in 0..n {
@@ -407,6 +436,12 @@ impl InnerQp {
             }
             self.b_con[c] = rhs;
         }
+    }
+
+    /// The constraint matrix's values in Clarabel's pattern (contact rows, bounds, pyramid) and
+    /// the right-hand sides of the bounds (crossed once for fault injection's hook).
+    fn build_constraint_data(&mut self, x: &QpInputs) {
+        let (n, nc, m) = (self.n, self.nc, self.m);
         let mu_p = x.mu / std::f64::consts::SQRT_2;
         self.mu_p = mu_p;
         let mut k = 0;
@@ -444,18 +479,6 @@ impl InnerQp {
         }
         for r in nc + 2 * m..self.n_con {
             self.b_con[r] = 0.0;
-        }
-        let finite = self
-            .p_vals
-            .iter()
-            .chain(&self.q)
-            .chain(&self.a_vals)
-            .chain(&self.b_con)
-            .all(|v| v.is_finite());
-        if finite {
-            Ok(())
-        } else {
-            Err(QpFailure::NonFiniteData)
         }
     }
 
