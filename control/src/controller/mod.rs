@@ -1,7 +1,7 @@
 //! The two-loop controller of METHOD.md.
 //!
 //! [`Controller::tick`] runs once per control period on the real-time thread, in METHOD.md's order
-//! ([`Controller::control_tick`] reads as that sequence):
+//! (`control_tick` reads as that sequence):
 //! 1. the model terms at the control state (pose, `J`, `J̇q̇`, `M`, `c + g`) and the contact maps
 //!    (`contact.rs`); in torque actuation the measured state is held to the limits (`limits.rs`);
 //! 2. the contact wrench from the force/torque sensor (`force.rs`: zeroing, tool weight), the
