@@ -1,13 +1,15 @@
 //! Who is calling: session cookies for people, Bearer API keys for tablets, and the role checks.
 //!
-//! Passwords are argon2id hashes. Session tokens, API keys and the setup token are 256-bit random
-//! secrets, so the database keeps only their SHA-256 (a slow hash adds nothing to a secret with
-//! that much entropy, and lookups stay one indexed query).
+//! Passwords are argon2id hashes (computed on their own pool, see [`crate::passwords`]). Session
+//! tokens, API keys and the setup token are 256-bit random secrets, so the database keeps only their
+//! SHA-256 (a slow hash adds nothing to a secret with that much entropy, and lookups stay one
+//! indexed query). A session is found in memory first ([`crate::sessions`]); the abort route's
+//! [`SessionOperator`] finds it nowhere else.
 use crate::audit::Actor;
 use crate::error::ApiError;
+use crate::passwords::PasswordPool;
+use crate::sessions::Lookup;
 use crate::AppState;
-use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
-use argon2::Argon2;
 use axum::extract::FromRequestParts;
 use axum::http::header::{AUTHORIZATION, COOKIE};
 use axum::http::request::Parts;
@@ -99,26 +101,7 @@ fn hex(bytes: &[u8]) -> String {
         })
 }
 
-/// argon2id hash (PHC string) with a random salt.
-pub fn hash_password(password: &str) -> Result<String, ApiError> {
-    let mut salt = [0u8; 16];
-    getrandom::fill(&mut salt).map_err(ApiError::internal)?;
-    let salt = SaltString::encode_b64(&salt).map_err(ApiError::internal)?;
-    Argon2::default()
-        .hash_password(password.as_bytes(), &salt)
-        .map(|h| h.to_string())
-        .map_err(ApiError::internal)
-}
-
-pub fn verify_password(password: &str, phc: &str) -> bool {
-    PasswordHash::new(phc)
-        .map(|h| {
-            Argon2::default()
-                .verify_password(password.as_bytes(), &h)
-                .is_ok()
-        })
-        .unwrap_or(false)
-}
+pub use crate::passwords::{hash_password, verify_password};
 
 /// Rules for account names and passwords (the same for the API and the command line).
 pub fn check_name(name: &str) -> Result<(), &'static str> {
@@ -173,23 +156,51 @@ async fn caller_of(parts: &Parts, state: &AppState) -> Result<Caller, ApiError> 
             .ok_or(ApiError::Unauthorized);
     }
     let token = session_cookie(&parts.headers).ok_or(ApiError::Unauthorized)?;
-    let row: Option<(i64, String, String)> = sqlx::query_as(
-        "SELECT u.id, u.name, u.role FROM sessions s JOIN users u ON u.id = s.user_id
+    let hash = token_hash(&token);
+    let now = now_unix();
+    if let Lookup::Fresh(user) = state.sessions.lookup(&hash, now) {
+        return Ok(Caller::User(user));
+    }
+    let row: Option<(i64, String, String, i64)> = sqlx::query_as(
+        "SELECT u.id, u.name, u.role, s.expires_at FROM sessions s JOIN users u ON u.id = s.user_id
          WHERE s.token_hash = ? AND s.expires_at > ?",
     )
-    .bind(token_hash(&token))
-    .bind(now_unix())
+    .bind(&hash)
+    .bind(now)
     .fetch_optional(&state.db)
     .await?;
-    let (id, name, role) = row.ok_or(ApiError::Unauthorized)?;
+    let Some((id, name, role, expires_at)) = row else {
+        // Revoked (or expired) behind the cache's back: its sockets close too.
+        state.sessions.end(&hash);
+        return Err(ApiError::Unauthorized);
+    };
     let role = Role::parse(&role).ok_or_else(|| ApiError::internal("bad role in users"))?;
-    Ok(Caller::User(User { id, name, role }))
+    let user = User { id, name, role };
+    state.sessions.insert(&hash, user.clone(), expires_at);
+    Ok(Caller::User(user))
 }
 
 impl FromRequestParts<AppState> for Caller {
     type Rejection = ApiError;
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
         caller_of(parts, state).await
+    }
+}
+
+/// The client's address as `serve` accepted the connection (`None` when the app is called
+/// without one, as tests do).
+#[derive(Debug, Clone, Copy)]
+pub struct ClientAddr(pub Option<std::net::IpAddr>);
+
+impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
+    type Rejection = std::convert::Infallible;
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(ClientAddr(
+            parts
+                .extensions
+                .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+                .map(|c| c.0.ip()),
+        ))
     }
 }
 
@@ -206,6 +217,35 @@ impl FromRequestParts<AppState> for Operator {
                 Err(ApiError::Forbidden("API keys have read-only access".into()))
             }
         }
+    }
+}
+
+/// A person with the operator role or above, from the in-memory session cache alone: no database
+/// query, no lock, so that nothing delays the route that takes it (the abort). A session the
+/// cache does not hold is refused (401): `serve` loads every live session at start and each login
+/// adds its own. API keys: 403.
+#[derive(Debug, Clone)]
+pub struct SessionOperator(pub User);
+
+impl FromRequestParts<AppState> for SessionOperator {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        if bearer(parts).is_some() {
+            // Never an abort: a key is told 401 or 403 as everywhere, at a query's cost.
+            let Operator(user) = Operator::from_request_parts(parts, state).await?;
+            return Ok(SessionOperator(user));
+        }
+        let token = session_cookie(&parts.headers).ok_or(ApiError::Unauthorized)?;
+        match state.sessions.lookup(&token_hash(&token), now_unix()) {
+            Lookup::Fresh(user) | Lookup::Due(user) => Ok(SessionOperator(user)),
+            Lookup::Missing => Err(ApiError::Unauthorized),
+        }
+    }
+}
+
+impl SessionOperator {
+    pub fn actor(&self) -> Actor {
+        Caller::User(self.0.clone()).actor()
     }
 }
 
@@ -240,6 +280,7 @@ impl Admin {
 /// Creates an account (API, setup and command line share this).
 pub async fn create_user(
     db: &sqlx::SqlitePool,
+    passwords: &PasswordPool,
     name: &str,
     role: Role,
     password: &str,
@@ -256,10 +297,7 @@ pub async fn create_user(
         "at least 10 characters",
     );
     f.finish()?;
-    let pw = password.to_string();
-    let hash = tokio::task::spawn_blocking(move || hash_password(&pw))
-        .await
-        .map_err(ApiError::internal)??;
+    let hash = passwords.hash(password.to_string()).await?;
     let res = sqlx::query("INSERT INTO users (name, role, password_hash) VALUES (?, ?, ?)")
         .bind(name)
         .bind(role.as_str())

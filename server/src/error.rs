@@ -34,6 +34,13 @@ pub enum ApiError {
     /// The control thread did not answer in time (503).
     #[error("{0}")]
     Unavailable(String),
+    /// Too much work queued: try again after `retry_after_s` (503 with `Retry-After`).
+    #[error("{message}")]
+    Busy { message: String, retry_after_s: u64 },
+    /// Too many failed attempts: refused until `retry_after_s` have passed (429 with
+    /// `Retry-After`).
+    #[error("{message}")]
+    TooManyRequests { message: String, retry_after_s: u64 },
     /// Anything else: logged, never shown (500).
     #[error("internal error")]
     Internal(String),
@@ -48,7 +55,7 @@ pub struct ErrorBody {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// Machine-readable: `unauthorized`, `forbidden`, `not_found`, `conflict`, `validation`,
-    /// `bad_request`, `unavailable`, `internal`.
+    /// `bad_request`, `unavailable`, `too_many_requests`, `internal`.
     pub code: &'static str,
     pub message: String,
     /// For `validation`: each invalid field and why.
@@ -65,7 +72,8 @@ impl ApiError {
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::Validation(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
-            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Unavailable(_) | ApiError::Busy { .. } => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -78,7 +86,8 @@ impl ApiError {
             ApiError::Conflict(_) => "conflict",
             ApiError::Validation(_) => "validation",
             ApiError::BadRequest(_) => "bad_request",
-            ApiError::Unavailable(_) => "unavailable",
+            ApiError::Unavailable(_) | ApiError::Busy { .. } => "unavailable",
+            ApiError::TooManyRequests { .. } => "too_many_requests",
             ApiError::Internal(_) => "internal",
         }
     }
@@ -115,6 +124,14 @@ impl IntoResponse for ApiError {
             resp.headers_mut().insert(
                 axum::http::header::WWW_AUTHENTICATE,
                 axum::http::HeaderValue::from_static("Bearer"),
+            );
+        }
+        if let ApiError::Busy { retry_after_s, .. }
+        | ApiError::TooManyRequests { retry_after_s, .. } = &self
+        {
+            resp.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from((*retry_after_s).max(1)),
             );
         }
         resp

@@ -3,22 +3,28 @@
 //!
 //! [`app`] builds the whole router from an [`AppState`]; `spinesweep serve` binds it, and the tests
 //! call it with `oneshot` on a fresh database.
+pub mod abort;
 pub mod api;
 pub mod audit;
 pub mod auth;
 pub mod config;
+pub mod data_lock;
 pub mod db;
 pub mod dicom;
 pub mod error;
 pub mod live;
 pub mod logging;
+pub mod login_limit;
 pub mod metrics;
 pub mod openapi;
+pub mod passwords;
 pub mod pump;
 pub mod recording;
 pub mod results;
 pub mod robot;
 pub mod scene;
+pub mod sessions;
+pub mod shutdown;
 
 use axum::routing::get;
 use axum::Router;
@@ -37,9 +43,19 @@ pub struct AppState {
     pub metrics: Arc<metrics::Metrics>,
     /// SHA-256 of the one-time setup token, while no account exists.
     setup_token_hash: Arc<Mutex<Option<String>>>,
-    /// Held while a scan is started or aborted and while an end reported by the control thread is
-    /// recorded, so that the two never interleave.
+    /// Held while a scan or a demonstration is started and while an end reported by the control
+    /// thread is recorded, so that the two never interleave. An abort never takes it.
     pub scan_control: Arc<tokio::sync::Mutex<()>>,
+    /// Hands aborts to the control thread first, on a thread of its own.
+    pub abort_lane: abort::AbortLane,
+    /// What runs on the control thread as this process started it.
+    pub activity: Arc<abort::Activity>,
+    /// The live sessions, in memory.
+    pub sessions: Arc<sessions::SessionCache>,
+    /// argon2 on its own bounded pool.
+    pub passwords: passwords::PasswordPool,
+    /// Failed logins per account and per client address.
+    pub login_limits: Arc<login_limit::LoginLimits>,
     /// The scans' reconstruction (disabled unless `serve` starts it).
     pub results: results::Results,
     /// How impedance profiles are learned (the `[learning]` table of the configuration file).
@@ -50,7 +66,15 @@ pub struct AppState {
 }
 
 impl AppState {
+    /// The state of a server on `robot`. It starts the abort lane's and the password pool's
+    /// threads: a machine that cannot start three threads cannot serve, and this panics.
     pub fn new(db: SqlitePool, cfg: ServerConfig, robot: Arc<dyn Robot>) -> Self {
+        let timeout = std::time::Duration::from_millis(cfg.command_timeout_ms);
+        #[allow(clippy::expect_used)]
+        let (abort_lane, passwords) = (
+            abort::AbortLane::start(robot.clone(), timeout).expect("starting the abort thread"),
+            passwords::PasswordPool::server().expect("starting the password hashing threads"),
+        );
         AppState {
             metrics: Arc::new(metrics::Metrics::new(cfg.control_period_s())),
             db,
@@ -59,6 +83,11 @@ impl AppState {
             live: live::LiveHub::new(256),
             setup_token_hash: Arc::new(Mutex::new(None)),
             scan_control: Arc::new(tokio::sync::Mutex::new(())),
+            abort_lane,
+            activity: Arc::new(abort::Activity::default()),
+            sessions: Arc::new(sessions::SessionCache::new()),
+            passwords,
+            login_limits: Arc::new(login_limit::LoginLimits::default()),
             results: results::Results::disabled(),
             learn: Arc::new(control::lfd::LearnConfig::default()),
             scene: None,

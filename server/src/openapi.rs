@@ -1,5 +1,7 @@
 //! The OpenAPI 3.1 description, generated from the handlers' annotations.
-use crate::api::{admin, demonstrations, patients, profiles, results, scans, scene, session};
+use crate::api::{
+    admin, demonstrations, patients, profiles, results, scan_data, scans, scene, session,
+};
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
@@ -14,7 +16,7 @@ use utoipa::{Modify, OpenApi};
         patients::create, patients::list, patients::fetch, patients::update, patients::force_preview,
         patients::policy,
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
-        scans::telemetry_csv, scans::frames, scans::frame_png, scene::plan,
+        scan_data::telemetry_csv, scan_data::frames, scan_data::frame_png, scene::plan,
         scene::description, scene::scene,
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
         results::coronal_dcm,

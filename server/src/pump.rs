@@ -99,9 +99,11 @@ async fn pump(state: AppState) {
                 }
                 RobotEvent::Ended(e) => ends.push(e),
                 RobotEvent::DemoEnded(d) => {
+                    let demo_id = d.demo_id;
                     if let Err(err) = crate::api::demonstrations::record_end(&state, d).await {
                         tracing::error!(error = %err, "recording a demonstration's end");
                     }
+                    state.activity.demonstration_ended(demo_id);
                 }
             }
         }
@@ -118,9 +120,11 @@ async fn pump(state: AppState) {
             if let Some(r) = &recorder {
                 r.send(Record::Ended(e.clone())).await;
             }
+            let scan_id = e.scan_id;
             if let Err(err) = record_end(&state, e).await {
                 tracing::error!(error = %err, "recording a scan's end");
             }
+            state.activity.scan_ended(scan_id);
         }
     }
 }
@@ -221,8 +225,8 @@ async fn store_frame(state: &AppState, f: LiveFrame, broadcast: bool) -> Result<
     Ok(())
 }
 
-/// Records a scan's end as the control thread reported it: the transition (unless an operator's
-/// abort already closed the scan) and the figures.
+/// Records a scan's end as the control thread reported it: the transition (unless an abort already
+/// closed the scan, before or while this runs: aborts take no lock) and the figures.
 pub async fn record_end(state: &AppState, e: ScanEnded) -> ApiResult<()> {
     let _guard = state.scan_control.lock().await;
     let scan = scans::load(&state.db, e.scan_id).await?;
@@ -233,7 +237,7 @@ pub async fn record_end(state: &AppState, e: ScanEnded) -> ApiResult<()> {
     };
     let mut tx = state.db.begin().await?;
     if scan.state == ScanState::Running {
-        scans::transition(
+        match scans::transition(
             &mut tx,
             e.scan_id,
             ScanState::Running,
@@ -241,7 +245,12 @@ pub async fn record_end(state: &AppState, e: ScanEnded) -> ApiResult<()> {
             "system",
             &e.reason,
         )
-        .await?;
+        .await
+        {
+            // An abort recorded it meanwhile.
+            Ok(()) | Err(crate::error::ApiError::Conflict(_)) => {}
+            Err(err) => return Err(err),
+        }
     }
     sqlx::query("UPDATE scans SET result = ? WHERE id = ?")
         .bind(e.figures.to_string())

@@ -77,7 +77,14 @@ pub async fn create_user(
     admin: Admin,
     Json(req): Json<NewUser>,
 ) -> ApiResult<(StatusCode, Json<UserRow>)> {
-    let id = auth::create_user(&state.db, &req.name, req.role, &req.password).await?;
+    let id = auth::create_user(
+        &state.db,
+        &state.passwords,
+        &req.name,
+        req.role,
+        &req.password,
+    )
+    .await?;
     audit::record(
         &state.db,
         &admin.actor(),

@@ -172,6 +172,11 @@ pub async fn record(
         .unwrap_or_else(|| bmi.map_or(10.0, |b| policy.force_for_bmi(b)));
     let actor = op.actor();
     let _guard = state.scan_control.lock().await;
+    if state.activity.is_closing() {
+        return Err(ApiError::Unavailable(
+            "the server is shutting down: no demonstration starts".into(),
+        ));
+    }
     let running: Option<i64> =
         sqlx::query_scalar("SELECT id FROM scans WHERE state = 'running' LIMIT 1")
             .fetch_optional(&state.db)
@@ -239,6 +244,9 @@ pub async fn record(
         .await?;
         return Err(robot_error(e));
     }
+    state
+        .activity
+        .started(crate::abort::Task::Demonstration { demo_id: id });
     audit::record(
         &state.db,
         &actor,

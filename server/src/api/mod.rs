@@ -6,6 +6,7 @@ pub mod patients;
 pub mod profiles;
 pub mod recordings;
 pub mod results;
+pub mod scan_data;
 pub mod scans;
 pub mod scene;
 pub mod session;
@@ -22,6 +23,7 @@ pub fn router() -> Router<AppState> {
         .merge(admin::router())
         .merge(patients::router())
         .merge(scans::router())
+        .merge(scan_data::router())
         .merge(scene::router())
         .merge(results::router())
         .merge(recordings::router())

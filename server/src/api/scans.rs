@@ -8,15 +8,15 @@
 //! ```
 //! Anything else is a 409.
 use super::{Json, Page, Paging, Path, Query};
-use crate::audit;
-use crate::auth::{Caller, Operator};
+use crate::abort::{Stopped, Task};
+use crate::audit::{self, Actor};
+use crate::auth::{Caller, Operator, SessionOperator};
 use crate::error::{ApiError, ApiResult, Fields};
 use crate::robot::{RobotError, ScanCommand};
 use crate::AppState;
 use axum::body::Bytes;
 use axum::extract::State;
-use axum::http::{header, StatusCode};
-use axum::response::{IntoResponse, Response};
+use axum::http::StatusCode;
 use axum::routing::{get, post};
 use axum::Router;
 use serde::{Deserialize, Serialize};
@@ -31,9 +31,6 @@ pub fn router() -> Router<AppState> {
         .route("/scans/{id}/start", post(start))
         .route("/scans/{id}/abort", post(abort))
         .route("/scans/{id}/transitions", get(transitions))
-        .route("/scans/{id}/telemetry.csv", get(telemetry_csv))
-        .route("/scans/{id}/frames", get(frames))
-        .route("/scans/{id}/frames/{index}", get(frame_png))
 }
 
 /// A scan's state.
@@ -228,20 +225,6 @@ pub struct ScanFilter {
     pub page: Option<i64>,
     #[param(minimum = 1, maximum = 200)]
     pub per_page: Option<i64>,
-}
-
-/// One stored frame.
-#[derive(Debug, Serialize, sqlx::FromRow, ToSchema)]
-pub struct FrameInfo {
-    #[sqlx(rename = "idx")]
-    pub index: i64,
-    pub t: f64,
-    /// JSON `[x, y, z]`, m.
-    pub position: String,
-    /// JSON `[w, x, y, z]`.
-    pub quaternion: String,
-    pub offset_m: Option<f64>,
-    pub confident: bool,
 }
 
 const COLUMNS: &str = "id, patient_id, state, force_setpoint_n, force_policy_n, force_override,
@@ -477,7 +460,8 @@ fn robot_error(e: RobotError) -> ApiError {
     }
 }
 
-/// Starts a created scan on the robot.
+/// Starts a created scan on the robot. If its record cannot be written once the robot took it, the
+/// robot is aborted (no scan runs that the records do not know).
 #[utoipa::path(post, path = "/api/v1/scans/{id}/start", tag = "scans", params(("id" = i64, Path)),
     responses((status = 200, body = Scan), (status = 401, body = crate::error::ErrorBody),
         (status = 403, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody),
@@ -488,6 +472,11 @@ pub async fn start(
     Path(id): Path<i64>,
 ) -> ApiResult<Json<Scan>> {
     let _guard = state.scan_control.lock().await;
+    if state.activity.is_closing() {
+        return Err(ApiError::Unavailable(
+            "the server is shutting down: no scan starts".into(),
+        ));
+    }
     let scan = load(&state.db, id).await?;
     if !scan.state.allows(ScanState::Running) {
         return Err(ApiError::Conflict(format!(
@@ -548,6 +537,20 @@ pub async fn start(
         .await?;
         return Err(robot_error(e));
     }
+    state.activity.started(Task::Scan {
+        scan_id: id,
+        operator_id: op.0.id,
+    });
+    if let Err(e) = record_start(&state, id, &actor).await {
+        let why = "the start could not be recorded";
+        let stopped = state.abort_lane.abort(why).await;
+        tracing::error!(scan = id, error = %e, robot = ?stopped, "{why}: the robot was aborted");
+        return Err(e);
+    }
+    Ok(Json(load(&state.db, id).await?))
+}
+
+async fn record_start(state: &AppState, id: i64, actor: &Actor) -> ApiResult<()> {
     let mut tx = state.db.begin().await?;
     transition(
         &mut tx,
@@ -563,13 +566,17 @@ pub async fn start(
         .bind(id)
         .execute(&mut *tx)
         .await?;
-    audit::record(&mut *tx, &actor, "start", "scan", Some(id), None).await?;
+    audit::record(&mut *tx, actor, "start", "scan", Some(id), None).await?;
     tx.commit().await?;
-    Ok(Json(load(&state.db, id).await?))
+    Ok(())
 }
 
-/// Aborts a scan: a created one is closed, a running one is stopped on the robot (the probe backs
-/// off). A scan that has ended cannot be aborted (409).
+/// Aborts: first whatever runs on the robot (the scan, or a demonstration being recorded) is
+/// stopped — the probe backs off — whatever the records say; then the scan's record follows. A
+/// created scan is closed. A scan that has ended cannot be aborted (409), unless the robot was
+/// running: the abort stands and is audited, and the record is left as it is.
+///
+/// Authenticated from the in-memory session cache alone; no lock is taken.
 #[utoipa::path(post, path = "/api/v1/scans/{id}/abort", tag = "scans", params(("id" = i64, Path)),
     request_body(content = Option<AbortRequest>),
     responses((status = 200, body = Scan), (status = 401, body = crate::error::ErrorBody),
@@ -578,7 +585,7 @@ pub async fn start(
         (status = 503, body = crate::error::ErrorBody)))]
 pub async fn abort(
     State(state): State<AppState>,
-    op: Operator,
+    op: SessionOperator,
     Path(id): Path<i64>,
     body: Bytes,
 ) -> ApiResult<Json<Scan>> {
@@ -594,144 +601,72 @@ pub async fn abort(
         .filter(|s| !s.is_empty())
         .unwrap_or("aborted by the operator")
         .to_string();
+    // The robot first.
+    let robot = state.abort_lane.abort(&reason).await;
     let actor = op.actor();
-    let _guard = state.scan_control.lock().await;
     let scan = load(&state.db, id).await?;
-    if !scan.state.allows(ScanState::Aborted) {
-        return Err(ApiError::Conflict(format!(
-            "a {} scan cannot be aborted",
-            scan.state.as_str()
-        )));
-    }
-    if scan.state == ScanState::Running {
-        let robot = state.robot.clone();
-        let timeout = Duration::from_millis(state.cfg.command_timeout_ms);
-        let why = reason.clone();
-        tokio::task::spawn_blocking(move || robot.abort(&why, timeout))
-            .await
-            .map_err(ApiError::internal)?
-            .map_err(robot_error)?;
-    }
-    let mut tx = state.db.begin().await?;
-    transition(
-        &mut tx,
-        id,
-        scan.state,
-        ScanState::Aborted,
-        &actor.label(),
-        &reason,
-    )
-    .await?;
-    audit::record(
-        &mut *tx,
-        &actor,
-        "abort",
-        "scan",
-        Some(id),
-        Some(serde_json::json!({"reason": reason})),
-    )
-    .await?;
-    tx.commit().await?;
+    let stopped = match robot {
+        Ok(s) => Some(s),
+        // Nothing ran.
+        Err(RobotError::Refused(why)) if scan.state == ScanState::Running => {
+            return Err(robot_error(RobotError::Refused(why)))
+        }
+        Err(RobotError::Refused(_)) => None,
+        Err(e) if scan.state == ScanState::Running => return Err(robot_error(e)),
+        Err(e) => {
+            // A created scan is closed all the same.
+            tracing::warn!(scan = id, error = %e, "the abort did not reach the control thread");
+            None
+        }
+    };
+    record_abort(&state.db, id, scan.state, &actor, &reason, stopped).await?;
     Ok(Json(load(&state.db, id).await?))
 }
 
-/// The scan's telemetry at the live rate (50 Hz), as CSV. Recorded in the audit trail as an export.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/telemetry.csv", tag = "scans", params(("id" = i64, Path)),
-    responses((status = 200, content_type = "text/csv", body = String),
-        (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)),
-    security(("session" = []), ("api_key" = [])))]
-pub async fn telemetry_csv(
-    State(state): State<AppState>,
-    caller: Caller,
-    Path(id): Path<i64>,
-) -> ApiResult<Response> {
-    load(&state.db, id).await?;
-    type Row = (i64, f64, String, String, String, String, f64, f64, f64, f64);
-    let rows: Vec<Row> = sqlx::query_as(
-        "SELECT seq, t, activity, q, position, quaternion, force_measured_n, force_ref_n,
-         lateral_offset_m, progress FROM telemetry WHERE scan_id = ? ORDER BY seq",
-    )
-    .bind(id)
-    .fetch_all(&state.db)
-    .await?;
-    let mut csv = String::from("seq,t,activity,q1,q2,q3,q4,q5,q6,x,y,z,qx,qy,qz,qw,force_measured_n,force_ref_n,lateral_offset_m,progress\n");
-    for (seq, t, activity, q, pos, quat, fm, fr, lat, prog) in &rows {
-        let strip = |s: &str| s.trim_matches(|c| c == '[' || c == ']').to_string();
-        csv.push_str(&format!(
-            "{seq},{t},{activity},{},{},{},{fm},{fr},{lat},{prog}\n",
-            strip(q),
-            strip(pos),
-            strip(quat)
-        ));
-    }
-    audit::record(
-        &state.db,
-        &caller.actor(),
-        "export",
-        "scan",
-        Some(id),
-        Some(serde_json::json!({"what": "telemetry.csv", "rows": rows.len()})),
-    )
-    .await?;
-    Ok(([(header::CONTENT_TYPE, "text/csv")], csv).into_response())
-}
-
-/// The scan's frames with time and pose, paged.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/frames", tag = "scans", params(("id" = i64, Path), Paging),
-    responses((status = 200, body = Page<FrameInfo>), (status = 401, body = crate::error::ErrorBody),
-        (status = 404, body = crate::error::ErrorBody), (status = 422, body = crate::error::ErrorBody)),
-    security(("session" = []), ("api_key" = [])))]
-pub async fn frames(
-    State(state): State<AppState>,
-    _: Caller,
-    Path(id): Path<i64>,
-    Query(p): Query<Paging>,
-) -> ApiResult<Json<Page<FrameInfo>>> {
-    load(&state.db, id).await?;
-    let (limit, offset, page, per_page) = p.resolve()?;
-    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM frames WHERE scan_id = ?")
-        .bind(id)
-        .fetch_one(&state.db)
-        .await?;
-    let items = sqlx::query_as(
-        "SELECT idx, t, position, quaternion, offset_m, confident FROM frames
-         WHERE scan_id = ? ORDER BY idx LIMIT ? OFFSET ?",
-    )
-    .bind(id)
-    .bind(limit)
-    .bind(offset)
-    .fetch_all(&state.db)
-    .await?;
-    Ok(Json(Page {
-        items,
-        total,
-        page,
-        per_page,
-    }))
-}
-
-/// One frame as PNG.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/frames/{index}", tag = "scans",
-    params(("id" = i64, Path), ("index" = i64, Path)),
-    responses((status = 200, content_type = "image/png", body = Vec<u8>),
-        (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)),
-    security(("session" = []), ("api_key" = [])))]
-pub async fn frame_png(
-    State(state): State<AppState>,
-    _: Caller,
-    Path((id, index)): Path<(i64, i64)>,
-) -> ApiResult<Response> {
-    let file: Option<Option<String>> =
-        sqlx::query_scalar("SELECT file FROM frames WHERE scan_id = ? AND idx = ?")
-            .bind(id)
-            .bind(index)
-            .fetch_optional(&state.db)
-            .await?;
-    let file = file.flatten().ok_or(ApiError::NotFound("frame"))?;
-    let bytes = tokio::fs::read(state.cfg.data_dir.join(file))
+/// Records an abort once the robot has been stopped (`stopped`: what it stopped): the scan's
+/// transition from `from` when it has one and is still there, and the audit row. A scan that had
+/// already ended is 409 unless the robot was running (then only the audit row is written).
+pub async fn record_abort(
+    db: &sqlx::SqlitePool,
+    id: i64,
+    from: ScanState,
+    actor: &Actor,
+    reason: &str,
+    stopped: Option<Stopped>,
+) -> ApiResult<()> {
+    let mut tx = db.begin().await?;
+    let moved = if from.allows(ScanState::Aborted) {
+        match transition(
+            &mut tx,
+            id,
+            from,
+            ScanState::Aborted,
+            &actor.label(),
+            reason,
+        )
         .await
-        .map_err(ApiError::internal)?;
-    Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
+        {
+            Ok(()) => true,
+            // It ended meanwhile (its end was recorded): the robot's abort still stands.
+            Err(ApiError::Conflict(_)) if stopped.is_some() => false,
+            Err(e) => return Err(e),
+        }
+    } else if stopped.is_some() {
+        false
+    } else {
+        return Err(ApiError::Conflict(format!(
+            "a {} scan cannot be aborted",
+            from.as_str()
+        )));
+    };
+    let mut detail = serde_json::json!({"reason": reason, "robot": stopped});
+    if !moved {
+        // The robot ran while the record said otherwise.
+        detail["recorded_state"] = serde_json::json!(from.as_str());
+    }
+    audit::record(&mut *tx, actor, "abort", "scan", Some(id), Some(detail)).await?;
+    tx.commit().await?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,7 +1,7 @@
 //! First-run setup, login and logout.
 use super::Json;
 use crate::audit::{self, Actor};
-use crate::auth::{self, Caller, Role, User, SESSION_COOKIE};
+use crate::auth::{self, Caller, ClientAddr, Role, User, SESSION_COOKIE};
 use crate::error::{ApiError, ApiResult};
 use crate::AppState;
 use axum::extract::State;
@@ -86,7 +86,14 @@ pub async fn setup(
     if !state.take_setup_token(&req.token)? {
         return Err(ApiError::Forbidden("invalid setup token".into()));
     }
-    let id = auth::create_user(&state.db, &req.name, Role::Admin, &req.password).await?;
+    let id = auth::create_user(
+        &state.db,
+        &state.passwords,
+        &req.name,
+        Role::Admin,
+        &req.password,
+    )
+    .await?;
     let user = User {
         id,
         name: req.name,
@@ -94,34 +101,38 @@ pub async fn setup(
     };
     let actor = Caller::User(user.clone()).actor();
     audit::record(&state.db, &actor, "setup", "user", Some(id), None).await?;
-    let cookie = new_session(&state, id).await?;
+    let cookie = new_session(&state, &user).await?;
     Ok((StatusCode::CREATED, cookie, Json(user)).into_response())
 }
 
-/// Logs in; the session is an HttpOnly, SameSite=Strict cookie.
+/// Logs in; the session is an HttpOnly, SameSite=Strict cookie. Failed logins are limited per
+/// account and per client address (429 with `Retry-After`, see [`crate::login_limit`]); a burst
+/// beyond the password pool's queue is 503 with `Retry-After`.
 #[utoipa::path(post, path = "/api/v1/session", tag = "session", request_body = LoginRequest,
     responses((status = 200, body = User), (status = 401, body = crate::error::ErrorBody),
-        (status = 422, body = crate::error::ErrorBody)))]
+        (status = 422, body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed logins of this account or from this address", body = crate::error::ErrorBody),
+        (status = 503, description = "too many logins at once", body = crate::error::ErrorBody)))]
 pub async fn login(
     State(state): State<AppState>,
+    ClientAddr(addr): ClientAddr,
     Json(req): Json<LoginRequest>,
 ) -> ApiResult<Response> {
+    state.login_limits.check(&req.name, addr)?;
     let row: Option<(i64, String, String)> =
         sqlx::query_as("SELECT id, role, password_hash FROM users WHERE name = ?")
             .bind(&req.name)
             .fetch_optional(&state.db)
             .await?;
-    // Verify against a throwaway hash when the name is unknown, so timing does not tell names.
+    // An unknown name is checked against a stand-in hash, so timing does not tell names.
     let (id, role, phc) = match row {
-        Some(r) => r,
-        None => (0, String::new(), dummy_hash()?),
+        Some((id, role, phc)) => (id, role, Some(phc)),
+        None => (0, String::new(), None),
     };
-    let pw = req.password.clone();
-    let ok = tokio::task::spawn_blocking(move || auth::verify_password(&pw, &phc))
-        .await
-        .map_err(ApiError::internal)?;
+    let ok = state.passwords.verify(req.password.clone(), phc).await?;
     let role = Role::parse(&role);
     let (true, Some(role)) = (ok, role) else {
+        state.login_limits.failed(&req.name, addr);
         audit::record(
             &state.db,
             &Actor {
@@ -132,17 +143,18 @@ pub async fn login(
             "login_failed",
             "user",
             None,
-            None,
+            addr.map(|a| serde_json::json!({"address": a.to_string()})),
         )
         .await?;
         return Err(ApiError::Unauthorized);
     };
-    let cookie = new_session(&state, id).await?;
+    state.login_limits.succeeded(&req.name);
     let user = User {
         id,
         name: req.name,
         role,
     };
+    let cookie = new_session(&state, &user).await?;
     audit::record(
         &state.db,
         &Caller::User(user.clone()).actor(),
@@ -155,16 +167,6 @@ pub async fn login(
     Ok((cookie, Json(user)).into_response())
 }
 
-/// An argon2id hash of a random secret, verified against for unknown names.
-fn dummy_hash() -> ApiResult<String> {
-    static DUMMY: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    if let Some(h) = DUMMY.get() {
-        return Ok(h.clone());
-    }
-    let h = auth::hash_password(&auth::random_token()?)?;
-    Ok(DUMMY.get_or_init(|| h).clone())
-}
-
 /// Ends the session.
 #[utoipa::path(delete, path = "/api/v1/session", tag = "session",
     responses((status = 204), (status = 401, body = crate::error::ErrorBody)))]
@@ -174,8 +176,11 @@ pub async fn logout(
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     if let Some(token) = auth::session_cookie(&headers) {
+        let hash = auth::token_hash(&token);
+        // Its live sockets close now, whatever the database does next.
+        state.sessions.end(&hash);
         sqlx::query("DELETE FROM sessions WHERE token_hash = ?")
-            .bind(auth::token_hash(&token))
+            .bind(&hash)
             .execute(&state.db)
             .await?;
     }
@@ -217,9 +222,11 @@ pub async fn me(caller: Caller) -> Json<Me> {
     })
 }
 
-async fn new_session(state: &AppState, user_id: i64) -> ApiResult<HeaderMap> {
+async fn new_session(state: &AppState, user: &User) -> ApiResult<HeaderMap> {
     let token = auth::random_token()?;
+    let hash = auth::token_hash(&token);
     let max_age = (state.cfg.session_hours * 3600.0) as i64;
+    let expires_at = auth::now_unix() + max_age;
     // Expired sessions (they no longer authenticate anyone) are purged at every sign-in, so the
     // table holds live sessions only and never grows with old ones.
     sqlx::query("DELETE FROM sessions WHERE expires_at <= ?")
@@ -227,11 +234,12 @@ async fn new_session(state: &AppState, user_id: i64) -> ApiResult<HeaderMap> {
         .execute(&state.db)
         .await?;
     sqlx::query("INSERT INTO sessions (token_hash, user_id, expires_at) VALUES (?, ?, ?)")
-        .bind(auth::token_hash(&token))
-        .bind(user_id)
-        .bind(auth::now_unix() + max_age)
+        .bind(&hash)
+        .bind(user.id)
+        .bind(expires_at)
         .execute(&state.db)
         .await?;
+    state.sessions.insert(&hash, user.clone(), expires_at);
     let cookie =
         format!("{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}");
     let mut h = HeaderMap::new();

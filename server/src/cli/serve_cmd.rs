@@ -4,7 +4,7 @@ use super::CliError;
 use anyhow::Context;
 use spinesweep_server::config::ServerConfig;
 use spinesweep_server::logging::LogFormat;
-use spinesweep_server::{app, db, pump, AppState};
+use spinesweep_server::{app, data_lock, db, pump, shutdown, AppState};
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -27,14 +27,23 @@ pub fn run(a: ServeArgs) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(format!("--bind: {e}")))?;
     }
     let format = LogFormat::resolve(&cfg.log_format).map_err(CliError::Usage)?;
+    // One server per data directory, before anything reads or writes there (the database above
+    // all): a second one exits here, naming the first.
+    std::fs::create_dir_all(&cfg.data_dir)
+        .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
+    let lock = data_lock::acquire(&cfg.data_dir).map_err(|e| match e {
+        data_lock::LockError::Held { .. } => CliError::Usage(e.to_string()),
+        other => CliError::Failed(other.into()),
+    })?;
     spinesweep_server::logging::init(format);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    rt.block_on(serve(cfg, path, format))
-        .map_err(CliError::Failed)
+    let served = rt.block_on(serve(cfg, path, format));
+    drop(lock);
+    served.map_err(CliError::Failed)
 }
 
 /// A line for the operator on stderr: plain text, or with JSON logs a log event (so that every
@@ -47,8 +56,6 @@ fn say(format: LogFormat, msg: &str) {
 }
 
 async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> anyhow::Result<()> {
-    std::fs::create_dir_all(&cfg.data_dir)
-        .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
     // The data directory holds patient records: never let it be committed by accident.
     let ignore = cfg.data_dir.join(".gitignore");
     if !ignore.exists() {
@@ -74,11 +81,19 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
     let scene = spinesweep_server::scene::Scene::load(&cfg)
         .map_err(anyhow::Error::msg)
         .context("loading the robot description and the phantom")?;
+    let config_text = std::fs::read_to_string(&config_path)
+        .with_context(|| format!("reading {}", config_path.display()))?;
+    // How long the shutdown waits for a stopped scan's safe state: its duration and a second.
+    let (controller, _) = spinesweep_server::robot::service::control_config(&config_text)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{}: [controller]", config_path.display()))?;
+    let shutdown_bound =
+        shutdown::safe_state_duration(&controller.safe) + std::time::Duration::from_secs(1);
     let robot = super::serve_robot::start(&cfg, &config_path).map_err(anyhow::Error::msg)?;
     let mut state = AppState::new(pool.clone(), cfg.clone(), robot);
     state.scene = Some(std::sync::Arc::new(scene));
-    let config_text = std::fs::read_to_string(&config_path)
-        .with_context(|| format!("reading {}", config_path.display()))?;
+    let sessions = state.sessions.load(&pool).await?;
+    tracing::debug!(sessions, "live sessions loaded");
     state.learn = std::sync::Arc::new(
         learning_config(&config_text)
             .map_err(anyhow::Error::msg)
@@ -108,8 +123,22 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
     let pump = pump::spawn_pump(state.clone());
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
     say(format, &format!("listening on http://{addr}"));
-    axum::serve(listener, app(state))
-        .with_graceful_shutdown(shutdown_signal())
+    let stopping = state.clone();
+    let service = app(state).into_make_service_with_connect_info::<std::net::SocketAddr>();
+    axum::serve(listener, service)
+        .with_graceful_shutdown(async move {
+            let signal = shutdown_signal().await;
+            // The robot first, while the server still answers (the live streams show the
+            // back-off; no scan starts any more).
+            tracing::info!("{signal}: stopping the robot before the server exits");
+            let stop = shutdown::safe_stop(&stopping, shutdown_bound).await;
+            if stop.ended {
+                tracing::info!(stopped = ?stop.stopped, waited_s = stop.waited.as_secs_f64(), "the robot is in its safe state");
+            } else {
+                tracing::error!(stopped = ?stop.stopped, waited_s = stop.waited.as_secs_f64(),
+                    "the stopped task's end was not recorded within the safe state's duration and 1 s");
+            }
+        })
         .await
         .context("serving")?;
     pump.abort();
@@ -132,20 +161,23 @@ fn learning_config(config_text: &str) -> Result<control::lfd::LearnConfig, Strin
     }
 }
 
-async fn shutdown_signal() {
+/// Waits for SIGINT or SIGTERM; which one came.
+async fn shutdown_signal() -> &'static str {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;
     };
     #[cfg(unix)]
     let term = async {
-        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        {
-            s.recv().await;
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
         }
     };
     #[cfg(not(unix))]
     let term = std::future::pending::<()>();
-    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tokio::select! { _ = ctrl_c => "SIGINT", _ = term => "SIGTERM" }
 }
 
 /// Opens the configured database from a command-line tool (user, apikey).

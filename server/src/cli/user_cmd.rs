@@ -86,9 +86,11 @@ pub fn run_user(a: UserArgs) -> Result<(), CliError> {
     auth::check_password(password)
         .map_err(|e| CliError::Usage(format!("password (stdin): {e}")))?;
     let (rt, pool) = super::serve_cmd::open_db(&a.config)?;
+    let passwords = spinesweep_server::passwords::PasswordPool::new(1, 1)
+        .map_err(|e| CliError::Failed(anyhow::anyhow!("starting the password hashing: {e}")))?;
     let id = rt
         .block_on(async {
-            let id = auth::create_user(&pool, &a.name, a.role, password).await?;
+            let id = auth::create_user(&pool, &passwords, &a.name, a.role, password).await?;
             audit::record(
                 &pool,
                 &Actor::cli(),
