@@ -36,12 +36,24 @@ pub struct AbortLane {
 
 impl AbortLane {
     /// Starts the lane's thread (`spinesweep-abort`); each command waits at most `timeout` for the
-    /// control thread.
-    pub fn start(robot: Arc<dyn Robot>, timeout: Duration) -> std::io::Result<Self> {
+    /// control thread. With `rt_priority` (the control thread's) the lane asks for SCHED_FIFO one
+    /// below it, so that no other process delays an abort for a time slice; refused, it goes on.
+    pub fn start(
+        robot: Arc<dyn Robot>,
+        timeout: Duration,
+        rt_priority: Option<u8>,
+    ) -> std::io::Result<Self> {
         let (tx, mut rx) = mpsc::channel::<AbortRequest>(8);
         std::thread::Builder::new()
             .name("spinesweep-abort".into())
             .spawn(move || {
+                if let Some(p) = rt_priority {
+                    if let Err(e) =
+                        control::rt::make_current_thread_realtime(p.saturating_sub(1).max(1))
+                    {
+                        tracing::warn!("the abort thread runs at the default priority: {e}");
+                    }
+                }
                 while let Some(req) = rx.blocking_recv() {
                     let _ = req.reply.send(stop(robot.as_ref(), &req.reason, timeout));
                 }
@@ -230,7 +242,7 @@ mod tests {
                 demo,
                 ..Default::default()
             });
-            let lane = AbortLane::start(robot.clone(), Duration::from_secs(1)).expect("lane");
+            let lane = AbortLane::start(robot.clone(), Duration::from_secs(1), None).expect("lane");
             assert_eq!(lane.abort("test").await, want);
             assert_eq!(*robot.asked.lock().expect("lock"), asked);
         }

@@ -72,7 +72,12 @@ impl AppState {
         let timeout = std::time::Duration::from_millis(cfg.command_timeout_ms);
         #[allow(clippy::expect_used)]
         let (abort_lane, passwords) = (
-            abort::AbortLane::start(robot.clone(), timeout).expect("starting the abort thread"),
+            abort::AbortLane::start(
+                robot.clone(),
+                timeout,
+                (cfg.rt_priority > 0).then_some(cfg.rt_priority),
+            )
+            .expect("starting the abort thread"),
             passwords::PasswordPool::server().expect("starting the password hashing threads"),
         );
         AppState {

@@ -1,15 +1,18 @@
 //! argon2id on a small pool of its own: at most [`WORKERS`] hashes at once, [`QUEUE`] more waiting,
-//! and beyond that an immediate 503 ([`ApiError::Busy`]).
+//! and beyond that an immediate 503 ([`ApiError::Busy`]). A caller takes its place in the pool
+//! ([`PasswordPool::place`]) before anything else, so that one turned away has cost nothing.
 //!
 //! A hash takes tens of milliseconds of a core and 19 MiB. On tokio's shared blocking pool, a flood
 //! of failed logins once started hundreds of them together: the machine's two cores went to argon2
-//! and everything else that pool runs waited behind them. Here a flood costs two cores' share at
-//! most and is turned away at the queue; nothing else runs on these threads.
+//! and everything else that pool runs waited behind them. Here a flood is turned away at the
+//! queue, nothing else runs on these threads, and they run at the lowest priority (nice 19), so
+//! that the rest of the server, an abort above all, takes the cores first.
 use crate::error::ApiError;
 use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
 use argon2::Argon2;
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Mutex, OnceLock};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 /// Hashes computed at once.
 pub const WORKERS: usize = 2;
@@ -23,21 +26,34 @@ type Job = Box<dyn FnOnce() + Send>;
 /// The pool's handle (cheap to clone). Its threads end when the last handle is dropped.
 #[derive(Clone)]
 pub struct PasswordPool {
-    jobs: SyncSender<Job>,
+    jobs: Sender<Job>,
+    /// One permit per place: running or queued.
+    places: Arc<Semaphore>,
+}
+
+/// A place in the pool, taken before the work that needs a hash begins (a login takes it before
+/// it reads the account, so that a login turned away costs no query).
+pub struct HashPlace {
+    jobs: Sender<Job>,
+    permit: OwnedSemaphorePermit,
 }
 
 impl PasswordPool {
     /// `workers` threads (named `spinesweep-argon2-N`) and room for `queue` waiting jobs.
     pub fn new(workers: usize, queue: usize) -> std::io::Result<Self> {
-        let (jobs, rx) = sync_channel::<Job>(queue);
+        let workers = workers.max(1);
+        let (jobs, rx) = channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
-        for i in 0..workers.max(1) {
+        for i in 0..workers {
             let rx = rx.clone();
             std::thread::Builder::new()
                 .name(format!("spinesweep-argon2-{i}"))
                 .spawn(move || work(&rx))?;
         }
-        Ok(PasswordPool { jobs })
+        Ok(PasswordPool {
+            jobs,
+            places: Arc::new(Semaphore::new(workers + queue)),
+        })
     }
 
     /// The server's pool: [`WORKERS`] and [`QUEUE`].
@@ -45,15 +61,31 @@ impl PasswordPool {
         Self::new(WORKERS, QUEUE)
     }
 
-    /// argon2id hash (PHC string) of a new password, with a random salt.
-    pub async fn hash(&self, password: String) -> Result<String, ApiError> {
-        self.run(move || hash_password(&password)).await?
+    /// A place for one hash, or 503 at once when every place is taken.
+    pub fn place(&self) -> Result<HashPlace, ApiError> {
+        match self.places.clone().try_acquire_owned() {
+            Ok(permit) => Ok(HashPlace {
+                jobs: self.jobs.clone(),
+                permit,
+            }),
+            Err(_) => Err(ApiError::Busy {
+                message: "too many sign-ins at once: try again in a moment".into(),
+                retry_after_s: RETRY_AFTER_S,
+            }),
+        }
     }
 
+    /// argon2id hash (PHC string) of a new password, with a random salt.
+    pub async fn hash(&self, password: String) -> Result<String, ApiError> {
+        self.place()?.run(move || hash_password(&password)).await?
+    }
+}
+
+impl HashPlace {
     /// Whether `password` matches the PHC string `phc`. With `None` (an unknown account) it is
     /// checked against a stand-in hash all the same, so that the answer's timing does not tell
     /// which names exist.
-    pub async fn verify(&self, password: String, phc: Option<String>) -> Result<bool, ApiError> {
+    pub async fn verify(self, password: String, phc: Option<String>) -> Result<bool, ApiError> {
         self.run(move || match phc {
             Some(phc) => verify_password(&password, &phc),
             None => {
@@ -65,31 +97,32 @@ impl PasswordPool {
     }
 
     async fn run<T: Send + 'static>(
-        &self,
+        self,
         f: impl FnOnce() -> T + Send + 'static,
     ) -> Result<T, ApiError> {
         let (tx, rx) = tokio::sync::oneshot::channel();
+        let permit = self.permit;
         let job: Job = Box::new(move || {
             let _ = tx.send(f());
+            // The place is free once the hash is done.
+            drop(permit);
         });
-        match self.jobs.try_send(job) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_)) => {
-                return Err(ApiError::Busy {
-                    message: "too many sign-ins at once: try again in a moment".into(),
-                    retry_after_s: RETRY_AFTER_S,
-                })
-            }
-            Err(TrySendError::Disconnected(_)) => {
-                return Err(ApiError::internal("the password hashing threads are gone"))
-            }
-        }
+        self.jobs
+            .send(job)
+            .map_err(|_| ApiError::internal("the password hashing threads are gone"))?;
         rx.await
             .map_err(|_| ApiError::internal("a password hash was lost"))
     }
 }
 
 fn work(rx: &Mutex<Receiver<Job>>) {
+    // Everything else on the machine comes first: on two cores two hashes would otherwise take
+    // a fair half of each, and every thread of an abort's path would wait its turn behind them.
+    if let Err(e) =
+        thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Min)
+    {
+        tracing::debug!(error = ?e, "the password hashing thread keeps the default priority");
+    }
     loop {
         // The lock is held while waiting only: one idle worker waits on the channel, the other on
         // the lock, and a job runs with the lock released.
@@ -141,7 +174,6 @@ fn stand_in() -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::time::Duration;
 
     #[tokio::test]
     async fn a_full_queue_is_answered_busy_at_once_and_the_pool_goes_on() {
@@ -151,19 +183,20 @@ mod tests {
         let held = Arc::new(Mutex::new(held));
         let mut running = Vec::new();
         for _ in 0..2 {
-            let pool = pool.clone();
+            let place = pool.place().expect("a place");
             let held = held.clone();
             running.push(tokio::spawn(async move {
-                pool.run(move || {
-                    let _ = held.lock().expect("lock").recv();
-                })
-                .await
+                place
+                    .run(move || {
+                        let _ = held.lock().expect("lock").recv();
+                    })
+                    .await
             }));
-            tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        match pool.run(|| ()).await {
+        match pool.place() {
             Err(ApiError::Busy { retry_after_s, .. }) => assert!(retry_after_s >= 1),
-            other => panic!("not busy: {other:?}"),
+            Ok(_) => panic!("a third place in a pool of 1 + 1"),
+            Err(e) => panic!("{e:?}"),
         }
         release.send(()).expect("release");
         release.send(()).expect("release");
@@ -172,17 +205,14 @@ mod tests {
         }
         let phc = pool.hash("a long password".into()).await.expect("hash");
         assert!(phc.starts_with("$argon2id$"), "{phc}");
-        assert!(pool
-            .verify("a long password".into(), Some(phc.clone()))
+        let verify = |pw: &str, phc: Option<String>| {
+            let place = pool.place().expect("places are free again");
+            place.verify(pw.to_string(), phc)
+        };
+        assert!(verify("a long password", Some(phc.clone()))
             .await
             .expect("verify"));
-        assert!(!pool
-            .verify("another one".into(), Some(phc))
-            .await
-            .expect("verify"));
-        assert!(!pool
-            .verify("a long password".into(), None)
-            .await
-            .expect("verify"));
+        assert!(!verify("another one", Some(phc)).await.expect("verify"));
+        assert!(!verify("a long password", None).await.expect("verify"));
     }
 }

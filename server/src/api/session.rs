@@ -18,6 +18,9 @@ pub fn router() -> Router<AppState> {
         .route("/session", get(me).post(login).delete(logout))
 }
 
+/// How long a refused login (429, 503) is held before it is answered.
+pub const REFUSAL_HOLD: std::time::Duration = std::time::Duration::from_secs(1);
+
 #[derive(Debug, Serialize, ToSchema)]
 pub struct SetupStatus {
     /// True while no account exists and the one-time setup link is valid.
@@ -107,7 +110,8 @@ pub async fn setup(
 
 /// Logs in; the session is an HttpOnly, SameSite=Strict cookie. Failed logins are limited per
 /// account and per client address (429 with `Retry-After`, see [`crate::login_limit`]); a burst
-/// beyond the password pool's queue is 503 with `Retry-After`.
+/// beyond the password pool's queue is 503 with `Retry-After`. Both refusals are answered after
+/// [`REFUSAL_HOLD`].
 #[utoipa::path(post, path = "/api/v1/session", tag = "session", request_body = LoginRequest,
     responses((status = 200, body = User), (status = 401, body = crate::error::ErrorBody),
         (status = 422, body = crate::error::ErrorBody),
@@ -118,7 +122,20 @@ pub async fn login(
     ClientAddr(addr): ClientAddr,
     Json(req): Json<LoginRequest>,
 ) -> ApiResult<Response> {
-    state.login_limits.check(&req.name, addr)?;
+    // Refused before any query or hash: the limits, then a place in the password pool.
+    let place = match state
+        .login_limits
+        .check(&req.name, addr)
+        .and_then(|()| state.passwords.place())
+    {
+        Ok(place) => place,
+        Err(e) => {
+            // Held a while: a client that retries at once (as a flood does) is slowed to one try
+            // per hold, at the cost of a sleeping task.
+            tokio::time::sleep(REFUSAL_HOLD).await;
+            return Err(e);
+        }
+    };
     let row: Option<(i64, String, String)> =
         sqlx::query_as("SELECT id, role, password_hash FROM users WHERE name = ?")
             .bind(&req.name)
@@ -129,7 +146,7 @@ pub async fn login(
         Some((id, role, phc)) => (id, role, Some(phc)),
         None => (0, String::new(), None),
     };
-    let ok = state.passwords.verify(req.password.clone(), phc).await?;
+    let ok = place.verify(req.password.clone(), phc).await?;
     let role = Role::parse(&role);
     let (true, Some(role)) = (ok, role) else {
         state.login_limits.failed(&req.name, addr);

@@ -1,6 +1,8 @@
 //! `spinesweep bench server`: the server's speed during a real-time scan on the embedded
 //! simulator — the control tick's update time with no WebSocket client and with N clients on the
-//! live stream, and REST latency on the list endpoints at a fixed request rate.
+//! live stream, and REST latency on the list endpoints at a fixed request rate; with
+//! `--login-flood N`, the abort's round trip without and with N clients sending failed logins
+//! (`bench_abort`).
 //!
 //! Everything runs in this process on loopback: the server (the same `app` as `serve`), the control
 //! thread, the WebSocket clients and the HTTP load.
@@ -38,6 +40,10 @@ pub struct ServerBenchArgs {
     /// REST requests per second in the third phase (list endpoints).
     #[arg(long, default_value_t = 200.0)]
     rate: f64,
+    /// After the other phases: the abort's round trip without and then with this many clients
+    /// sending failed logins (0: not measured).
+    #[arg(long, default_value_t = 0)]
+    login_flood: usize,
     /// SCHED_FIFO priority of the control thread (0: the default policy).
     #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(0..=99))]
     rt_priority: u8,
@@ -61,6 +67,12 @@ pub fn run(a: BenchArgs) -> Result<(), CliError> {
         return Err(CliError::Usage(format!(
             "--rate: {} is outside [1, 5000]",
             a.rate
+        )));
+    }
+    if a.login_flood > 2000 {
+        return Err(CliError::Usage(format!(
+            "--login-flood: {} is above 2000",
+            a.login_flood
         )));
     }
     if a.clients > 500 {
@@ -110,7 +122,8 @@ async fn bench(
     let addr = listener.local_addr()?.to_string();
     let _pump = pump::spawn_pump(state.clone());
     let mut probe = state.live.subscribe();
-    tokio::spawn(async move { axum::serve(listener, app(state)).await });
+    let service = app(state).into_make_service_with_connect_info::<std::net::SocketAddr>();
+    tokio::spawn(async move { axum::serve(listener, service).await });
 
     let mut client = Client::connect(&addr).await?;
     let (_, setup) = client
@@ -234,6 +247,25 @@ async fn bench(
             None,
         )
         .await;
+    let abort = if a.login_flood > 0 {
+        // The scan's safe state ends before the abort phases begin.
+        let t0 = Instant::now();
+        while client
+            .call("GET", &format!("/api/v1/scans/{id}"), Some(&cookie), None)
+            .await?
+            .1["result"]
+            .is_null()
+        {
+            anyhow::ensure!(
+                t0.elapsed() < Duration::from_secs(20),
+                "the scan did not end"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        super::bench_abort::abort_round_trips(&addr, &cookie, a.login_flood, phase).await?
+    } else {
+        Value::Null
+    };
     let requests = lat.len();
     let ratio = |w: &Summary| {
         if idle.p99_us > 0.0 {
@@ -262,6 +294,7 @@ async fn bench(
             "p99_ms": percentile(&mut lat, 99.0),
             "max_ms": percentile(&mut lat, 100.0),
         },
+        "abort": abort,
         "phase_s": a.phase_s,
     }))
 }
@@ -312,7 +345,7 @@ async fn tick_times(
     }
 }
 
-fn percentile(v: &mut [f64], p: f64) -> f64 {
+pub(super) fn percentile(v: &mut [f64], p: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -322,14 +355,28 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 }
 
 /// A keep-alive HTTP/1.1 client for JSON bodies with Content-Length (what axum sends here).
-struct Client {
+pub(super) struct Client {
     s: tokio::net::TcpStream,
     buf: Vec<u8>,
 }
 
 impl Client {
-    async fn connect(addr: &str) -> anyhow::Result<Self> {
+    pub(super) async fn connect(addr: &str) -> anyhow::Result<Self> {
         let s = tokio::net::TcpStream::connect(addr).await?;
+        Self::of(s)
+    }
+
+    /// Connects from the local address `from` (any of 127/8 on loopback).
+    pub(super) async fn connect_from(
+        server: std::net::SocketAddr,
+        from: std::net::IpAddr,
+    ) -> anyhow::Result<Self> {
+        let sock = tokio::net::TcpSocket::new_v4()?;
+        sock.bind(std::net::SocketAddr::new(from, 0))?;
+        Self::of(sock.connect(server).await?)
+    }
+
+    fn of(s: tokio::net::TcpStream) -> anyhow::Result<Self> {
         s.set_nodelay(true)?;
         Ok(Client {
             s,
@@ -337,7 +384,7 @@ impl Client {
         })
     }
 
-    async fn call(
+    pub(super) async fn call(
         &mut self,
         method: &str,
         path: &str,

@@ -1,4 +1,5 @@
 //! Command-line subcommands.
+mod bench_abort;
 mod bench_cmd;
 mod demonstrate_cmd;
 mod emulate_cmd;
