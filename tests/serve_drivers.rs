@@ -150,24 +150,8 @@ async fn sigterm_mid_scan_backs_the_probe_off_and_records_the_scan_aborted() {
     let addr = server.addr.clone();
     let cookie = setup_admin(&server).await;
     let id = new_scan(&addr, &cookie, 150.0).await;
-    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
-        format!("ws://{addr}/api/v1/scans/{id}/live"),
-    )
-    .expect("request");
-    req.headers_mut()
-        .insert("cookie", cookie.parse().expect("header"));
-    let (mut ws, _) = tokio_tungstenite::connect_async(req)
-        .await
-        .expect("websocket");
-    let (s, body) = json_call(
-        &addr,
-        "POST",
-        &format!("/api/v1/scans/{id}/start"),
-        Some(&cookie),
-        None,
-    )
-    .await;
-    assert_eq!(s, 200, "{body}");
+    let mut ws = live_socket(&addr, &format!("/api/v1/scans/{id}/live"), &cookie).await;
+    start_scan(&addr, &cookie, id).await;
     // One second into the sweep, pressing at the setpoint.
     let t0 = Instant::now();
     let mut sweep_since = None;

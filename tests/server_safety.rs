@@ -38,15 +38,7 @@ async fn a_second_server_on_the_same_data_refuses_and_leaves_the_running_scan_ru
     let addr = server.addr.clone();
     let cookie = setup_admin(&server).await;
     let id = new_scan(&addr, &cookie, 300.0).await;
-    let (s, body) = json_call(
-        &addr,
-        "POST",
-        &format!("/api/v1/scans/{id}/start"),
-        Some(&cookie),
-        None,
-    )
-    .await;
-    assert_eq!(s, 200, "{body}");
+    start_scan(&addr, &cookie, id).await;
 
     let mut second = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
         .args(["serve", "--config"])
@@ -112,22 +104,6 @@ async fn a_second_server_on_the_same_data_refuses_and_leaves_the_running_scan_ru
     assert_eq!(s, 200, "{aborted}");
     assert_eq!(aborted["state"], "aborted");
 }
-
-async fn socket(addr: &str, path: &str, cookie: &str) -> Ws {
-    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
-        format!("ws://{addr}{path}"),
-    )
-    .expect("request");
-    req.headers_mut()
-        .insert("cookie", cookie.parse().expect("header"));
-    tokio_tungstenite::connect_async(req)
-        .await
-        .expect("websocket")
-        .0
-}
-
-type Ws =
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 /// Reads what has arrived for up to `d` (the server's sends never pile up); `false` once the socket
 /// is closed.
@@ -213,18 +189,10 @@ async fn only_the_starting_operators_scan_socket_keeps_a_scan_alive() {
     let olga = second_operator(&addr, &ada).await;
     let id = new_scan(&addr, &ada, 300.0).await;
     let scan_path = format!("/api/v1/scans/{id}/live");
-    let mut ada_scan = socket(&addr, &scan_path, &ada).await;
-    let mut ada_robot = socket(&addr, "/api/v1/robot/live", &ada).await;
-    let mut olga_scan = socket(&addr, &scan_path, &olga).await;
-    let (s, body) = json_call(
-        &addr,
-        "POST",
-        &format!("/api/v1/scans/{id}/start"),
-        Some(&ada),
-        None,
-    )
-    .await;
-    assert_eq!(s, 200, "{body}");
+    let mut ada_scan = live_socket(&addr, &scan_path, &ada).await;
+    let mut ada_robot = live_socket(&addr, "/api/v1/robot/live", &ada).await;
+    let mut olga_scan = live_socket(&addr, &scan_path, &olga).await;
+    start_scan(&addr, &ada, id).await;
     let until = Instant::now() + Duration::from_secs(3);
     while Instant::now() < until {
         beat(&mut ada_scan).await;
@@ -280,9 +248,9 @@ async fn live_sockets_close_at_logout_and_when_the_session_expires() {
     let olga = second_operator(&addr, &ada).await;
     let olga_since = Instant::now();
     let id = new_scan(&addr, &ada, 100.0).await;
-    let mut ada_robot = socket(&addr, "/api/v1/robot/live", &ada).await;
-    let mut ada_scan = socket(&addr, &format!("/api/v1/scans/{id}/live"), &ada).await;
-    let mut olga_robot = socket(&addr, "/api/v1/robot/live", &olga).await;
+    let mut ada_robot = live_socket(&addr, "/api/v1/robot/live", &ada).await;
+    let mut ada_scan = live_socket(&addr, &format!("/api/v1/scans/{id}/live"), &ada).await;
+    let mut olga_robot = live_socket(&addr, "/api/v1/robot/live", &olga).await;
     assert!(drain(&mut ada_robot, Duration::from_millis(300)).await);
     let (s, _, _) = http(&addr, "DELETE", "/api/v1/session", Some(&ada), None).await;
     assert_eq!(s, 204);
@@ -556,6 +524,20 @@ async fn scan_for(state: &AppState, cookie: &str, length_mm: f64) -> i64 {
     s.body["id"].as_i64().expect("id")
 }
 
+/// `POST /api/v1/scans/{id}/start` in this process.
+async fn start_in(state: &AppState, cookie: &str, id: i64) -> Reply {
+    let uri = format!("/api/v1/scans/{id}/start");
+    call(
+        state,
+        [127, 0, 0, 1],
+        Method::POST,
+        &uri,
+        Some(cookie),
+        None,
+    )
+    .await
+}
+
 /// Waits for the live stream's `ended` message of a scan; its outcome.
 async fn ended(
     rx: &mut tokio::sync::broadcast::Receiver<Arc<spinesweep_server::live::LiveMsg>>,
@@ -596,15 +578,7 @@ fn an_abort_is_carried_out_while_failed_logins_are_hashed() {
         let (state, admin) = robot_state(&dir).await;
         let id = scan_for(&state, &admin, 200.0).await;
         let mut live = state.live.subscribe();
-        let r = call(
-            &state,
-            [127, 0, 0, 1],
-            Method::POST,
-            &format!("/api/v1/scans/{id}/start"),
-            Some(&admin),
-            None,
-        )
-        .await;
+        let r = start_in(&state, &admin, id).await;
         assert_eq!(r.status, StatusCode::OK, "{}", r.body);
         // A first failed login: what any later one does (the hash of an unknown name's stand-in
         // exists from then on).
@@ -688,15 +662,7 @@ fn a_start_whose_record_fails_aborts_the_robot() {
         .await
         .expect("trigger");
         let mut live = state.live.subscribe();
-        let r = call(
-            &state,
-            [127, 0, 0, 1],
-            Method::POST,
-            &format!("/api/v1/scans/{id}/start"),
-            Some(&admin),
-            None,
-        )
-        .await;
+        let r = start_in(&state, &admin, id).await;
         assert_eq!(r.status, StatusCode::INTERNAL_SERVER_ERROR, "{}", r.body);
         assert_eq!(
             ended(&mut live, id, Duration::from_secs(10))

@@ -219,6 +219,37 @@ pub async fn new_scan_of(addr: &str, cookie: &str, length_mm: Option<f64>) -> i6
     scan["id"].as_i64().expect("id")
 }
 
+/// Starts a scan (the start must answer 200); the scan as the start returned it.
+pub async fn start_scan(addr: &str, cookie: &str, id: i64) -> Value {
+    let (s, body) = json_call(
+        addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/start"),
+        Some(cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{body}");
+    body
+}
+
+pub type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A live stream (`/api/v1/scans/{id}/live`, `/api/v1/robot/live`) opened with a session cookie.
+pub async fn live_socket(addr: &str, path: &str, cookie: &str) -> Ws {
+    let mut req = tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(
+        format!("ws://{addr}{path}"),
+    )
+    .expect("request");
+    req.headers_mut()
+        .insert("cookie", cookie.parse().expect("header"));
+    tokio_tungstenite::connect_async(req)
+        .await
+        .expect("websocket")
+        .0
+}
+
 pub fn tempdir(name: &str) -> PathBuf {
     let d = PathBuf::from(ROOT)
         .join("target")
