@@ -294,7 +294,7 @@ fn config_in(dir: &std::path::Path) -> ServerConfig {
         web_dir: format!("{ROOT_DIR}/web").into(),
         phantom: format!("{ROOT_DIR}/config/phantoms/straight.toml").into(),
         urdf: format!("{ROOT_DIR}/config/robots/xarm6.urdf").into(),
-        speed: "realtime".into(),
+        speed: control::rt::Speed::Realtime,
         rt_priority: 0,
         heartbeat_timeout_s: 0.0,
         ..ServerConfig::default()

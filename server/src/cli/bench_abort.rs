@@ -10,7 +10,7 @@
 //! in its next cycle that nothing runs; then the lane asks about a demonstration, a second cycle)
 //! and the scan is recorded aborted, the route's whole path. Each phase ends with one abort of a
 //! running scan (`running_ms`), the same path with the scan's safe state begun.
-use super::bench_cmd::{percentile, Client};
+use super::bench_client::{percentile, Client};
 use serde_json::{json, Value};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

@@ -1,5 +1,6 @@
 //! Command-line subcommands.
 mod bench_abort;
+mod bench_client;
 mod bench_cmd;
 mod demonstrate_cmd;
 #[cfg(feature = "emulators")]
