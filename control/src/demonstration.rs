@@ -18,7 +18,8 @@
 //! the model's forward kinematics at the measured joints, and the sensed force (the FT300 zeroed in
 //! the air before the demonstration, rotated into the base frame).
 
-use crate::hardware::{ArmState, Hardware, Truth, WrenchSample};
+use crate::bounds::OutOfRange;
+use crate::hardware::{ArmState, CycleStatus, Hardware, Truth, WrenchSample};
 use crate::lfd::demo::Demonstration;
 use crate::model::{ModelData, RobotModel};
 use crate::phantom::{Phantom, ProbePlacement};
@@ -78,16 +79,31 @@ impl Default for HandConfig {
     }
 }
 
+/// Why a simulated expert or a recorder could not be set up.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DemonstrationError {
+    /// A value of the hand's configuration is out of its range.
+    #[error(transparent)]
+    Hand(#[from] OutOfRange),
+    #[error("hand.length_m: {length_m} m is longer than the phantom's {spine_m} m spine")]
+    LongerThanSpine { length_m: f64, spine_m: f64 },
+    #[error("the model has no '{0}' frame")]
+    NoFrame(&'static str),
+}
+
+/// The arm's first failed read while recording: when, and what the read returned.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("the arm's read failed at {t_s:.3} s: {status:?}")]
+pub struct ReadFailed {
+    pub t_s: f64,
+    pub status: CycleStatus,
+}
+
 impl HandConfig {
     /// Checks every value; the error names the field.
-    pub fn validate(&self) -> Result<(), String> {
-        let range = |f: &str, x: f64, lo: f64, hi: f64| {
-            if x.is_finite() && (lo..=hi).contains(&x) {
-                Ok(())
-            } else {
-                Err(format!("hand.{f}: {x} is outside [{lo}, {hi}]"))
-            }
-        };
+    pub fn validate(&self) -> Result<(), OutOfRange> {
+        let range =
+            |f: &'static str, x: f64, lo: f64, hi: f64| OutOfRange::check("hand", f, x, lo, hi);
         range("speed_m_per_s", self.speed_m_per_s, 0.001, 0.05)?;
         range("pace_jitter", self.pace_jitter, 0.0, 0.5)?;
         range("length_m", self.length_m, 0.0, 1.0)?;
@@ -228,7 +244,11 @@ pub struct SimulatedExpert {
 
 impl SimulatedExpert {
     /// The expert of one demonstration on `phantom`, their wandering drawn from `seed`.
-    pub fn new(phantom: &Phantom, hand: &HandConfig, seed: u64) -> Result<Self, String> {
+    pub fn new(
+        phantom: &Phantom,
+        hand: &HandConfig,
+        seed: u64,
+    ) -> Result<Self, DemonstrationError> {
         hand.validate()?;
         let spine = phantom.spine_length_m();
         let length = if hand.length_m > 0.0 {
@@ -237,9 +257,10 @@ impl SimulatedExpert {
             spine
         };
         if length > spine + 1e-9 {
-            return Err(format!(
-                "hand.length_m: {length} m is longer than the phantom's {spine} m spine"
-            ));
+            return Err(DemonstrationError::LongerThanSpine {
+                length_m: length,
+                spine_m: spine,
+            });
         }
         let force_n = if hand.force_n > 0.0 {
             hand.force_n
@@ -424,16 +445,16 @@ pub struct Recorder {
     demo: Demonstration,
     capacity: usize,
     /// The first failed read of the arm, if any.
-    pub fault: Option<String>,
+    pub fault: Option<ReadFailed>,
 }
 
 impl Recorder {
-    pub fn new(model: &RobotModel, period: f64, capacity: usize) -> Result<Self, String> {
-        let frame = |n: &str| {
-            model
-                .frame_id(n)
-                .ok_or_else(|| format!("the model has no '{n}' frame"))
-        };
+    pub fn new(
+        model: &RobotModel,
+        period: f64,
+        capacity: usize,
+    ) -> Result<Self, DemonstrationError> {
+        let frame = |n: &'static str| model.frame_id(n).ok_or(DemonstrationError::NoFrame(n));
         let mut demo = Demonstration::new("demo", true);
         demo.t.reserve(capacity);
         demo.position.reserve(capacity);
@@ -465,8 +486,7 @@ impl Recorder {
     pub fn step(&mut self, t: f64, hw: &mut (impl Hardware + ?Sized), recording: bool) -> bool {
         let status = hw.arm().read(t, &mut self.state);
         if status.is_fault() {
-            self.fault
-                .get_or_insert_with(|| format!("the arm's read failed at {t:.3} s: {status:?}"));
+            self.fault.get_or_insert(ReadFailed { t_s: t, status });
             return false;
         }
         let _ = hw.sensor().read(t, &mut self.sample);

@@ -17,6 +17,7 @@
 //! - Force: a setpoint from the body mass index ([`ForcePolicy`]) or given, inside
 //!   [`FORCE_SETPOINT_N`].
 
+use crate::bounds::OutOfRange;
 use nalgebra::{Matrix3, Vector3};
 
 /// The lowest and highest contact-force setpoint a scan may run at, N: every BMI policy's table and
@@ -167,13 +168,10 @@ impl Default for GuidanceConfig {
 }
 
 impl GuidanceConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        let check = |name: &str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && v >= lo && v <= hi {
-                Ok(())
-            } else {
-                Err(format!("guidance.{name}: {v} is outside [{lo}, {hi}]"))
-            }
+    /// Checks every value; the error names the field.
+    pub fn validate(&self) -> Result<(), OutOfRange> {
+        let check = |name: &'static str, v: f64, lo: f64, hi: f64| {
+            OutOfRange::check("guidance", name, v, lo, hi)
         };
         let (lo, hi) = SWEEP_SPEED_M_PER_S;
         check("speed_m_per_s", self.speed_m_per_s, lo, hi)?;

@@ -140,48 +140,92 @@ impl Injection {
 /// How long a surface jump takes, s.
 pub const SURFACE_JUMP_S: f64 = 0.05;
 
-impl FromStr for Injection {
-    type Err = String;
+/// Why an injection spec (`KIND@T_S[:VALUE]`) was not understood; each names the spec.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InjectionParseError {
+    #[error("'{0}': expected KIND@T_S[:VALUE]")]
+    Syntax(String),
+    #[error("'{kind}': unknown kind (one of {})", kind_names())]
+    UnknownKind { kind: String },
+    #[error("'{spec}': time '{time}' is not a number of seconds")]
+    Time { spec: String, time: String },
+    #[error("'{spec}': time {t_s} s is outside [0, 3600]")]
+    TimeRange { spec: String, t_s: f64 },
+    #[error("'{spec}': {kind} takes no value")]
+    NoValue { spec: String, kind: InjectKind },
+    #[error("'{spec}': value '{value}' is not a number of {unit}")]
+    Value {
+        spec: String,
+        value: String,
+        unit: &'static str,
+    },
+    #[error("'{spec}': {value} {unit} is outside [{lo}, {hi}]")]
+    ValueRange {
+        spec: String,
+        value: f64,
+        unit: &'static str,
+        lo: f64,
+        hi: f64,
+    },
+    #[error("'{spec}': {unit} must be a whole number")]
+    NotWhole { spec: String, unit: &'static str },
+}
 
-    fn from_str(s: &str) -> Result<Self, String> {
-        let (kind_s, rest) = s
-            .split_once('@')
-            .ok_or_else(|| format!("'{s}': expected KIND@T_S[:VALUE]"))?;
+fn kind_names() -> String {
+    let names: Vec<&str> = KINDS.iter().map(|k| k.name()).collect();
+    names.join(", ")
+}
+
+impl FromStr for Injection {
+    type Err = InjectionParseError;
+
+    fn from_str(s: &str) -> Result<Self, InjectionParseError> {
+        use InjectionParseError as E;
+        let spec = || s.to_string();
+        let (kind_s, rest) = s.split_once('@').ok_or_else(|| E::Syntax(spec()))?;
         let kind = KINDS
             .iter()
             .copied()
             .find(|k| k.name() == kind_s)
-            .ok_or_else(|| {
-                let names: Vec<&str> = KINDS.iter().map(|k| k.name()).collect();
-                format!("'{kind_s}': unknown kind (one of {})", names.join(", "))
+            .ok_or_else(|| E::UnknownKind {
+                kind: kind_s.to_string(),
             })?;
         let (t_s, value_s) = match rest.split_once(':') {
             Some((t, v)) => (t, Some(v)),
             None => (rest, None),
         };
-        let t_s: f64 = t_s
-            .parse()
-            .map_err(|_| format!("'{s}': time '{t_s}' is not a number of seconds"))?;
+        let t_s: f64 = t_s.parse().map_err(|_| E::Time {
+            spec: spec(),
+            time: t_s.to_string(),
+        })?;
         if !(t_s.is_finite() && (0.0..=3600.0).contains(&t_s)) {
-            return Err(format!("'{s}': time {t_s} s is outside [0, 3600]"));
+            return Err(E::TimeRange { spec: spec(), t_s });
         }
         let value = match (kind.value_spec(), value_s) {
             (None, None) => 0.0,
-            (None, Some(_)) => return Err(format!("'{s}': {kind} takes no value")),
+            (None, Some(_)) => return Err(E::NoValue { spec: spec(), kind }),
             (Some((_, default, _, _)), None) => default,
             (Some((unit, _, lo, hi)), Some(v)) => {
-                let x: f64 = v
-                    .parse()
-                    .map_err(|_| format!("'{s}': value '{v}' is not a number of {unit}"))?;
+                let x: f64 = v.parse().map_err(|_| E::Value {
+                    spec: spec(),
+                    value: v.to_string(),
+                    unit,
+                })?;
                 if !(x.is_finite() && (lo..=hi).contains(&x)) {
-                    return Err(format!("'{s}': {x} {unit} is outside [{lo}, {hi}]"));
+                    return Err(E::ValueRange {
+                        spec: spec(),
+                        value: x,
+                        unit,
+                        lo,
+                        hi,
+                    });
                 }
                 if matches!(
                     kind,
                     InjectKind::FtCrcBurst | InjectKind::FtNan | InjectKind::ArmError
                 ) && x.fract() != 0.0
                 {
-                    return Err(format!("'{s}': {unit} must be a whole number"));
+                    return Err(E::NotWhole { spec: spec(), unit });
                 }
                 x
             }
@@ -230,7 +274,7 @@ mod tests {
             ("ft-nan@1:NaN", "outside"),
         ] {
             let e = s.parse::<Injection>().unwrap_err();
-            assert!(e.contains(why), "{s}: {e}");
+            assert!(e.to_string().contains(why), "{s}: {e}");
         }
     }
 }

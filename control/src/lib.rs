@@ -11,6 +11,7 @@
 // Index loops mirror the subscripts of the equations they implement (`M_ij`, `J_kj q̇_j`); rewriting
 // them as iterator chains would hide that correspondence.
 #![allow(clippy::needless_range_loop)]
+pub mod bounds;
 pub mod controller;
 pub mod demonstration;
 pub mod detector;

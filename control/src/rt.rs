@@ -34,13 +34,18 @@ impl std::fmt::Display for Speed {
     }
 }
 
+/// A speed name that is neither `realtime` nor `max`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown speed '{0}' (realtime or max)")]
+pub struct UnknownSpeed(pub String);
+
 impl std::str::FromStr for Speed {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownSpeed;
+    fn from_str(s: &str) -> Result<Self, UnknownSpeed> {
         match s {
             "realtime" => Ok(Speed::Realtime),
             "max" => Ok(Speed::Max),
-            other => Err(format!("unknown speed '{other}' (realtime or max)")),
+            other => Err(UnknownSpeed(other.to_string())),
         }
     }
 }
@@ -228,19 +233,30 @@ pub fn run<H: Hardware + ?Sized, C: Cycle<H>>(
 /// Asks the OS to schedule the calling thread first-in-first-out at `priority` (1–99), as a
 /// real-time control thread must be so that other processes cannot preempt it for a whole time
 /// slice. Needs the privilege to do so (root, or `CAP_SYS_NICE`, or an rtprio limit).
-pub fn make_current_thread_realtime(priority: u8) -> Result<(), String> {
+pub fn make_current_thread_realtime(priority: u8) -> Result<(), RealtimeError> {
     use thread_priority::{
         set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy,
         ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
     };
     let value = ThreadPriorityValue::try_from(priority)
-        .map_err(|e| format!("priority {priority}: {e:?}"))?;
+        .map_err(|reason| RealtimeError::Priority { priority, reason })?;
     set_thread_priority_and_policy(
         thread_native_id(),
         ThreadPriority::Crossplatform(value),
         ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
     )
-    .map_err(|e| format!("cannot switch to SCHED_FIFO: {e:?}"))
+    .map_err(RealtimeError::Policy)
+}
+
+/// Why the calling thread could not be made real-time.
+#[derive(Debug, thiserror::Error)]
+pub enum RealtimeError {
+    /// The priority is not one the OS's real-time policies accept.
+    #[error("priority {priority}: {reason}")]
+    Priority { priority: u8, reason: String },
+    /// The OS refused the policy (typically: no privilege to use it).
+    #[error("cannot switch to SCHED_FIFO: {0:?}")]
+    Policy(thread_priority::Error),
 }
 
 /// Runs the loop on a dedicated thread (named `spinesweep-rt`) and returns its handle; the hardware

@@ -250,7 +250,7 @@ fn bad_requests_are_refused_before_anything_moves() {
         ),
     ] {
         match svc.start_scan(req, ACK) {
-            Err(CommandError::Invalid(msg)) => assert!(msg.contains(what), "{msg}"),
+            Err(CommandError::Invalid(msg)) => assert!(msg.to_string().contains(what), "{msg}"),
             other => panic!("expected Invalid({what}), got {other:?}"),
         }
     }

@@ -354,7 +354,7 @@ pub mod service {
 
     fn command_error(e: CommandError) -> RobotError {
         match e {
-            CommandError::Invalid(why) => RobotError::Refused(why),
+            CommandError::Invalid(why) => RobotError::Refused(why.to_string()),
             CommandError::Refused(why) => RobotError::Refused(why.to_string()),
             CommandError::Timeout(d) => RobotError::Timeout(d.as_millis() as u64),
             CommandError::Stopped => RobotError::Stopped,

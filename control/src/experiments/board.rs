@@ -32,13 +32,18 @@ pub enum ForceProfile {
     Step,
 }
 
+/// A force reference name that is neither `sine` nor `step`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown reference '{0}' (sine or step)")]
+pub struct UnknownProfile(pub String);
+
 impl std::str::FromStr for ForceProfile {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownProfile;
+    fn from_str(s: &str) -> Result<Self, UnknownProfile> {
         match s {
             "sine" => Ok(ForceProfile::Sine),
             "step" => Ok(ForceProfile::Step),
-            other => Err(format!("unknown reference '{other}' (sine or step)")),
+            other => Err(UnknownProfile(other.to_string())),
         }
     }
 }

@@ -21,18 +21,57 @@
 //! (or records from any arm and sensor) through its own loop.
 
 pub use crate::demonstration::{
-    start_pose, DemoSummary, HandConfig, HandStep, Recorder, SimulatedExpert, ZERO_S,
+    start_pose, DemoSummary, DemonstrationError, HandConfig, HandStep, ReadFailed, Recorder,
+    SimulatedExpert, ZERO_S,
 };
 
 /// The simulated hand's step, s (the loop's period in servo and manual actuation).
 const DT: f64 = 0.004;
 
-use crate::hardware::{Actuation, Hardware};
+use crate::hardware::{Actuation, Hardware, HardwareError};
 use crate::lfd::demo::Demonstration;
 use crate::model::RobotModel;
 use crate::phantom::Phantom;
 use crate::rt::{self, Cycle, Flow, Speed};
 use crate::sim::{SimConfig, Simulator};
+/// Why demonstrations could not be recorded.
+#[derive(Debug, thiserror::Error)]
+pub enum DemonstrateError {
+    /// The hand, the expert or the recorder could not be set up.
+    #[error(transparent)]
+    Setup(#[from] DemonstrationError),
+    #[error("at least one demonstration")]
+    NoDemonstrations,
+    #[error("the model has no 'probe' frame")]
+    NoProbeFrame,
+    /// The phantom's back is out of the arm's reach.
+    #[error("{0}")]
+    Reach(String),
+    #[error("start pose unreachable: {0}")]
+    StartUnreachable(#[from] crate::ik::IkError),
+    #[error(transparent)]
+    Simulator(#[from] crate::sim::SimError),
+    #[error("the simulator has no truth")]
+    NoTruth,
+    #[error("demonstration {demo} did not reach its length in {limit_s:.0} s")]
+    TooLong { demo: usize, limit_s: f64 },
+    #[error("demonstration {demo}: {fault}")]
+    ReadFailed { demo: usize, fault: ReadFailed },
+    #[error("duration {0} s is outside (0, 600] s")]
+    Duration(f64),
+    #[error("sample period {0} s is outside [0.004, 1] s")]
+    SamplePeriod(f64),
+    #[error("cannot switch the arm to manual mode: {0}")]
+    Manual(HardwareError),
+    #[error("cannot start the recording thread: {0}")]
+    Thread(std::io::Error),
+    #[error("the recording thread panicked")]
+    Panicked,
+    /// The arm's read failed while recording on the hardware.
+    #[error(transparent)]
+    Read(ReadFailed),
+}
+
 /// Records `count` demonstrations of `hand` on `phantom`, demonstration `i` from seed `seed + i`.
 pub fn run(
     model: &RobotModel,
@@ -41,15 +80,17 @@ pub fn run(
     hand: &HandConfig,
     count: usize,
     seed: u64,
-) -> Result<(Vec<Demonstration>, Vec<DemoSummary>), String> {
-    hand.validate()?;
+) -> Result<(Vec<Demonstration>, Vec<DemoSummary>), DemonstrateError> {
+    hand.validate().map_err(DemonstrationError::Hand)?;
     if count == 0 {
-        return Err("at least one demonstration".into());
+        return Err(DemonstrateError::NoDemonstrations);
     }
     let probe = model
         .frame_id("probe")
-        .ok_or("the model has no 'probe' frame")?;
-    let reach = phantom.reach_report(model, probe)?;
+        .ok_or(DemonstrateError::NoProbeFrame)?;
+    let reach = phantom
+        .reach_report(model, probe)
+        .map_err(DemonstrateError::Reach)?;
     // Checks the length against the spine before anything runs.
     SimulatedExpert::new(phantom, hand, seed)?;
     let start = start_pose(phantom);
@@ -58,8 +99,7 @@ pub fn run(
         .first()
         .cloned()
         .unwrap_or_else(|| vec![0.0; model.nv()]);
-    let q0 = crate::ik::solve(model, probe, &start, &seed_q)
-        .map_err(|e| format!("start pose unreachable: {e}"))?;
+    let q0 = crate::ik::solve(model, probe, &start, &seed_q)?;
     let mut demos = Vec::with_capacity(count);
     let mut summaries = Vec::with_capacity(count);
     for i in 0..count {
@@ -71,8 +111,7 @@ pub fn run(
             &q0,
             Actuation::Manual,
             seed.wrapping_add(1000 + i as u64),
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         // The expert guides the arm by the handle on the flange, above the sensor, which then
         // measures the contact alone (holding the probe itself, the sensor would see the hand's
         // push and the skin's reaction cancel).
@@ -88,19 +127,17 @@ pub fn run(
             let t = k as f64 * DT;
             k += 1;
             if t > limit_s {
-                return Err(format!(
-                    "demonstration {} did not reach its length in {limit_s:.0} s",
-                    i + 1
-                ));
+                return Err(DemonstrateError::TooLong {
+                    demo: i + 1,
+                    limit_s,
+                });
             }
             if !recorder.step(t, &mut sim, SimulatedExpert::moving(t)) {
-                return Err(format!(
-                    "demonstration {}: {}",
-                    i + 1,
-                    recorder.fault.take().unwrap_or_default()
-                ));
+                if let Some(fault) = recorder.fault.take() {
+                    return Err(DemonstrateError::ReadFailed { demo: i + 1, fault });
+                }
             }
-            let truth = sim.truth().ok_or("the simulator has no truth")?;
+            let truth = sim.truth().ok_or(DemonstrateError::NoTruth)?;
             match expert.step(t, DT, &truth) {
                 HandStep::Wrench(w) => sim.set_hand_wrench(w),
                 HandStep::Done => break,
@@ -142,18 +179,16 @@ pub fn record_with_hardware<H: Hardware + 'static>(
     mut hw: H,
     duration_s: f64,
     sample_period_s: f64,
-) -> Result<Demonstration, String> {
+) -> Result<Demonstration, DemonstrateError> {
     if !(duration_s > 0.0 && duration_s <= 600.0) {
-        return Err(format!("duration {duration_s} s is outside (0, 600] s"));
+        return Err(DemonstrateError::Duration(duration_s));
     }
     if !(0.004..=1.0).contains(&sample_period_s) {
-        return Err(format!(
-            "sample period {sample_period_s} s is outside [0.004, 1] s"
-        ));
+        return Err(DemonstrateError::SamplePeriod(sample_period_s));
     }
     hw.arm()
         .activate(Actuation::Manual)
-        .map_err(|e| format!("cannot switch the arm to manual mode: {e}"))?;
+        .map_err(DemonstrateError::Manual)?;
     let capacity = (duration_s / sample_period_s) as usize + 8;
     let cycle = RecordCycle {
         recorder: Recorder::new(model, sample_period_s, capacity)?,
@@ -161,14 +196,12 @@ pub fn record_with_hardware<H: Hardware + 'static>(
     let period = Actuation::Manual.period_s();
     let ticks = ((ZERO_S + duration_s) / period).ceil() as u64;
     let handle = rt::spawn(period, Speed::Realtime, ticks, None, hw, cycle)
-        .map_err(|e| format!("cannot start the recording thread: {e}"))?;
-    let (_stats, mut hw, cycle) = handle
-        .join()
-        .map_err(|_| "the recording thread panicked".to_string())?;
+        .map_err(DemonstrateError::Thread)?;
+    let (_stats, mut hw, cycle) = handle.join().map_err(|_| DemonstrateError::Panicked)?;
     // Leave the arm holding where the operator left it.
     let _ = hw.arm().deactivate();
     if let Some(f) = cycle.recorder.fault {
-        return Err(f);
+        return Err(DemonstrateError::Read(f));
     }
     Ok(cycle.recorder.into_demonstration("demo"))
 }

@@ -23,7 +23,7 @@ use crate::phantom::{Phantom, ProbePlacement};
 use crate::recon::{Incremental, ProbeCalibration, ReconConfig, ReconError, Reconstruction};
 use crate::rt::{LoopStats, Speed};
 use crate::service::{
-    ErrorFigures, RobotService, ScanEnd, ScanRequest, ServiceConfig, ServiceEvent,
+    ErrorFigures, RobotService, ScanEnd, ScanRequest, ServiceConfig, ServiceError, ServiceEvent,
 };
 use crate::sim::SimConfig;
 use crate::ultrasound::{UltrasoundConfig, UltrasoundRenderer};
@@ -137,8 +137,17 @@ pub struct ScanOutcome {
 /// Why a scan could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
+    /// The ultrasound machine refused its configuration (its reason).
     #[error("{0}")]
-    Setup(String),
+    Ultrasound(String),
+    #[error("reconstruction: {0}")]
+    Reconstruction(ReconError),
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+    #[error("the control loop sent nothing for {} s", .0.as_secs())]
+    Silent(Duration),
+    #[error("the real-time thread panicked")]
+    Panicked,
 }
 
 /// How far the planned reconstruction grid reaches across the back on either side of the straight
@@ -208,7 +217,7 @@ fn run_inner(
         .length_m
         .unwrap_or(phantom.spine_length_m() - setup.start_s_m);
     let geometry = *UltrasoundRenderer::new(phantom, setup.ultrasound)
-        .map_err(ScanError::Setup)?
+        .map_err(ScanError::Ultrasound)?
         .geometry();
     let frame_size = (geometry.width_px, geometry.height_px);
     let mut recon = match setup.reconstruction {
@@ -216,14 +225,13 @@ fn run_inner(
             let plan = planned_path(phantom, setup.start_s_m, length_m);
             Some(
                 Incremental::new(&plan, frame_size, &calib, &rcfg)
-                    .map_err(|e| ScanError::Setup(format!("reconstruction: {e}")))?,
+                    .map_err(ScanError::Reconstruction)?,
             )
         }
         None => None,
     };
     let service =
-        RobotService::start_with_scan_through(cfg, req, hardware, |hw, op| plan.wrap(hw, op))
-            .map_err(|e| ScanError::Setup(e.to_string()))?;
+        RobotService::start_with_scan_through(cfg, req, hardware, |hw, op| plan.wrap(hw, op))?;
     let capacity = (length_m / setup.guidance.speed_m_per_s * 10.0 * 1.2) as usize + 64;
     let mut frames: Vec<FrameRecord> = Vec::with_capacity(capacity);
     let mut pixels: Vec<u8> = Vec::with_capacity(capacity * frame_size.0 * frame_size.1);
@@ -263,17 +271,12 @@ fn run_inner(
             // No demonstration runs beside a scan.
             Some(ServiceEvent::DemoFinished(_)) => {}
             None if heard.elapsed() > SILENCE_LIMIT => {
-                return Err(ScanError::Setup(format!(
-                    "the control loop sent nothing for {} s",
-                    SILENCE_LIMIT.as_secs()
-                )))
+                return Err(ScanError::Silent(SILENCE_LIMIT))
             }
             None => {}
         }
     };
-    let stats = service
-        .shutdown()
-        .ok_or_else(|| ScanError::Setup("the real-time thread panicked".into()))?;
+    let stats = service.shutdown().ok_or(ScanError::Panicked)?;
     if finished.is_none() {
         finished = finish(&mut recon, last_frame);
     }

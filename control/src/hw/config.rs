@@ -124,10 +124,10 @@ impl HardwareConfig {
         }
         self.xarm_config()?
             .validate()
-            .map_err(|e| invalid("xarm", e))?;
+            .map_err(|e| invalid("xarm", e.to_string()))?;
         self.ft300_config()
             .validate()
-            .map_err(|e| invalid("ft300", e))?;
+            .map_err(|e| invalid("ft300", e.to_string()))?;
         Ok(())
     }
 

@@ -14,6 +14,7 @@
 
 use super::ft300_proto::{self as proto, StreamParser};
 use super::slot::{word_to_f64, SeqSlot, Words};
+use crate::bounds::OutOfRange;
 use crate::hardware::{CycleStatus, ForceSensor, HardwareError, WrenchSample};
 use nalgebra::Vector6;
 use serialport::SerialPort;
@@ -56,27 +57,33 @@ impl Default for Ft300Config {
 }
 
 impl Ft300Config {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Ft300ConfigError> {
         if self.serial_port.as_os_str().is_empty() {
-            return Err("serial_port: must name a serial device".into());
+            return Err(Ft300ConfigError::NoSerialPort);
         }
         for (name, v, lo, hi) in [
             ("stale_s", self.stale_s, 0.011, 10.0),
             ("reply_timeout_s", self.reply_timeout_s, 0.01, 10.0),
             ("quiet_s", self.quiet_s, 0.005, 10.0),
         ] {
-            if !(v.is_finite() && v >= lo && v <= hi) {
-                return Err(format!("{name}: {v} is outside [{lo}, {hi}]"));
-            }
+            OutOfRange::check("", name, v, lo, hi)?;
         }
         if self.zero_samples > 10_000 {
-            return Err(format!(
-                "zero_samples: {} is above 10000",
-                self.zero_samples
-            ));
+            return Err(Ft300ConfigError::ZeroSamples(self.zero_samples));
         }
         Ok(())
     }
+}
+
+/// Why an [`Ft300Config`] is not usable (fields named as in the `[hardware.ft300]` table).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Ft300ConfigError {
+    #[error("serial_port: must name a serial device")]
+    NoSerialPort,
+    #[error(transparent)]
+    Range(#[from] OutOfRange),
+    #[error("zero_samples: {0} is above 10000")]
+    ZeroSamples(usize),
 }
 
 /// One decoded frame with its arrival time.

@@ -27,6 +27,7 @@
 use super::net::{self, Conn};
 use super::slot::{word_to_f64, SeqSlot, Words};
 use super::xarm_proto::{self as proto, reg, FrameAssembler, FrameKind, MAX_FRAME};
+use crate::bounds::OutOfRange;
 use crate::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, HardwareError, MAX_JOINTS,
 };
@@ -91,12 +92,9 @@ impl Default for XArmConfig {
 }
 
 impl XArmConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), XArmConfigError> {
         if !(1..=MAX_JOINTS).contains(&self.joints) {
-            return Err(format!(
-                "joints: {} is outside [1, {MAX_JOINTS}]",
-                self.joints
-            ));
+            return Err(XArmConfigError::Joints(self.joints));
         }
         for (name, v, lo, hi) in [
             ("connect_timeout_s", self.connect_timeout_s, 1e-3, 60.0),
@@ -106,15 +104,24 @@ impl XArmConfig {
             ("velocity_filter_hz", self.velocity_filter_hz, 0.1, 1000.0),
             ("max_servo_rate_hz", self.max_servo_rate_hz, 1.0, 1000.0),
         ] {
-            if !(v.is_finite() && v >= lo && v <= hi) {
-                return Err(format!("{name}: {v} is outside [{lo}, {hi}]"));
-            }
+            OutOfRange::check("", name, v, lo, hi)?;
         }
         if self.uds_dir.is_none() && self.address.is_empty() {
-            return Err("address: must name the control box".into());
+            return Err(XArmConfigError::NoAddress);
         }
         Ok(())
     }
+}
+
+/// Why an [`XArmConfig`] is not usable (fields named as in the `[hardware.xarm]` table).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum XArmConfigError {
+    #[error("joints: {0} is outside [1, {MAX_JOINTS}]")]
+    Joints(usize),
+    #[error(transparent)]
+    Range(#[from] OutOfRange),
+    #[error("address: must name the control box")]
+    NoAddress,
 }
 
 /// The state one report gave, as it travels from the report thread to the loop.

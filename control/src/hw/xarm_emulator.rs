@@ -45,7 +45,9 @@ use std::time::{Duration, Instant};
 mod config;
 mod serve;
 
-pub use config::{board_start, ArmStatus, Endpoints, XArmEmulatorConfig, XArmFaults};
+pub use config::{
+    board_start, ArmStatus, EmulatorError, Endpoints, XArmEmulatorConfig, XArmFaults,
+};
 
 use serve::{bind_unix, lock, serve_commands, serve_reports, Channel, Listener};
 
@@ -103,14 +105,18 @@ fn f32s(q: &[f64]) -> [f32; 7] {
 
 impl ArmCore {
     /// `model` is the controller's model (its kinematics: joint limits, the TCP frame).
-    pub fn new(mut sim: Simulator, model: &RobotModel, tcp_frame: &str) -> Result<Self, String> {
+    pub fn new(
+        mut sim: Simulator,
+        model: &RobotModel,
+        tcp_frame: &str,
+    ) -> Result<Self, EmulatorError> {
         let n = model.nv();
         if n == 0 || n > 7 {
-            return Err(format!("the model has {n} joints"));
+            return Err(EmulatorError::Joints(n));
         }
         let tcp = model
             .frame_id(tcp_frame)
-            .ok_or_else(|| format!("the model has no frame '{tcp_frame}'"))?;
+            .ok_or_else(|| EmulatorError::NoFrame(tcp_frame.to_string()))?;
         let mut lower = [0.0; MAX_JOINTS];
         let mut upper = [0.0; MAX_JOINTS];
         let mut vmax = [0.0; MAX_JOINTS];
@@ -123,9 +129,7 @@ impl ArmCore {
                 f64::INFINITY
             };
         }
-        sim.arm()
-            .activate(Actuation::Servo)
-            .map_err(|e| e.to_string())?;
+        sim.arm().activate(Actuation::Servo)?;
         let mut arm = ArmState::new(n);
         let _ = sim.arm().read(0.0, &mut arm);
         let mut q = [0.0; MAX_JOINTS];

@@ -18,7 +18,7 @@
 use super::io::HardwareIo;
 use super::scan::{min_jerk, transit_duration, PARK_HEIGHT_M};
 use super::telemetry::Activity;
-use super::ServiceConfig;
+use super::{RequestError, ServiceConfig};
 use crate::controller::{NormalReference, Reference};
 use crate::demonstration::{
     self, DemoSummary, HandConfig, HandStep, Recorder, SimulatedExpert, ZERO_S,
@@ -128,18 +128,12 @@ pub(super) struct DemoTask {
 }
 
 impl DemoTask {
-    pub(super) fn new(cfg: &ServiceConfig, req: DemoRequest) -> Result<Self, String> {
+    pub(super) fn new(cfg: &ServiceConfig, req: DemoRequest) -> Result<Self, RequestError> {
         if !(req.max_duration_s > 0.0 && req.max_duration_s <= 600.0) {
-            return Err(format!(
-                "longest recording {} s is outside (0, 600] s",
-                req.max_duration_s
-            ));
+            return Err(RequestError::LongestRecording(req.max_duration_s));
         }
         if !(0.004..=1.0).contains(&req.sample_period_s) {
-            return Err(format!(
-                "sample period {} s is outside [0.004, 1] s",
-                req.sample_period_s
-            ));
+            return Err(RequestError::SamplePeriod(req.sample_period_s));
         }
         let expert = match &req.expert {
             Some((hand, seed)) => Some(SimulatedExpert::new(&cfg.phantom, hand, *seed)?),
@@ -153,7 +147,7 @@ impl DemoTask {
         let probe = cfg
             .model
             .frame_id(&cfg.controller.probe_frame)
-            .ok_or_else(|| format!("no frame '{}'", cfg.controller.probe_frame))?;
+            .ok_or_else(|| RequestError::NoProbeFrame(cfg.controller.probe_frame.clone()))?;
         let start_pose = demonstration::start_pose(&cfg.phantom);
         let above_pose = cfg.phantom.probe_pose(&ProbePlacement {
             press_m: -PARK_HEIGHT_M,

@@ -15,7 +15,7 @@ use super::{
     calibration_loaded, Ack, Backend, Command, CommandError, DemoRequest, Internal, ScanRequest,
     ServiceConfig, ServiceError, ServiceEvent,
 };
-use crate::controller::{Controller, ControllerError};
+use crate::controller::Controller;
 use crate::hardware::{Actuation, Hardware};
 use crate::phantom::ProbePlacement;
 use crate::rt::{self, LoopStats, Speed};
@@ -105,7 +105,7 @@ impl RobotService {
     /// Starts the loop with a scan that begins at its first cycle: a batch run whose every tick,
     /// at [`Speed::Max`], is the same from run to run (with [`RobotService::start_scan`] the scan
     /// begins whenever the command arrives, after some ticks of holding).
-    pub fn start_with_scan(cfg: ServiceConfig, req: ScanRequest) -> Result<Self, CommandError> {
+    pub fn start_with_scan(cfg: ServiceConfig, req: ScanRequest) -> Result<Self, ServiceError> {
         Self::start_with_scan_through(cfg, req, None, |hw, _| hw)
     }
 
@@ -115,7 +115,7 @@ impl RobotService {
         cfg: ServiceConfig,
         req: ScanRequest,
         hardware: Backend,
-    ) -> Result<Self, CommandError> {
+    ) -> Result<Self, ServiceError> {
         Self::start_with_scan_through(cfg, req, Some(hardware), |hw, _| hw)
     }
 
@@ -128,11 +128,10 @@ impl RobotService {
         req: ScanRequest,
         hardware: Option<Backend>,
         wrap: impl FnOnce(Backend, Operator) -> Backend,
-    ) -> Result<Self, CommandError> {
+    ) -> Result<Self, ServiceError> {
         calibration_loaded(&cfg)?;
         let task = ScanTask::new(&cfg, req).map_err(CommandError::Invalid)?;
         Self::launch(cfg, Some(Box::new(task)), hardware, wrap)
-            .map_err(|e| CommandError::Invalid(e.to_string()))
     }
 
     fn launch(
@@ -141,8 +140,10 @@ impl RobotService {
         hardware: Option<Backend>,
         wrap: impl FnOnce(Backend, Operator) -> Backend,
     ) -> Result<Self, ServiceError> {
-        cfg.guidance.validate().map_err(ServiceError::Config)?;
-        cfg.ultrasound.validate().map_err(ServiceError::Config)?;
+        cfg.guidance.validate()?;
+        cfg.ultrasound
+            .validate()
+            .map_err(ServiceError::Ultrasound)?;
         let (q0, hold, hw) = prepare_backend(&cfg, hardware)?;
         let controller = prepare_controller(&cfg, &q0)?;
         let links = Links {
@@ -162,12 +163,12 @@ impl RobotService {
         let (ev_tx, ev_rx) = sync_channel(cfg.frame_pool + 8);
         let (free_tx, free_rx) = sync_channel(cfg.frame_pool);
         let geometry = *UltrasoundRenderer::new(&cfg.phantom, cfg.ultrasound)
-            .map_err(ServiceError::Config)?
+            .map_err(ServiceError::Ultrasound)?
             .geometry();
         for _ in 0..cfg.frame_pool {
             free_tx
                 .try_send(Frame::new(&geometry))
-                .map_err(|_| ServiceError::Config("the frame pool".into()))?;
+                .map_err(|_| ServiceError::FramePool)?;
         }
         let Imager {
             to: imager_tx,
@@ -402,7 +403,7 @@ fn prepare_backend(
                 .cloned()
                 .unwrap_or_else(|| vec![0.0; model.nv()]);
             let q0 = crate::ik::solve(model, probe, &park, &seed_q)
-                .map_err(|e| ServiceError::Unreachable(format!("park pose unreachable: {e}")))?;
+                .map_err(ServiceError::ParkUnreachable)?;
             let sim = Simulator::new(
                 model,
                 &cfg.sim,
@@ -410,8 +411,7 @@ fn prepare_backend(
                 &q0,
                 cfg.actuation,
                 cfg.seed,
-            )
-            .map_err(|e| ServiceError::Config(e.to_string()))?;
+            )?;
             Ok((q0, park, Box::new(sim)))
         }
         Some(mut hw) => {
@@ -440,7 +440,7 @@ fn prepare_controller(cfg: &ServiceConfig, q0: &[f64]) -> Result<Controller, Ser
             cfg.phantom.material().stiffness_n_per_m;
     }
     let mut controller = Controller::new(cfg.model.clone(), controller_cfg, cfg.actuation, q0)
-        .map_err(|e: ControllerError| ServiceError::Config(e.to_string()))?;
+        .map_err(ServiceError::Controller)?;
     controller.set_posture(q0);
     Ok(controller)
 }

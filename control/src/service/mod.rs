@@ -48,9 +48,10 @@
 //! wraps the hardware ([`crate::inject::Injecting`]) and acts through the operator's command path
 //! ([`Operator`]).
 
+use crate::bounds::OutOfRange;
 use crate::controller::ControllerConfig;
 use crate::detector::DetectorConfig;
-use crate::guidance::GuidanceConfig;
+use crate::guidance::{GuidanceConfig, FORCE_SETPOINT_N, SWEEP_SPEED_M_PER_S};
 use crate::hardware::{Actuation, Hardware};
 use crate::lfd::schedule::GainSchedule;
 use crate::model::RobotModel;
@@ -202,14 +203,28 @@ impl ScanRequest {
 /// Why the service could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
-    /// A table of the configuration (guidance, ultrasound, controller, simulator) is not usable.
+    /// The guidance table of the configuration is not usable.
+    #[error(transparent)]
+    Guidance(#[from] OutOfRange),
+    /// The ultrasound table of the configuration is not usable (the renderer's reason).
     #[error("{0}")]
-    Config(String),
+    Ultrasound(String),
+    #[error(transparent)]
+    Controller(#[from] crate::controller::ControllerError),
+    #[error(transparent)]
+    Simulator(#[from] crate::sim::SimError),
+    #[error("cannot fill the frame pool")]
+    FramePool,
     #[error("no frame '{0}' in the robot model")]
     NoProbeFrame(String),
-    /// The phantom's back is out of the arm's reach, or the park pose above it is.
+    /// The phantom's back is out of the arm's reach (the reach check's reason).
     #[error("{0}")]
     Unreachable(String),
+    #[error("park pose unreachable: {0}")]
+    ParkUnreachable(crate::ik::IkError),
+    /// The scan to start with was refused.
+    #[error(transparent)]
+    Command(#[from] CommandError),
     #[error("the drivers run on the wall clock: use speed realtime")]
     DriversNeedRealtime,
     #[error("the arm is driven in servo mode; {0:?} actuation needs the simulator")]
@@ -225,12 +240,47 @@ pub enum ServiceError {
     },
 }
 
+/// Why a scan or demonstration request is wrong (checked on the caller's thread, before anything
+/// is sent to the loop).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RequestError {
+    #[error("force setpoint {force_n} N is outside [{}, {}] N", FORCE_SETPOINT_N.0, FORCE_SETPOINT_N.1)]
+    ForceSetpoint { force_n: f64 },
+    #[error("speed {m_per_s} m/s is outside [{}, {}] m/s", SWEEP_SPEED_M_PER_S.0, SWEEP_SPEED_M_PER_S.1)]
+    Speed { m_per_s: f64 },
+    #[error("start {start_m} m is outside the phantom's {spine_m} m spine")]
+    Start { start_m: f64, spine_m: f64 },
+    #[error(
+        "scan length {length_m} m from {start_m} m does not fit the phantom's {spine_m} m spine"
+    )]
+    Length {
+        length_m: f64,
+        start_m: f64,
+        spine_m: f64,
+    },
+    #[error("start lateral offset {0} m is outside ±0.03 m")]
+    StartLateral(f64),
+    #[error("longest recording {0} s is outside (0, 600] s")]
+    LongestRecording(f64),
+    #[error("sample period {0} s is outside [0.004, 1] s")]
+    SamplePeriod(f64),
+    /// The ultrasound machine or the detector refused its configuration (their reason).
+    #[error("{0}")]
+    Imaging(String),
+    #[error(transparent)]
+    Guidance(#[from] OutOfRange),
+    #[error(transparent)]
+    Demonstration(#[from] crate::demonstration::DemonstrationError),
+    #[error("no frame '{0}' in the robot model")]
+    NoProbeFrame(String),
+}
+
 /// Why a command was not carried out.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CommandError {
     /// The request itself is wrong (nothing was sent to the loop).
-    #[error("{0}")]
-    Invalid(String),
+    #[error(transparent)]
+    Invalid(#[from] RequestError),
     /// The loop refused it in its current state (e.g. a scan is already running).
     #[error("refused: {0}")]
     Refused(&'static str),

@@ -11,12 +11,10 @@ use super::record::{
 };
 use super::scan::{self, Event, Phase, PhaseInputs, ScanPlan, PARK_HEIGHT_M};
 use super::telemetry::Activity;
-use super::{ScanRequest, ServiceConfig, ABORT_CODE};
+use super::{RequestError, ScanRequest, ServiceConfig, ABORT_CODE};
 use crate::controller::{Fault, Reference};
 use crate::detector::SpinousDetector;
-use crate::guidance::{
-    force_setpoint_ok, sweep_speed_ok, Guidance, FORCE_SETPOINT_N, SWEEP_SPEED_M_PER_S,
-};
+use crate::guidance::{force_setpoint_ok, sweep_speed_ok, Guidance};
 use crate::lfd::schedule::{GainSchedule, ScheduleInput};
 use crate::phantom::{Phantom, ProbePlacement};
 use crate::ultrasound::UltrasoundRenderer;
@@ -104,41 +102,35 @@ pub(super) struct ScanTask {
 
 impl ScanTask {
     /// Prepare (the caller's thread): checks the request and builds everything the loop needs.
-    pub(super) fn new(cfg: &ServiceConfig, req: ScanRequest) -> Result<Self, String> {
+    pub(super) fn new(cfg: &ServiceConfig, req: ScanRequest) -> Result<Self, RequestError> {
         let phantom = &cfg.phantom;
         if !force_setpoint_ok(req.force_n) {
-            let (lo, hi) = FORCE_SETPOINT_N;
-            return Err(format!(
-                "force setpoint {} N is outside [{lo}, {hi}] N",
-                req.force_n
-            ));
+            return Err(RequestError::ForceSetpoint {
+                force_n: req.force_n,
+            });
         }
         if !sweep_speed_ok(req.speed_m_per_s) {
-            let (lo, hi) = SWEEP_SPEED_M_PER_S;
-            return Err(format!(
-                "speed {} m/s is outside [{lo}, {hi}] m/s",
-                req.speed_m_per_s
-            ));
+            return Err(RequestError::Speed {
+                m_per_s: req.speed_m_per_s,
+            });
         }
         let spine = phantom.spine_length_m();
         if !(0.0..spine).contains(&req.start_s_m) {
-            return Err(format!(
-                "start {} m is outside the phantom's {spine} m spine",
-                req.start_s_m
-            ));
+            return Err(RequestError::Start {
+                start_m: req.start_s_m,
+                spine_m: spine,
+            });
         }
         let length_m = req.length_m.unwrap_or(spine - req.start_s_m);
         if !(length_m > 0.0 && req.start_s_m + length_m <= spine + 1e-9) {
-            return Err(format!(
-                "scan length {length_m} m from {} m does not fit the phantom's {spine} m spine",
-                req.start_s_m
-            ));
+            return Err(RequestError::Length {
+                length_m,
+                start_m: req.start_s_m,
+                spine_m: spine,
+            });
         }
         if req.start_lateral_m.abs() > 0.03 || !req.start_lateral_m.is_finite() {
-            return Err(format!(
-                "start lateral offset {} m is outside ±0.03 m",
-                req.start_lateral_m
-            ));
+            return Err(RequestError::StartLateral(req.start_lateral_m));
         }
         let place = |press_m| {
             phantom.probe_pose(&ProbePlacement {
@@ -155,8 +147,9 @@ impl ScanTask {
             .seed
             .wrapping_add(cfg.seed)
             .wrapping_add(req.scan_id as u64);
-        let renderer = UltrasoundRenderer::new(phantom, us_cfg)?;
-        let detector = SpinousDetector::new(renderer.geometry(), cfg.detector)?;
+        let renderer = UltrasoundRenderer::new(phantom, us_cfg).map_err(RequestError::Imaging)?;
+        let detector = SpinousDetector::new(renderer.geometry(), cfg.detector)
+            .map_err(RequestError::Imaging)?;
         let mut gcfg = cfg.guidance;
         gcfg.confidence_threshold = detector.threshold();
         gcfg.speed_m_per_s = req.speed_m_per_s;

@@ -105,7 +105,7 @@ pub fn run(a: DemonstrateArgs) -> Result<(), CliError> {
         a.demos,
         a.seed,
     )
-    .map_err(CliError::Usage)?;
+    .map_err(|e| CliError::Usage(e.to_string()))?;
     control::lfd::demo::write_dir(&a.out, &demos)
         .map_err(|e| CliError::Failed(anyhow::anyhow!("writing {}: {e}", a.out.display())))?;
     // write_dir's names.

@@ -79,7 +79,9 @@ pub struct ScanArgs {
     json: bool,
 }
 
-fn parse_injection(s: &str) -> Result<control::inject::Injection, String> {
+fn parse_injection(
+    s: &str,
+) -> Result<control::inject::Injection, control::inject::InjectionParseError> {
     s.parse()
 }
 

@@ -95,7 +95,7 @@ pub struct ArmStatus {
 /// defaults: probe square to the board `x = 0.45 m`, 5 mm in front of it, at `z = 0.15 m` less one
 /// pre-roll distance), and the board, so that a virtual arm can start where the experiment expects
 /// the arm to be.
-pub fn board_start(model: &RobotModel) -> Result<(Vec<f64>, crate::sim::FlatBoard), String> {
+pub fn board_start(model: &RobotModel) -> Result<(Vec<f64>, crate::sim::FlatBoard), EmulatorError> {
     use crate::experiments::board::paper_rotation;
     use crate::sim::{ContactMaterial, FlatBoard};
     use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -109,17 +109,32 @@ pub fn board_start(model: &RobotModel) -> Result<(Vec<f64>, crate::sim::FlatBoar
     );
     let probe = model
         .frame_id("probe")
-        .ok_or("the model has no frame 'probe'")?;
+        .ok_or_else(|| EmulatorError::NoFrame("probe".into()))?;
     let seed = [0.0, -0.3, -1.2, 0.0, 1.5, 0.0];
     let n = model.nv().min(seed.len());
-    let q0 = crate::ik::solve(model, probe, &pose, &seed[..n]).map_err(|e| e.to_string())?;
+    let q0 = crate::ik::solve(model, probe, &pose, &seed[..n])?;
     let board = FlatBoard::new(
         Vector3::new(board_x, 0.0, 0.0),
         -Vector3::x(),
         ContactMaterial::rigid_board(),
     )
-    .ok_or("bad board")?;
+    .ok_or(EmulatorError::Board)?;
     Ok((q0, board))
+}
+
+/// Why a virtual arm, or the board experiment's start for it, could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum EmulatorError {
+    #[error("the model has {0} joints")]
+    Joints(usize),
+    #[error("the model has no frame '{0}'")]
+    NoFrame(String),
+    #[error(transparent)]
+    Activate(#[from] crate::hardware::HardwareError),
+    #[error("the board start is unreachable: {0}")]
+    Unreachable(#[from] crate::ik::IkError),
+    #[error("the board's normal is not a direction")]
+    Board,
 }
 
 impl std::fmt::Debug for ArmCore {
