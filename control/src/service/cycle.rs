@@ -24,7 +24,10 @@ use nalgebra::Isometry3;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+/// The longest a cycle at a simulated clock waits for the telemetry recorder to catch up.
+const PACE_LIMIT: Duration = Duration::from_secs(2);
 
 pub(super) struct ServiceCycle {
     pub controller: Controller,
@@ -186,15 +189,21 @@ impl ServiceCycle {
     }
 
     /// At a simulated clock, waits for the recorder instead of overwriting what it has not read
-    /// and for frame buffers instead of dropping frames. Never called in real time.
+    /// and for frame buffers instead of dropping frames. Never called in real time. The wait is
+    /// bounded by the wall clock (2 s), not by a count of sleeps, which a loaded machine stretches
+    /// past the callers' command timeouts.
     fn pace(&self) {
         if self.speed != Speed::Max {
             return;
         }
         let half = self.ring.len() / 2;
-        for _ in 0..20_000 {
+        let deadline = Instant::now() + PACE_LIMIT;
+        loop {
             let read = self.recorder_progress.load(Ordering::Acquire);
-            if read == u64::MAX || self.seq.saturating_sub(read) < half {
+            if read == u64::MAX
+                || self.seq.saturating_sub(read) < half
+                || Instant::now() >= deadline
+            {
                 break;
             }
             std::thread::sleep(Duration::from_micros(100));
