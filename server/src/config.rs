@@ -2,14 +2,35 @@
 //! records, and the BMI → force setpoint policy (`[server.force_policy]`).
 //!
 //! Like the other tables it is strict: an unknown field is refused, naming it. Other tables of the
-//! same file (`[controller]`, `[sim]`, `[hardware]`, ...) are left to their owners. Relative paths
-//! are taken from the directory of the configuration file.
+//! same file (`[controller]`, `[sim]`, `[hardware]`, ...) are left to their owners, but a top-level
+//! table nobody owns ([`KNOWN_TABLES`]) is refused, naming it: a misspelt or misplaced `[pacs]`
+//! would otherwise be ignored without a word. Relative paths are taken from the directory of the
+//! configuration file.
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// The lowest and highest force setpoint ever used, N: the policy's table and any operator override
 /// are clamped to this range.
 pub const FORCE_CLAMP_N: (f64, f64) = (3.0, 20.0);
+
+/// The top-level tables a configuration file may have, each read by its owner: `[controller]`
+/// (control), `[sim]`, `[hardware]`, `[server]` (here), `[reconstruction]` and
+/// `[probe_calibration]` (results), `[learning]` (profiles), `[pacs]` (the PACS queue) and
+/// `[ultrasound]` (the simulated probe).
+pub const KNOWN_TABLES: [&str; 9] = [
+    "controller",
+    "sim",
+    "hardware",
+    "server",
+    "reconstruction",
+    "probe_calibration",
+    "learning",
+    "pacs",
+    "ultrasound",
+];
+
+/// How the patient lies for a scan, as the console's checklist tells the operator.
+pub const PATIENT_POSITIONS: [&str; 2] = ["standing", "prone"];
 
 /// The `[server]` table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -50,7 +71,24 @@ pub struct ServerConfig {
     /// for this long, s; 0 turns the check off (only for test set-ups without a console). At
     /// `speed = "max"` (a simulated clock) it is never applied.
     pub heartbeat_timeout_s: f64,
+    /// How the patient is placed before the robot: `standing` (the back vertical, as the shipped
+    /// phantoms stand) or `prone`; the console's pre-scan checklist says it.
+    pub patient_position: String,
     pub force_policy: ForcePolicy,
+    /// HTTPS instead of HTTP (`[server.tls]`): session cookies then carry `Secure` and responses
+    /// `Strict-Transport-Security`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls: Option<TlsFiles>,
+}
+
+/// `[server.tls]`: PEM files of the server's certificate chain and private key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsFiles {
+    /// The certificate chain, leaf first (PEM).
+    pub cert: PathBuf,
+    /// The private key (PEM: PKCS#8, PKCS#1 or SEC1).
+    pub key: PathBuf,
 }
 
 impl Default for ServerConfig {
@@ -72,7 +110,9 @@ impl Default for ServerConfig {
             log_format: "human".into(),
             metrics_public: false,
             heartbeat_timeout_s: 2.0,
+            patient_position: "standing".into(),
             force_policy: ForcePolicy::default(),
+            tls: None,
         }
     }
 }
@@ -166,10 +206,24 @@ struct FileWithServer {
     server: Option<toml::Value>,
 }
 
+/// Refuses a top-level key of a whole configuration file that no part of spinesweep reads.
+pub fn check_top_level_tables(text: &str) -> Result<(), ConfigError> {
+    let doc: toml::Table =
+        toml::from_str(text).map_err(|e| ConfigError::Parse(e.message().to_string()))?;
+    match doc.keys().find(|k| !KNOWN_TABLES.contains(&k.as_str())) {
+        Some(k) => Err(ConfigError::Parse(format!(
+            "unknown table [{k}] (known: {})",
+            KNOWN_TABLES.join(", ")
+        ))),
+        None => Ok(()),
+    }
+}
+
 impl ServerConfig {
     /// Reads the `[server]` table of a whole configuration file (defaults when it has none) and
     /// makes its relative paths relative to `base_dir` (the file's directory).
     pub fn from_config_file_str(text: &str, base_dir: &Path) -> Result<Self, ConfigError> {
+        check_top_level_tables(text)?;
         let file: FileWithServer =
             toml::from_str(text).map_err(|e| ConfigError::Parse(e.message().to_string()))?;
         let mut cfg = match file.server {
@@ -181,12 +235,16 @@ impl ServerConfig {
             None => Self::default(),
         };
         cfg.validate()?;
+        let tls_paths = cfg.tls.iter_mut().flat_map(|t| [&mut t.cert, &mut t.key]);
         for p in [
             &mut cfg.data_dir,
             &mut cfg.web_dir,
             &mut cfg.phantom,
             &mut cfg.urdf,
-        ] {
+        ]
+        .into_iter()
+        .chain(tls_paths)
+        {
             if p.is_relative() {
                 *p = base_dir.join(&*p);
             }
@@ -246,6 +304,9 @@ impl ServerConfig {
         if crate::logging::LogFormat::parse(&self.log_format).is_none() {
             return Err(invalid("log_format", "human or json"));
         }
+        if !PATIENT_POSITIONS.contains(&self.patient_position.as_str()) {
+            return Err(invalid("patient_position", "standing or prone"));
+        }
         if self.command_timeout_ms == 0 {
             return Err(invalid("command_timeout_ms", "must be positive"));
         }
@@ -292,6 +353,42 @@ mod tests {
         .expect("ok");
         assert_eq!(c.data_dir, PathBuf::from("/x/../data"));
         assert_eq!(c.database, PathBuf::from("/x/../data/spinesweep.db"));
+    }
+
+    #[test]
+    fn an_unknown_top_level_table_is_refused_by_name() {
+        let e = ServerConfig::from_config_file_str(
+            "[server]\nbind = \"127.0.0.1:0\"\n[pacss]\nhost = \"pacs\"\n",
+            Path::new("."),
+        )
+        .expect_err("refused");
+        assert!(e.to_string().contains("[pacss]"), "{e}");
+        let e = ServerConfig::from_config_file_str("log_format = \"json\"\n", Path::new("."))
+            .expect_err("a stray top-level key");
+        assert!(e.to_string().contains("[log_format]"), "{e}");
+        for known in KNOWN_TABLES {
+            ServerConfig::from_config_file_str(&format!("[{known}]\n"), Path::new("."))
+                .unwrap_or_else(|e| panic!("[{known}]: {e}"));
+        }
+    }
+
+    #[test]
+    fn tls_paths_are_relative_to_the_file_and_the_position_is_checked() {
+        let c = ServerConfig::from_config_file_str(
+            "[server]\npatient_position = \"prone\"\n[server.tls]\ncert = \"c.pem\"\nkey = \"/k.pem\"\n",
+            Path::new("/etc/ss"),
+        )
+        .expect("ok");
+        let tls = c.tls.expect("tls");
+        assert_eq!(tls.cert, PathBuf::from("/etc/ss/c.pem"));
+        assert_eq!(tls.key, PathBuf::from("/k.pem"));
+        assert_eq!(c.patient_position, "prone");
+        let e = ServerConfig::from_config_file_str(
+            "[server]\npatient_position = \"supine\"\n",
+            Path::new("."),
+        )
+        .expect_err("refused");
+        assert!(e.to_string().contains("patient_position"), "{e}");
     }
 
     #[test]

@@ -14,10 +14,12 @@ pub mod live;
 pub mod logging;
 pub mod metrics;
 pub mod openapi;
+pub mod pacs;
 pub mod recording;
 pub mod results;
 pub mod robot;
 pub mod scene;
+pub mod tls;
 
 use axum::routing::get;
 use axum::Router;
@@ -46,6 +48,8 @@ pub struct AppState {
     /// The robot description and the phantom the console's 3D view draws (`serve` loads them at
     /// start; `None`: those routes answer 503).
     pub scene: Option<Arc<scene::Scene>>,
+    /// The PACS send queue (disabled unless `serve` finds a `[pacs]` table).
+    pub pacs: pacs::queue::PacsQueue,
 }
 
 impl AppState {
@@ -61,6 +65,7 @@ impl AppState {
             results: results::Results::disabled(),
             learn: Arc::new(control::lfd::LearnConfig::default()),
             scene: None,
+            pacs: pacs::queue::PacsQueue::disabled(),
         }
     }
 

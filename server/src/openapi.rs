@@ -14,7 +14,7 @@ use utoipa::{Modify, OpenApi};
         patients::create, patients::list, patients::fetch, patients::update, patients::force_preview,
         patients::policy,
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
-        scans::telemetry_csv, scans::frames, scans::frame_png, scene::plan,
+        scans::telemetry_csv, scans::frames, scans::frame_png, scans::pacs_resend, scene::plan,
         scene::description, scene::scene,
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
         results::coronal_dcm,

@@ -24,6 +24,7 @@
 //! Scans that end other than completed get no results (`failed`, with the reason): a partial sweep
 //! would give a coronal image and angles of part of the spine that could be mistaken for the whole.
 use crate::config::ServerConfig;
+use crate::pacs::queue::PacsQueue;
 use crate::robot::{LiveFrame, LiveSample, ScanEnded, ScanOutcome};
 use control::detector::Detection;
 use control::phantom::{Phantom, ProbePlacement};
@@ -125,6 +126,7 @@ impl Results {
         cfg: &ServerConfig,
         config_text: &str,
         db: SqlitePool,
+        pacs: PacsQueue,
     ) -> Result<Self, String> {
         let (recon, calib) = recon_settings(config_text)?;
         let phantom = Phantom::from_file(&cfg.phantom)
@@ -159,6 +161,7 @@ impl Results {
             recon,
             calib,
             scans: HashMap::new(),
+            pacs,
         };
         std::thread::Builder::new()
             .name("results".into())
@@ -306,6 +309,8 @@ struct Worker {
     recon: ReconConfig,
     calib: ProbeCalibration,
     scans: HashMap<i64, ScanRecon>,
+    /// Ready results are queued for the PACS.
+    pacs: PacsQueue,
 }
 
 impl Worker {
@@ -442,13 +447,18 @@ impl Worker {
         let stored = self.rt.block_on(store(&db, id, &outcome));
         match (&outcome, stored) {
             (_, Err(err)) => tracing::error!(scan = id, error = %err, "recording results"),
-            (Finished::Ready(r), Ok(())) => tracing::info!(
-                scan = id,
-                frames = r.frames,
-                curves = r.curves.len(),
-                ready_after_end_s = r.ready_after_end_s,
-                "results ready"
-            ),
+            (Finished::Ready(r), Ok(())) => {
+                tracing::info!(
+                    scan = id,
+                    frames = r.frames,
+                    curves = r.curves.len(),
+                    ready_after_end_s = r.ready_after_end_s,
+                    "results ready"
+                );
+                if let Err(e) = self.rt.block_on(self.pacs.enqueue(&db, id)) {
+                    tracing::error!(scan = id, error = %e, "queueing the results for the PACS");
+                }
+            }
             (Finished::Failed(why), Ok(())) => tracing::warn!(scan = id, %why, "no results"),
         }
     }

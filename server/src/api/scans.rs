@@ -28,6 +28,7 @@ pub fn router() -> Router<AppState> {
     Router::new()
         .route("/scans", get(list).post(create))
         .route("/scans/{id}", get(fetch))
+        .route("/scans/{id}/pacs/resend", post(pacs_resend))
         .route("/scans/{id}/start", post(start))
         .route("/scans/{id}/abort", post(abort))
         .route("/scans/{id}/transitions", get(transitions))
@@ -206,6 +207,16 @@ pub struct Scan {
     /// Figures reported by the control thread when the scan ended.
     #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
+}
+
+/// One scan with where its results stand with the PACS.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ScanDetail {
+    #[serde(flatten)]
+    pub scan: Scan,
+    /// The PACS send of the scan's results: `disabled` when no PACS is configured, `null` while
+    /// there is nothing to send (the results are not ready).
+    pub pacs: Option<crate::pacs::queue::PacsStatus>,
 }
 
 /// One state change.
@@ -436,17 +447,52 @@ pub async fn list(
     }))
 }
 
-/// One scan (its status).
+/// One scan (its status, and its results' PACS send).
 #[utoipa::path(get, path = "/api/v1/scans/{id}", tag = "scans", operation_id = "fetch_scan", params(("id" = i64, Path)),
-    responses((status = 200, body = Scan), (status = 401, body = crate::error::ErrorBody),
+    responses((status = 200, body = ScanDetail), (status = 401, body = crate::error::ErrorBody),
         (status = 404, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
 pub async fn fetch(
     State(state): State<AppState>,
     _: Caller,
     Path(id): Path<i64>,
-) -> ApiResult<Json<Scan>> {
-    Ok(Json(load(&state.db, id).await?))
+) -> ApiResult<Json<ScanDetail>> {
+    let scan = load(&state.db, id).await?;
+    let pacs = state.pacs.status(&state.db, id).await?;
+    Ok(Json(ScanDetail { scan, pacs }))
+}
+
+/// Sends the scan's results to the PACS again (queued from attempt 0): after a `failed` send, or
+/// to store them again. 409 when no PACS is configured or the results are not ready.
+#[utoipa::path(post, path = "/api/v1/scans/{id}/pacs/resend", tag = "scans", params(("id" = i64, Path)),
+    responses((status = 202, body = crate::pacs::queue::PacsStatus),
+        (status = 401, body = crate::error::ErrorBody), (status = 403, body = crate::error::ErrorBody),
+        (status = 404, body = crate::error::ErrorBody), (status = 409, body = crate::error::ErrorBody)))]
+pub async fn pacs_resend(
+    State(state): State<AppState>,
+    op: Operator,
+    Path(id): Path<i64>,
+) -> ApiResult<(StatusCode, Json<crate::pacs::queue::PacsStatus>)> {
+    use crate::pacs::queue::ResendError;
+    load(&state.db, id).await?;
+    let status = state
+        .pacs
+        .resend(&state.db, id)
+        .await
+        .map_err(|e| match e {
+            ResendError::Db(e) => ApiError::from(e),
+            other => ApiError::Conflict(other.to_string()),
+        })?;
+    audit::record(
+        &state.db,
+        &op.actor(),
+        "pacs_resend",
+        "scan",
+        Some(id),
+        None,
+    )
+    .await?;
+    Ok((StatusCode::ACCEPTED, Json(status)))
 }
 
 /// The scan's state transitions, oldest first.

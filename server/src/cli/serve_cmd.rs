@@ -84,10 +84,12 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("{}: [learning]", config_path.display()))?,
     );
-    state.results = spinesweep_server::results::Results::start(&cfg, &config_text, pool)
-        .await
-        .map_err(anyhow::Error::msg)
-        .context("starting the reconstruction")?;
+    state.pacs = start_pacs(&cfg, &config_path, &config_text, &pool)?;
+    state.results =
+        spinesweep_server::results::Results::start(&cfg, &config_text, pool, state.pacs.clone())
+            .await
+            .map_err(anyhow::Error::msg)
+            .context("starting the reconstruction")?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind)
         .await
         .with_context(|| format!("binding {}", cfg.bind))?;
@@ -114,6 +116,28 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         .context("serving")?;
     pump.abort();
     Ok(())
+}
+
+/// The PACS queue of the `[pacs]` table and its thread (a disabled queue without the table).
+fn start_pacs(
+    cfg: &ServerConfig,
+    config_path: &std::path::Path,
+    config_text: &str,
+    pool: &sqlx::SqlitePool,
+) -> anyhow::Result<spinesweep_server::pacs::queue::PacsQueue> {
+    use spinesweep_server::pacs::{config::PacsConfig, queue::PacsQueue, worker};
+    let base = config_path.parent().unwrap_or(std::path::Path::new("."));
+    let Some(pacs) = PacsConfig::from_config_file_str(config_text, base)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{}", config_path.display()))?
+    else {
+        return Ok(PacsQueue::disabled());
+    };
+    let (queue, wake) = PacsQueue::new(pacs);
+    worker::spawn(&queue, wake, pool.clone(), cfg.data_dir.clone())
+        .map_err(anyhow::Error::msg)
+        .context("starting the PACS sending")?;
+    Ok(queue)
 }
 
 /// The `[learning]` table (`min_demos`, `[learning.em]`, `[learning.dtw]`, `[learning.schedule]`,
