@@ -15,6 +15,7 @@ pub mod logging;
 pub mod metrics;
 pub mod openapi;
 pub mod pacs;
+pub mod pump;
 pub mod recording;
 pub mod results;
 pub mod robot;

@@ -31,7 +31,7 @@ pub async fn for_scan(
     scan_id: i64,
     uids: &SendUids,
 ) -> Result<Vec<StoreItem>, String> {
-    let coronal = crate::dicom::coronal_for_scan(db, data_dir, scan_id)
+    let coronal = crate::api::results::coronal_for_scan(db, data_dir, scan_id)
         .await
         .map_err(|e| format!("the coronal image: {e}"))?;
     let file = coronal
