@@ -15,11 +15,14 @@ pub mod logging;
 pub mod metrics;
 pub mod openapi;
 pub mod pacs;
+pub mod progression;
 pub mod pump;
 pub mod recording;
+pub mod report;
 pub mod results;
 pub mod robot;
 pub mod scene;
+pub mod security;
 pub mod tls;
 
 use axum::routing::get;
@@ -51,11 +54,14 @@ pub struct AppState {
     pub scene: Option<Arc<scene::Scene>>,
     /// The PACS send queue (disabled unless `serve` finds a `[pacs]` table).
     pub pacs: pacs::queue::PacsQueue,
+    /// The Content-Security-Policy of every response ([`security::content_security_policy`]).
+    pub csp: Arc<str>,
 }
 
 impl AppState {
     pub fn new(db: SqlitePool, cfg: ServerConfig, robot: Arc<dyn Robot>) -> Self {
         AppState {
+            csp: security::content_security_policy(&cfg.web_dir).into(),
             metrics: Arc::new(metrics::Metrics::new(cfg.control_period_s())),
             db,
             cfg: Arc::new(cfg),
@@ -110,17 +116,38 @@ impl AppState {
 }
 
 /// The whole HTTP surface: `/healthz`, `/metrics`, `/api/openapi.json`, `/api/v1/...` and the
-/// console's static files at `/`; every request timed by route ([`metrics::track_http`]) and
-/// logged with its request id ([`logging::layer`]).
+/// console's own static files at `/` ([`security::is_console_asset`]); every request timed by
+/// route ([`metrics::track_http`]), checked and given the security headers ([`security::layer`])
+/// and logged with its request id ([`logging::layer`]).
 pub fn app(state: AppState) -> Router {
     let web = tower_http::services::ServeDir::new(&state.cfg.web_dir)
         .append_index_html_on_directories(true);
+    let console = tower::service_fn(move |req: axum::extract::Request| {
+        let web = web.clone();
+        async move {
+            use axum::response::IntoResponse;
+            use tower::ServiceExt;
+            if !security::is_console_asset(req.uri().path()) {
+                return Ok::<_, std::convert::Infallible>(
+                    (axum::http::StatusCode::NOT_FOUND, "not found").into_response(),
+                );
+            }
+            Ok(web.oneshot(req).await.map_or_else(
+                |e| (axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+                |r| r.into_response(),
+            ))
+        }
+    });
     let routes = Router::new()
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics::metrics))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .nest("/api/v1", api::router())
-        .fallback_service(web)
+        .fallback_service(console)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            security::layer,
+        ))
         .layer(axum::middleware::from_fn_with_state(
             state.metrics.clone(),
             metrics::track_http,

@@ -1,5 +1,7 @@
 //! The OpenAPI 3.1 description, generated from the handlers' annotations.
-use crate::api::{admin, demonstrations, patients, profiles, results, scans, scene, session};
+use crate::api::{
+    admin, clinic, demonstrations, patients, profiles, reports, results, scans, scene, session,
+};
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
@@ -7,17 +9,18 @@ use utoipa::{Modify, OpenApi};
 #[openapi(
     info(title = "spinesweep", description = "Robotic ultrasound scanning of the spine: patients, force setpoints, scans and their plans, the robot and the back it faces, live streams, demonstrations and impedance profiles."),
     paths(
-        crate::healthz,
+        crate::healthz, clinic::clinic,
         session::setup_status, session::setup, session::login, session::logout, session::me,
         admin::create_user, admin::list_users, admin::create_key, admin::list_keys, admin::revoke_key,
         admin::list_audit,
         patients::create, patients::list, patients::fetch, patients::update, patients::force_preview,
+        patients::progression,
         patients::policy,
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
         scans::telemetry_csv, scans::frames, scans::frame_png, scans::pacs_resend, scene::plan,
         scene::description, scene::scene,
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
-        results::coronal_dcm,
+        results::coronal_dcm, reports::report_html, reports::signoff, reports::sign,
         demonstrations::record, demonstrations::stop, demonstrations::list, demonstrations::fetch,
         demonstrations::samples_csv,
         profiles::learn, profiles::list, profiles::fetch,

@@ -74,7 +74,10 @@ pub fn start(config: &Path) -> Server {
         if let Some(t) = line.split("setup?token=").nth(1) {
             setup_token = Some(t.trim().to_string());
         }
-        if let Some(a) = line.strip_prefix("spinesweep: listening on http://") {
+        let listening = line.strip_prefix("spinesweep: listening on ");
+        if let Some(a) =
+            listening.and_then(|l| l.strip_prefix("http://").or(l.strip_prefix("https://")))
+        {
             return Server {
                 child,
                 addr: a.trim().to_string(),

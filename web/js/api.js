@@ -61,6 +61,8 @@ export const api = {
   updatePatient: (id, p) => request('PUT', `/patients/${id}`, p),
   forcePreview: (id, overrideN) => request('GET', `/patients/${id}/force-preview` + q({ override_n: overrideN })),
   forcePolicy: () => request('GET', '/force-policy'),
+  progression: (id) => request('GET', `/patients/${id}/progression`),
+  clinic: () => request('GET', '/clinic'),
 
   scans: (params) => request('GET', '/scans' + q(params)),
   scan: (id) => request('GET', `/scans/${id}`),
@@ -72,6 +74,9 @@ export const api = {
   robotScene: () => request('GET', '/robot/scene'),
   frames: (id, params) => request('GET', `/scans/${id}/frames` + q(params)),
   results: (id) => request('GET', `/scans/${id}/results`),
+  pacsResend: (id) => request('POST', `/scans/${id}/pacs/resend`),
+  signoff: (id) => request('GET', `/scans/${id}/report/signoff`),
+  signReport: (id, statement) => request('POST', `/scans/${id}/report/signoff`, statement ? { statement } : {}),
   audit: (params) => request('GET', '/audit' + q(params)),
 
   demonstrations: (params) => request('GET', '/demonstrations' + q(params)),
@@ -88,6 +93,7 @@ export const urls = {
   telemetryCsv: (id) => `/api/v1/scans/${id}/telemetry.csv`,
   resultFile: (id, name) => `/api/v1/scans/${id}/${name}`,
   recordingMcap: (id) => `/api/v1/scans/${id}/recording.mcap`,
+  reportHtml: (id) => `/api/v1/scans/${id}/report.html`,
   framePng: (id, index) => `/api/v1/scans/${id}/frames/${index}`,
   demonstrationCsv: (id) => `/api/v1/demonstrations/${id}/samples.csv`,
   scanLive: (id) => wsUrl(`/api/v1/scans/${id}/live`),

@@ -12,6 +12,7 @@ const routes = [
   [/^\/scans$/, () => import('./pages/scans.js'), { nav: 'scans' }],
   [/^\/scans\/(\d+)$/, () => import('./pages/scan.js'), { nav: 'scans', params: (m) => ({ id: Number(m[1]) }) }],
   [/^\/scans\/(\d+)\/results$/, () => import('./pages/results.js'), { nav: 'scans', params: (m) => ({ id: Number(m[1]) }) }],
+  [/^\/scans\/(\d+)\/report$/, () => import('./pages/report.js'), { nav: 'scans', params: (m) => ({ id: Number(m[1]) }) }],
   [/^\/demonstrations$/, () => import('./pages/demonstrations.js'), { nav: 'demonstrations' }],
   [/^\/profiles$/, () => import('./pages/profiles.js'), { nav: 'profiles', params: () => ({ id: null }) }],
   [/^\/profiles\/(\d+)$/, () => import('./pages/profiles.js'), { nav: 'profiles', params: (m) => ({ id: Number(m[1]) }) }],

@@ -19,6 +19,8 @@ export function el(spec, attrs, ...children) {
     if (k.startsWith('on') && typeof v === 'function') node.addEventListener(k.slice(2), v);
     else if (k === 'text') node.textContent = v;
     else if (k === 'dataset') Object.assign(node.dataset, v);
+    // Through the CSSOM: the Content-Security-Policy refuses style attributes (style-src 'self').
+    else if (k === 'style') node.style.cssText = v;
     else if (v === true) node.setAttribute(k, '');
     else node.setAttribute(k, v);
   }

@@ -1,10 +1,12 @@
 //! REST under `/api/v1`: one module per resource, each with its own router.
 pub mod admin;
+pub mod clinic;
 pub mod demonstrations;
 pub mod live;
 pub mod patients;
 pub mod profiles;
 pub mod recordings;
+pub mod reports;
 pub mod results;
 pub mod scans;
 pub mod scene;
@@ -20,11 +22,13 @@ pub fn router() -> Router<AppState> {
     Router::new()
         .merge(session::router())
         .merge(admin::router())
+        .merge(clinic::router())
         .merge(patients::router())
         .merge(scans::router())
         .merge(scene::router())
         .merge(results::router())
         .merge(recordings::router())
+        .merge(reports::router())
         .merge(demonstrations::router())
         .merge(profiles::router())
         .merge(live::router())

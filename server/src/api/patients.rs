@@ -17,6 +17,7 @@ pub fn router() -> Router<AppState> {
         .route("/patients", get(list).post(create))
         .route("/patients/{id}", get(fetch).put(update))
         .route("/patients/{id}/force-preview", get(force_preview))
+        .route("/patients/{id}/progression", get(progression))
         .route("/force-policy", get(policy))
 }
 
@@ -370,4 +371,51 @@ pub async fn policy(State(state): State<AppState>, _: Operator) -> Json<PolicyVi
         min_n: p.min_n,
         max_n: p.max_n,
     })
+}
+
+/// The patient's curves across visits: each curve of the completed scans with results, matched by
+/// region and side, its angle over the visits and whether it progressed (an increase of at least
+/// 5°). See [`crate::progression`].
+#[utoipa::path(get, path = "/api/v1/patients/{id}/progression", tag = "patients", params(("id" = i64, Path)),
+    responses((status = 200, body = crate::progression::Progression),
+        (status = 401, body = crate::error::ErrorBody), (status = 403, body = crate::error::ErrorBody),
+        (status = 404, body = crate::error::ErrorBody)))]
+pub async fn progression(
+    State(state): State<AppState>,
+    op: Operator,
+    Path(id): Path<i64>,
+) -> ApiResult<Json<crate::progression::Progression>> {
+    use crate::progression::{follow, MeasuredCurve, Visit};
+    load(&state.db, id).await?;
+    let rows: Vec<(i64, String, Option<String>)> = sqlx::query_as(
+        "SELECT s.id, COALESCE(s.started_at, s.created_at), r.curves
+         FROM scans s JOIN scan_results r ON r.scan_id = s.id
+         WHERE s.patient_id = ? AND s.state = 'completed' AND r.status = 'ready'",
+    )
+    .bind(id)
+    .fetch_all(&state.db)
+    .await?;
+    let visits = rows
+        .into_iter()
+        .map(|(scan_id, date, curves)| {
+            let curves: Vec<MeasuredCurve> =
+                serde_json::from_str(curves.as_deref().unwrap_or("[]"))
+                    .map_err(|e| ApiError::internal(format!("scan {scan_id}'s curves: {e}")))?;
+            Ok(Visit {
+                scan_id,
+                date,
+                curves,
+            })
+        })
+        .collect::<ApiResult<Vec<_>>>()?;
+    audit::record(
+        &state.db,
+        &op.actor(),
+        "read",
+        "patient",
+        Some(id),
+        Some(serde_json::json!({"what": "progression"})),
+    )
+    .await?;
+    Ok(Json(follow(visits)))
 }

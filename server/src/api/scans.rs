@@ -145,6 +145,8 @@ pub struct NewScan {
     /// An operator's override of the policy's setpoint, N (inside the clamp); needs
     /// `override_reason`.
     pub force_n: Option<f64>,
+    /// Why the setpoint differs from the policy's (at most 500 characters).
+    #[schema(max_length = 500)]
     pub override_reason: Option<String>,
     /// Speed up the spine, mm/s (default 3, at most 10).
     pub speed_mm_s: Option<f64>,
@@ -158,6 +160,8 @@ pub struct NewScan {
 
 #[derive(Debug, Default, Deserialize, ToSchema)]
 pub struct AbortRequest {
+    /// At most 500 characters.
+    #[schema(max_length = 500)]
     pub reason: Option<String>,
 }
 
@@ -241,18 +245,50 @@ pub struct ScanFilter {
     pub per_page: Option<i64>,
 }
 
+/// The longest abort or override reason, characters.
+pub const REASON_MAX_CHARS: usize = 500;
+
 /// One stored frame.
-#[derive(Debug, Serialize, sqlx::FromRow, ToSchema)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct FrameInfo {
-    #[sqlx(rename = "idx")]
     pub index: i64,
     pub t: f64,
-    /// JSON `[x, y, z]`, m.
-    pub position: String,
-    /// JSON `[w, x, y, z]`.
-    pub quaternion: String,
+    /// The probe's position `[x, y, z]` in the base frame, m.
+    #[schema(min_items = 3, max_items = 3)]
+    pub position: Vec<f64>,
+    /// The probe's orientation `[w, x, y, z]` (unit quaternion).
+    #[schema(min_items = 4, max_items = 4)]
+    pub quaternion: Vec<f64>,
     pub offset_m: Option<f64>,
     pub confident: bool,
+}
+
+#[derive(Debug, sqlx::FromRow)]
+struct FrameRow {
+    idx: i64,
+    t: f64,
+    position: String,
+    quaternion: String,
+    offset_m: Option<f64>,
+    confident: bool,
+}
+
+impl TryFrom<FrameRow> for FrameInfo {
+    type Error = ApiError;
+    fn try_from(r: FrameRow) -> ApiResult<FrameInfo> {
+        let parse = |text: &str, what: &str| {
+            serde_json::from_str::<Vec<f64>>(text)
+                .map_err(|e| ApiError::internal(format!("frame {} {what}: {e}", r.idx)))
+        };
+        Ok(FrameInfo {
+            index: r.idx,
+            t: r.t,
+            position: parse(&r.position, "position")?,
+            quaternion: parse(&r.quaternion, "quaternion")?,
+            offset_m: r.offset_m,
+            confident: r.confident,
+        })
+    }
 }
 
 const COLUMNS: &str = "id, patient_id, state, force_setpoint_n, force_policy_n, force_override,
@@ -356,6 +392,11 @@ pub async fn create(
         !overridden || reason.is_some(),
         "override_reason",
         "required when force_n differs from the policy's setpoint",
+    );
+    f.check(
+        reason.is_none_or(|r| r.chars().count() <= REASON_MAX_CHARS),
+        "override_reason",
+        &format!("at most {REASON_MAX_CHARS} characters"),
     );
     f.finish()?;
     let setpoint = req.force_n.unwrap_or(policy_n);
@@ -640,6 +681,12 @@ pub async fn abort(
         .filter(|s| !s.is_empty())
         .unwrap_or("aborted by the operator")
         .to_string();
+    if reason.chars().count() > REASON_MAX_CHARS {
+        return Err(ApiError::field(
+            "reason",
+            format!("at most {REASON_MAX_CHARS} characters"),
+        ));
+    }
     let actor = op.actor();
     let _guard = state.scan_control.lock().await;
     let scan = load(&state.db, id).await?;
@@ -739,7 +786,7 @@ pub async fn frames(
         .bind(id)
         .fetch_one(&state.db)
         .await?;
-    let items = sqlx::query_as(
+    let rows: Vec<FrameRow> = sqlx::query_as(
         "SELECT idx, t, position, quaternion, offset_m, confident FROM frames
          WHERE scan_id = ? ORDER BY idx LIMIT ? OFFSET ?",
     )
@@ -748,6 +795,10 @@ pub async fn frames(
     .bind(offset)
     .fetch_all(&state.db)
     .await?;
+    let items = rows
+        .into_iter()
+        .map(FrameInfo::try_from)
+        .collect::<ApiResult<_>>()?;
     Ok(Json(Page {
         items,
         total,

@@ -27,13 +27,21 @@ pub fn run(a: ServeArgs) -> Result<(), CliError> {
             .map_err(|e| CliError::Usage(format!("--bind: {e}")))?;
     }
     let format = LogFormat::resolve(&cfg.log_format).map_err(CliError::Usage)?;
+    // The certificate and key are read before anything starts: a wrong path is a usage error.
+    let tls = match &cfg.tls {
+        Some(files) => Some(std::sync::Arc::new(
+            spinesweep_server::tls::server_config(files)
+                .map_err(|e| CliError::Usage(format!("--config [server.tls]: {e}")))?,
+        )),
+        None => None,
+    };
     spinesweep_server::logging::init(format);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    rt.block_on(serve(cfg, path, format))
+    rt.block_on(serve(cfg, path, format, tls))
         .map_err(CliError::Failed)
 }
 
@@ -46,7 +54,12 @@ fn say(format: LogFormat, msg: &str) {
     }
 }
 
-async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> anyhow::Result<()> {
+async fn serve(
+    cfg: ServerConfig,
+    config_path: PathBuf,
+    format: LogFormat,
+    tls: Option<std::sync::Arc<rustls::ServerConfig>>,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(&cfg.data_dir)
         .with_context(|| format!("creating {}", cfg.data_dir.display()))?;
     // The data directory holds patient records: never let it be committed by accident.
@@ -94,6 +107,7 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         .await
         .with_context(|| format!("binding {}", cfg.bind))?;
     let addr = listener.local_addr()?;
+    let scheme = if tls.is_some() { "https" } else { "http" };
     if let Some(token) = state
         .issue_setup_token()
         .await
@@ -102,18 +116,34 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         say(
             format,
             &format!(
-                "no account exists; create the admin account at http://{addr}/setup?token={token}"
+                "no account exists; create the admin account at {scheme}://{addr}/setup?token={token}"
             ),
         );
         say(format, &format!("(or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)"));
     }
     let pump = pump::spawn_pump(state.clone());
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
-    say(format, &format!("listening on http://{addr}"));
-    axum::serve(listener, app(state))
-        .with_graceful_shutdown(shutdown_signal())
-        .await
-        .context("serving")?;
+    say(format, &format!("listening on {scheme}://{addr}"));
+    match tls {
+        None => axum::serve(listener, app(state))
+            .with_graceful_shutdown(shutdown_signal())
+            .await
+            .context("serving")?,
+        Some(tls) => {
+            let handle = axum_server::Handle::new();
+            let on_signal = handle.clone();
+            tokio::spawn(async move {
+                shutdown_signal().await;
+                on_signal.graceful_shutdown(Some(std::time::Duration::from_secs(5)));
+            });
+            let config = axum_server::tls_rustls::RustlsConfig::from_config(tls);
+            axum_server::from_tcp_rustls(listener.into_std()?, config)?
+                .handle(handle)
+                .serve(app(state).into_make_service())
+                .await
+                .context("serving over TLS")?
+        }
+    }
     pump.abort();
     Ok(())
 }

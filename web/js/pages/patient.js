@@ -1,6 +1,7 @@
 // One patient: create or edit the record, the BMI and the force setpoint the server's policy
 // proposes, the patient's scans, and a new scan.
 import { api } from '../api.js';
+import { panel } from '../figure.js';
 import { el, errorBanner, field, fmt, setTitle, showFieldErrors, stateBadge, toast } from '../ui.js';
 
 function policyForce(policy, bmi) {
@@ -93,7 +94,8 @@ export async function render(view, { id }, ctx) {
     forceNote);
 
   view.append(el('h1', isNew ? 'New patient' : `Patient ${patient.pseudonym}`),
-    el('div.grid2', form, el('div.stack', bmiPanel, isNew ? null : newScanPanel(), isNew ? null : scansPanel())));
+    el('div.grid2', form, el('div.stack', bmiPanel, isNew ? null : newScanPanel(), isNew ? null : scansPanel())),
+    isNew ? null : progressionPanel());
 
   async function refreshPreview() {
     if (isNew) return;
@@ -118,8 +120,9 @@ export async function render(view, { id }, ctx) {
     const reasonField = field('Why the override', reason, 'Recorded with the scan.');
     reasonField.hidden = true;
     const speed = el('input', { name: 'speed_mm_s', type: 'number', step: '0.5', min: '0.5', max: '10', value: '3' });
-    const start = el('input', { name: 'start_mm', type: 'number', step: '5', min: '0', max: '400', value: '0' });
-    const length = el('input', { name: 'length_mm', type: 'number', step: '5', min: '1', max: '400', placeholder: 'to T1' });
+    // Any whole millimetre in range (a step of 5 from min 1 made 120 invalid: "nearest 116 and 121").
+    const start = el('input', { name: 'start_mm', type: 'number', step: '1', min: '0', max: '400', value: '0' });
+    const length = el('input', { name: 'length_mm', type: 'number', step: '1', min: '1', max: '400', placeholder: 'to T1' });
     const profile = el('select', { name: 'profile_id' }, el('option', { value: '' }, 'none (the configured gains)'));
     api.profiles({ per_page: 200 }).then((res) => {
       for (const p of res.items) profile.append(el('option', { value: String(p.id) }, `${p.name} (#${p.id})`));
@@ -188,6 +191,35 @@ export async function render(view, { id }, ctx) {
       }
     });
     return f;
+  }
+
+  /** Follow-up: each curve's angle against the visit's date, progressions (an increase of at
+   * least 5°) flagged. */
+  function progressionPanel() {
+    const box = el('section.panel#progression', { 'aria-labelledby': 'pp-h' }, el('h2#pp-h', 'Follow-up'), el('p.muted', 'Loading…'));
+    const COLORS = ['#1f66c1', '#e07b00', '#2a8f4a', '#8e44ad'];
+    api.progression(id).then((p) => {
+      box.replaceChildren(el('h2#pp-h', 'Follow-up'));
+      if (!p.curves.length) { box.append(el('p.not-available', 'No curve measured yet: completed scans with results appear here.')); return; }
+      const t0 = Math.min(...p.curves.flatMap((c) => c.points.map((q) => Date.parse(q.date))));
+      const days = (d) => (Date.parse(d) - t0) / 86400e3;
+      const layers = p.curves.map((c, i) => ({ kind: 'line', x: c.points.map((q) => days(q.date)), y: c.points.map((q) => q.angle_deg),
+        color: COLORS[i % COLORS.length], width: c.progressed ? 3 : 2 }));
+      const legend = p.curves.map((c, i) => ({ label: `${c.kind} ${c.side}${c.progressed ? ' (progressed)' : ''}`, color: COLORS[i % COLORS.length] }));
+      box.append(panel({ label: 'Curve angles against the visit date', xLabel: 'days since the first visit', yLabel: 'angle (°)', layers, legend, height: 240 }));
+      box.append(el('table.progression',
+        el('thead', el('tr', ['Curve', 'Visits', 'First → last', 'Change', ''].map((h) => el('th', { scope: 'col' }, h)))),
+        el('tbody', p.curves.map((c) => {
+          const first = c.points[0], last = c.points[c.points.length - 1];
+          return el('tr', { dataset: { progressed: String(c.progressed) } },
+            el('td', `${c.kind}, ${c.side} (apex ${last.apex})`),
+            el('td', String(c.points.length)),
+            el('td', `${fmt.n(first.angle_deg, 1)}° → ${fmt.n(last.angle_deg, 1)}°`),
+            el('td', `${c.change_deg >= 0 ? '+' : ''}${fmt.n(c.change_deg, 1)}°`),
+            el('td', c.progressed ? el('strong.flag', 'Progressed (≥ 5°)') : ''));
+        }))));
+    }).catch((err) => box.replaceChildren(el('h2', 'Follow-up'), errorBanner('The follow-up could not be read', err)));
+    return box;
   }
 
   function scansPanel() {

@@ -12,6 +12,7 @@ export async function render(view, { id }, ctx) {
     el('h1', `Results of scan #${id} `, stateBadge(scan.state)),
     el('div.row',
       patient ? el('a', { href: `#/patients/${patient.id}` }, `Patient ${patient.pseudonym}`) : null,
+      scan.state === 'completed' ? el('a.button', { href: `#/scans/${id}/report` }, 'Report') : null,
       el('a.button', { href: `#/scans/${id}` }, scan.state === 'created' || scan.state === 'running' ? 'Live view' : 'Scan page'))));
 
   const transitions = await api.transitions(id).catch(() => []);
@@ -72,13 +73,15 @@ export async function render(view, { id }, ctx) {
   const audit = el('div');
   log.append(el('h3', 'Audit trail'), audit);
 
-  view.append(el('div.grid2', el('div.stack', summary, recon, figs, downloads), el('div.stack', coronal, log)));
+  const pacs = el('section.panel#pacs', el('h2', 'PACS'), el('p.muted', 'Loading…'));
+  showPacs(id, pacs, scan.pacs);
+  view.append(el('div.grid2', el('div.stack', summary, recon, pacs, figs, downloads), el('div.stack', coronal, log)));
   loadResults(id, recon, resultFiles, ['created', 'running'].includes(scan.state));
 
   api.audit({ target_kind: 'scan', target_id: id, per_page: 100 }).then((res) => {
     const items = res.items || [];
     if (!items.length) { audit.append(el('p.muted', 'No entry.')); return; }
-    audit.append(el('table', el('thead', el('tr', ['When', 'Who', 'Action', 'Details'].map((h) => el('th', { scope: 'col' }, h)))),
+    audit.append(el('table.audit', el('thead', el('tr', ['When', 'Who', 'Action', 'Details'].map((h) => el('th', { scope: 'col' }, h)))),
       el('tbody', items.map((a) => el('tr', el('td', fmt.when(a.at)), el('td', `${a.actor_kind}:${a.actor_name}`), el('td', a.action),
         el('td.small.mono', a.detail || ''))))));
   }).catch((err) => {
@@ -108,7 +111,7 @@ async function loadCoronal(id, box) {
   box.append(el('p.small.muted', 'From the frame records: the probe path (grey) and the detected spinous processes (gold: confident, hollow: not), ' +
     'each placed across the back from the probe position and the detection\u2019s lateral offset.'));
   const pts = frames.map((f) => {
-    const p = JSON.parse(f.position), q = JSON.parse(f.quaternion);
+    const p = f.position, q = f.quaternion;
     // Probe x axis (across the back) in the base frame, from the quaternion [w, x, y, z].
     const [w, x, y, z] = q;
     const ax = [1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)];
@@ -199,6 +202,45 @@ async function loadResults(id, box, files, scanRunning) {
       el('li', el('a', { href: urls.resultFile(id, 'volume.mha'), download: `scan-${id}-volume.mha` }, 'Volume (MetaImage, opens in 3D Slicer)')));
   };
   show();
+}
+
+const PACS_TEXT = {
+  disabled: 'No PACS is configured: results stay on this server.',
+  queued: 'Queued for the PACS.',
+  sent: 'Stored in the PACS: the coronal image, the annotated image and the structured report.',
+  failed: 'Not stored in the PACS.',
+};
+
+/** Where the results stand with the PACS, looked at again while queued; a resend when it failed
+ * or was sent (operators). */
+function showPacs(id, box, status) {
+  const draw = (st) => {
+    box.replaceChildren(el('h2', 'PACS'));
+    if (!st) {
+      box.append(el('p.not-available', 'Nothing to send yet: the results go to the PACS when they are ready.'));
+      return;
+    }
+    box.append(el('p', el('span.badge', { dataset: { pacs: st.state } }, st.state), ' ', PACS_TEXT[st.state] || ''),
+      st.attempts ? el('p.small.muted', `${st.attempts} attempt${st.attempts === 1 ? '' : 's'}.`) : null,
+      st.last_error ? el('p.small', el('strong', 'Last error: '), el('span.mono', st.last_error)) : null);
+    if (st.state === 'failed' || st.state === 'sent') {
+      const btn = el('button', { type: 'button', id: 'pacs-resend' }, 'Send to the PACS again');
+      btn.addEventListener('click', async () => {
+        btn.disabled = true;
+        try { draw(await api.pacsResend(id)); poll(); } catch (err) { box.append(errorBanner('The resend was refused', err)); btn.disabled = false; }
+      });
+      box.append(btn);
+    }
+  };
+  let tries = 0;
+  const poll = () => setTimeout(async () => {
+    if (!box.isConnected || tries++ > 60) return;
+    const s = await api.scan(id).catch(() => null);
+    if (s) draw(s.pacs);
+    if (!s || !s.pacs || s.pacs.state === 'queued') poll();
+  }, 2000);
+  draw(status);
+  if (!status || status.state === 'queued') poll();
 }
 
 function flatten(o, prefix = '') {

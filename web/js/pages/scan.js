@@ -14,7 +14,15 @@ export async function render(view, { id }, ctx) {
   setTitle(`Scan #${id}`);
   view.classList.add('scan-page');
   let scan = await api.scan(id);
-  const patient = await api.patient(scan.patient_id).catch(() => null);
+  const [patient, clinic] = await Promise.all([
+    api.patient(scan.patient_id).catch(() => null),
+    api.clinic().catch(() => null),
+  ]);
+  // How the patient is placed comes from the configuration ([server] patient_position): the
+  // shipped backs stand vertical before the robot.
+  const position = clinic && clinic.patient_position === 'prone'
+    ? 'Patient lying prone, back bare, still'
+    : 'Patient standing facing away from the robot, back bare, still';
 
   // --- head -----------------------------------------------------------------------------------
   const badgeBox = el('span', stateBadge(scan.state));
@@ -30,7 +38,7 @@ export async function render(view, { id }, ctx) {
   // --- controls -------------------------------------------------------------------------------
   const checks = [
     ['gel', 'Gel applied along the spine'],
-    ['positioned', 'Patient positioned prone, back bare, still'],
+    ['positioned', position],
     ['setpoint', `Force setpoint confirmed: ${fmt.n(scan.force_setpoint_n)} N` +
       (scan.force_override ? ` (override of the policy's ${fmt.n(scan.force_policy_n)} N: ${scan.override_reason || ''})` : ' (BMI policy)')],
   ].map(([name, text]) => {

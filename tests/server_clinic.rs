@@ -1,0 +1,540 @@
+//! The server on a hospital LAN and the clinic's needs beyond one scan (issue 23), through
+//! `spinesweep serve` as a process:
+//! - security headers (CSP with `frame-ancestors 'none'`, `nosniff`), only the console's own
+//!   static files, cross-origin state-changing requests and WebSocket upgrades refused (403),
+//!   login bodies over 4 KiB refused (413), reasons over 500 characters refused (422);
+//! - the frame list's poses as JSON arrays; the PACS status `disabled` without a `[pacs]` table;
+//!   the configured patient position;
+//! - follow-up: the patient's curves across visits, matched by region and side, progression at
+//!   5° (the earlier visits are records written into the database beside the real scan);
+//! - the printable report, signed by the admin, printed to PDF by headless Chromium
+//!   (`--print-to-pdf`), its pages counted (`pdfinfo`) and its text read (`pdftotext`);
+//! - HTTPS with a certificate the test makes (openssl): HSTS and `Secure` cookies.
+//!
+//! Needs chromium, poppler-utils and openssl (scripts/test installs them); without them it fails.
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+#[path = "support/server.rs"]
+mod support;
+use support::*;
+
+fn header<'a>(headers: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    headers
+        .iter()
+        .find(|(k, _)| k == name)
+        .map(|(_, v)| v.as_str())
+}
+
+/// One request with extra headers and a raw body: `(status, headers, body)`.
+async fn raw(addr: &str, head: &str, body: &[u8]) -> (u16, Vec<(String, String)>, Vec<u8>) {
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let req = format!(
+        "{head}\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).await.expect("write");
+    s.write_all(body).await.expect("write");
+    // Up to the end of the headers; then the body to the end, unless the connection was upgraded
+    // (a WebSocket stays open).
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    let split = loop {
+        let n = s.read(&mut chunk).await.expect("read");
+        assert!(n > 0, "closed before the headers");
+        buf.extend_from_slice(&chunk[..n]);
+        if let Some(p) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
+            break p;
+        }
+    };
+    if !buf.starts_with(b"HTTP/1.1 101") {
+        s.read_to_end(&mut buf).await.expect("read");
+    }
+    let text = String::from_utf8_lossy(&buf[..split]).to_string();
+    let mut lines = text.lines();
+    let status = lines
+        .next()
+        .and_then(|l| l.split(' ').nth(1))
+        .and_then(|c| c.parse().ok())
+        .expect("status");
+    let headers = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
+        .collect();
+    (status, headers, buf[split + 4..].to_vec())
+}
+
+async fn wait_results(addr: &str, cookie: &str, id: i64) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(600);
+    loop {
+        let (s, r) = json_call(
+            addr,
+            "GET",
+            &format!("/api/v1/scans/{id}/results"),
+            Some(cookie),
+            None,
+        )
+        .await;
+        assert_eq!(s, 200, "{r}");
+        match r["status"].as_str() {
+            Some("ready") => return r,
+            Some("pending") => {}
+            _ => panic!("results failed: {r}"),
+        }
+        assert!(Instant::now() < deadline, "no results within 600 s");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+fn tool(name: &str) -> PathBuf {
+    let p = if name == "chromium" {
+        std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into())
+    } else {
+        format!("/usr/bin/{name}")
+    };
+    assert!(
+        Path::new(&p).exists(),
+        "no {p}: run scripts/test, which installs chromium and poppler-utils"
+    );
+    PathBuf::from(p)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lan_headers_origins_limits_follow_up_and_a_signed_report_printed_to_pdf() {
+    let dir = tempdir("clinic");
+    let config = write_config_with(&dir, "max", "right-thoracic-25.toml");
+    let server = start(&config);
+    let addr = server.addr.clone();
+    let cookie = setup_admin(&server).await;
+
+    // --- headers and static files ---
+    let (s, h, _) = http(&addr, "GET", "/", None, None).await;
+    assert_eq!(s, 200);
+    let csp = header(&h, "content-security-policy").expect("a CSP");
+    assert!(
+        csp.contains("frame-ancestors 'none'") && csp.contains("script-src 'self'"),
+        "{csp}"
+    );
+    assert!(!csp.contains("unsafe-inline"), "{csp}");
+    assert_eq!(header(&h, "x-content-type-options"), Some("nosniff"));
+    assert_eq!(header(&h, "x-frame-options"), Some("DENY"));
+    assert_eq!(
+        header(&h, "strict-transport-security"),
+        None,
+        "no HSTS over plain HTTP"
+    );
+    let (_, h, _) = http(&addr, "GET", "/api/v1/clinic", Some(&cookie), None).await;
+    assert_eq!(
+        header(&h, "x-content-type-options"),
+        Some("nosniff"),
+        "the API too"
+    );
+    for (path, want) in [
+        ("/js/app.js", 200),
+        ("/css/console.css", 200),
+        ("/vendor/three/three.module.js", 200),
+        ("/tests/e2e.mjs", 404),
+        ("/tools/vendor.mjs", 404),
+        ("/package.json", 404),
+        ("/README.md", 404),
+        ("/package-lock.json", 404),
+    ] {
+        let (s, _, _) = http(&addr, "GET", path, None, None).await;
+        assert_eq!(s, want, "{path}");
+    }
+    let (s, clinic) = json_call(&addr, "GET", "/api/v1/clinic", Some(&cookie), None).await;
+    assert_eq!(s, 200, "{clinic}");
+    assert_eq!(
+        clinic["patient_position"], "standing",
+        "the shipped backs stand: {clinic}"
+    );
+
+    // --- a scan, and the origin checks on it ---
+    let id = new_scan_of(&addr, &cookie, None).await;
+    let long = "x".repeat(501);
+    let (s, e) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/abort"),
+        Some(&cookie),
+        Some(json!({"reason": long})),
+    )
+    .await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"]["fields"]["reason"].is_string(), "{e}");
+    let (s, e) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/scans",
+        Some(&cookie),
+        Some(json!({
+        "patient_id": 1, "force_n": 12.0, "override_reason": long})),
+    )
+    .await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e["error"]["fields"]["override_reason"].is_string(), "{e}");
+    // A form posted from another site carries the session cookie; the browser says where it came from.
+    let form = format!("POST /api/v1/scans/{id}/abort HTTP/1.1\r\nCookie: {cookie}\r\nOrigin: http://evil.example\r\nContent-Type: application/x-www-form-urlencoded");
+    let (s, _, b) = raw(&addr, &form, b"reason=x").await;
+    assert_eq!(s, 403, "{}", String::from_utf8_lossy(&b));
+    let fetch_site = format!(
+        "POST /api/v1/scans/{id}/start HTTP/1.1\r\nCookie: {cookie}\r\nSec-Fetch-Site: cross-site"
+    );
+    let (s, _, _) = raw(&addr, &fetch_site, b"").await;
+    assert_eq!(s, 403);
+    let ws = format!("GET /api/v1/scans/{id}/live HTTP/1.1\r\nCookie: {cookie}\r\nOrigin: http://evil.example\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==");
+    let (s, _, _) = raw(&addr, &ws, b"").await;
+    assert_eq!(s, 403, "a WebSocket from another site");
+    let ws_own = ws.replace("http://evil.example", &format!("http://{addr}"));
+    let (s, _, _) = raw(&addr, &ws_own, b"").await;
+    assert_eq!(s, 101, "the console's own WebSocket");
+    let big = vec![b' '; 5000];
+    let (s, _, _) = raw(
+        &addr,
+        "POST /api/v1/session HTTP/1.1\r\nContent-Type: application/json",
+        &big,
+    )
+    .await;
+    assert_eq!(s, 413, "a login body over 4 KiB");
+    let (s, scan) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    assert_eq!(
+        scan["state"], "created",
+        "nothing cross-origin acted: {scan}"
+    );
+    assert_eq!(
+        scan["pacs"],
+        json!({"state": "disabled", "attempts": 0, "last_error": null}),
+        "{scan}"
+    );
+
+    // The same-origin start (the console's) works.
+    let start_req = format!(
+        "POST /api/v1/scans/{id}/start HTTP/1.1\r\nCookie: {cookie}\r\nOrigin: http://{addr}"
+    );
+    let (s, _, b) = raw(&addr, &start_req, b"").await;
+    assert_eq!(s, 200, "{}", String::from_utf8_lossy(&b));
+    let results = wait_results(&addr, &cookie, id).await;
+    let curve = results["curves"][0].clone();
+    assert_eq!(
+        (curve["kind"].as_str(), curve["side"].as_str()),
+        (Some("thoracic"), Some("right")),
+        "{results}"
+    );
+    let angle = curve["angle_deg"].as_f64().expect("angle");
+
+    // --- frames: poses as arrays ---
+    let (s, frames) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/frames?per_page=2"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{frames}");
+    let f = &frames["items"][0];
+    assert_eq!(f["position"].as_array().map(Vec::len), Some(3), "{f}");
+    assert_eq!(f["quaternion"].as_array().map(Vec::len), Some(4), "{f}");
+    let q: f64 = f["quaternion"]
+        .as_array()
+        .expect("q")
+        .iter()
+        .map(|v| v.as_f64().expect("n").powi(2))
+        .sum();
+    assert!((q - 1.0).abs() < 1e-6, "a unit quaternion: {f}");
+    let (_, doc) = json_call(&addr, "GET", "/api/openapi.json", None, None).await;
+    let schema = &doc["components"]["schemas"]["FrameInfo"]["properties"];
+    assert_eq!(schema["position"]["type"], "array", "{schema}");
+    assert_eq!(schema["quaternion"]["type"], "array", "{schema}");
+
+    // --- follow-up: two earlier visits written beside the real one ---
+    let db = sqlx::SqlitePool::connect(&format!(
+        "sqlite://{}",
+        dir.join("data/spinesweep.db").display()
+    ))
+    .await
+    .expect("the server's database");
+    let patient_id: i64 = sqlx::query_scalar("SELECT patient_id FROM scans WHERE id = ?")
+        .bind(id)
+        .fetch_one(&db)
+        .await
+        .expect("patient");
+    for (date, thoracic, lumbar) in [
+        ("2020-01-10T09:00:00Z", angle - 6.0, 18.0),
+        ("2020-07-10T09:00:00Z", angle - 2.0, 21.0),
+    ] {
+        let sid = sqlx::query(
+            "INSERT INTO scans (patient_id, state, force_setpoint_n, force_policy_n, bmi, speed_mm_s, start_mm, created_by, created_at, started_at)
+             VALUES (?, 'completed', 10, 10, 22.5, 3, 0, 'test', ?, ?)")
+            .bind(patient_id).bind(date).bind(date).execute(&db).await.expect("visit").last_insert_rowid();
+        let curves = json!([
+            {"kind": "thoracic", "apex": "T8", "angle_deg": thoracic, "side": "right"},
+            {"kind": "lumbar", "apex": "L2", "angle_deg": lumbar, "side": "left"}]);
+        sqlx::query("INSERT INTO scan_results (scan_id, status, curves) VALUES (?, 'ready', ?)")
+            .bind(sid)
+            .bind(curves.to_string())
+            .execute(&db)
+            .await
+            .expect("results");
+    }
+    db.close().await;
+    let (s, p) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/patients/{patient_id}/progression"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{p}");
+    let curves = p["curves"].as_array().expect("curves");
+    let find = |kind: &str, side: &str| {
+        curves
+            .iter()
+            .find(|c| c["kind"] == kind && c["side"] == side)
+            .cloned()
+            .expect(kind)
+    };
+    let th = find("thoracic", "right");
+    let points: Vec<f64> = th["points"]
+        .as_array()
+        .expect("points")
+        .iter()
+        .map(|q| q["angle_deg"].as_f64().expect("a"))
+        .collect();
+    assert_eq!(points.len(), 3, "{th}");
+    assert!(
+        (points[0] - (angle - 6.0)).abs() < 1e-9 && (points[2] - angle).abs() < 1e-9,
+        "oldest first: {th}"
+    );
+    assert_eq!(th["points"][2]["scan_id"], id);
+    assert!(
+        (th["change_deg"].as_f64().expect("change") - 6.0).abs() < 1e-9,
+        "{th}"
+    );
+    assert_eq!(th["progressed"], true, "6° ≥ 5°: {th}");
+    let lu = find("lumbar", "left");
+    assert_eq!(lu["points"].as_array().map(Vec::len), Some(2), "{lu}");
+    assert_eq!(lu["change_deg"], 3.0);
+    assert_eq!(lu["progressed"], false, "3° < 5°: {lu}");
+
+    // --- the report: signed, printed to PDF, read back ---
+    let (s, none) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/report/signoff"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!((s, none), (200, Value::Null));
+    let (s, signed) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/report/signoff"),
+        Some(&cookie),
+        Some(json!({"statement": "Reviewed with the images; follow up in six months."})),
+    )
+    .await;
+    assert_eq!(s, 201, "{signed}");
+    assert_eq!(signed["user_name"], "ada");
+    let (s, _) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/scans/{id}/report/signoff"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 409, "signed once");
+    let (s, h, html) = http(
+        &addr,
+        "GET",
+        &format!("/api/v1/scans/{id}/report.html"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    assert!(header(&h, "content-security-policy")
+        .expect("csp")
+        .starts_with("default-src 'none'"));
+    let html_path = dir.join("report.html");
+    std::fs::write(&html_path, &html).expect("html");
+    let pdf = dir.join("report.pdf");
+    let out = Command::new(tool("chromium"))
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-pdf-header-footer",
+            "--disable-dev-shm-usage",
+        ])
+        .arg(format!(
+            "--user-data-dir={}",
+            dir.join("chromium").display()
+        ))
+        .arg(format!("--print-to-pdf={}", pdf.display()))
+        .arg(format!("file://{}", html_path.display()))
+        .output()
+        .expect("chromium");
+    assert!(
+        pdf.exists(),
+        "no PDF: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info = Command::new(tool("pdfinfo"))
+        .arg(&pdf)
+        .output()
+        .expect("pdfinfo");
+    let info = String::from_utf8_lossy(&info.stdout).to_string();
+    let pages: u32 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("Pages:"))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("pages");
+    assert_eq!(
+        pages, 2,
+        "the summary and sign-off, then the image and the events: {info}"
+    );
+    let text = Command::new(tool("pdftotext"))
+        .args(["-layout"])
+        .arg(&pdf)
+        .arg("-")
+        .output()
+        .expect("pdftotext");
+    let text = String::from_utf8_lossy(&text.stdout).to_string();
+    for want in [
+        "Spine ultrasound scan report",
+        "Sim Phantom",
+        "E2E-1",
+        "1990-05-01",
+        &format!("{angle:.1}°"),
+        "Signed by ada",
+        "follow up in six months",
+        "BMI policy",
+        "Force error (sweep)",
+        "Events",
+    ] {
+        assert!(text.contains(want), "{want:?} not in the PDF:\n{text}");
+    }
+    let (s, audit) = json_call(
+        &addr,
+        "GET",
+        &format!("/api/v1/audit?target_kind=scan&target_id={id}&per_page=200"),
+        Some(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    let actions: Vec<&str> = audit["items"]
+        .as_array()
+        .expect("items")
+        .iter()
+        .filter_map(|a| a["action"].as_str())
+        .collect();
+    assert!(
+        actions.contains(&"sign"),
+        "the sign-off is audited: {actions:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn https_with_a_certificate_the_test_makes_sends_hsts_and_secure_cookies() {
+    let dir = tempdir("clinic-tls");
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    let ok = Command::new("openssl")
+        .args([
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "1",
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=IP:127.0.0.1,DNS:localhost",
+            "-keyout",
+        ])
+        .arg(&key)
+        .arg("-out")
+        .arg(&cert)
+        .output()
+        .expect("openssl");
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let config = write_config(&dir, "max");
+    let mut text = std::fs::read_to_string(&config).expect("config");
+    text.push_str(&format!(
+        "[server.tls]\ncert = \"{}\"\nkey = \"{}\"\n",
+        cert.display(),
+        key.display()
+    ));
+    std::fs::write(&config, text).expect("config");
+    let server = start(&config);
+    let token = server.setup_token.clone().expect("setup link");
+    let curl = |args: &[&str]| {
+        let out = Command::new("curl")
+            .args(["-sS", "-D", "-", "-o", "/dev/null", "--cacert"])
+            .arg(&cert)
+            .args(args)
+            .output()
+            .expect("curl");
+        assert!(
+            out.status.success(),
+            "curl {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_ascii_lowercase()
+    };
+    let url = format!("https://{}", server.addr);
+    let head = curl(&[&format!("{url}/healthz")]);
+    assert!(head.starts_with("http/"), "{head}");
+    assert!(
+        head.contains("strict-transport-security: max-age=31536000"),
+        "{head}"
+    );
+    let body =
+        json!({"token": token, "name": "ada", "password": "correct horse battery"}).to_string();
+    let head = curl(&[
+        "-X",
+        "POST",
+        "-H",
+        "Content-Type: application/json",
+        "-d",
+        &body,
+        &format!("{url}/api/v1/setup"),
+    ]);
+    let cookie = head
+        .lines()
+        .find(|l| l.starts_with("set-cookie:"))
+        .expect(&head)
+        .to_string();
+    assert!(cookie.contains("; secure"), "{cookie}");
+    assert!(cookie.contains("httponly"), "{cookie}");
+    // Plain HTTP on the TLS port is not served.
+    let plain = Command::new("curl")
+        .args(["-sS", "-m", "5", &format!("http://{}/healthz", server.addr)])
+        .output()
+        .expect("curl");
+    assert!(
+        !String::from_utf8_lossy(&plain.stdout).contains("\"ok\""),
+        "plain HTTP answered"
+    );
+}
