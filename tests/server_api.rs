@@ -797,6 +797,8 @@ async fn patients_create_validate_list_search_update(pool: SqlitePool) {
         rows,
         [
             ("olga".to_string(), "create".to_string()),
+            // GET /patients/{id}: reading a record is audited (issue 23).
+            ("olga".to_string(), "read".to_string()),
             ("olga".to_string(), "update".to_string())
         ]
     );
@@ -1208,8 +1210,18 @@ async fn openapi_unknown_routes_and_static_files(pool: SqlitePool) {
     assert_eq!(r.status, StatusCode::BAD_REQUEST, "{}", r.text);
     let r = call(&s, Method::GET, "/api/v1/nothing-here", Auth::None, None).await;
     assert_error(&r, StatusCode::NOT_FOUND, "not_found");
-    let r = call(&s, Method::GET, "/README.md", Auth::None, None).await;
-    assert_eq!(r.status, StatusCode::OK, "web/ served at /");
+    let r = call(&s, Method::GET, "/", Auth::None, None).await;
+    assert_eq!(r.status, StatusCode::OK, "the console served at /");
+    // Only the console's own assets (issue 23): not the README, tests or tools beside them.
+    for path in [
+        "/README.md",
+        "/tests/e2e.mjs",
+        "/tools/vendor.mjs",
+        "/package.json",
+    ] {
+        let r = call(&s, Method::GET, path, Auth::None, None).await;
+        assert_eq!(r.status, StatusCode::NOT_FOUND, "{path}");
+    }
 }
 
 /// Stores a recorded demonstration directly (the control thread's part is in server_scan.rs): the
@@ -1882,4 +1894,143 @@ async fn the_scene_follows_the_configured_phantom_and_is_503_without_one(pool: S
     )
     .await;
     assert_error(&r, StatusCode::SERVICE_UNAVAILABLE, "unavailable");
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn the_setup_link_expires_and_dies_once_an_admin_exists(pool: SqlitePool) {
+    // Expiry (24 h in service; shortened here).
+    let mut s = state(pool.clone());
+    s.setup_token_lifetime = std::time::Duration::from_millis(200);
+    let token = s.issue_setup_token().await.expect("ok").expect("token");
+    let r = call(&s, Method::GET, "/api/v1/setup", Auth::None, None).await;
+    assert_eq!(r.body["pending"], true, "{}", r.text);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let r = call(&s, Method::GET, "/api/v1/setup", Auth::None, None).await;
+    assert_eq!(r.body["pending"], false, "expired: {}", r.text);
+    let body = json!({"token": token, "name": "ada", "password": "correct horse battery"});
+    let r = call(&s, Method::POST, "/api/v1/setup", Auth::None, Some(body)).await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+
+    // An admin made by `spinesweep user add` (another process, the same database) kills it.
+    let s = state(pool.clone());
+    let token = s.issue_setup_token().await.expect("ok").expect("token");
+    spinesweep_server::auth::create_user(
+        &pool,
+        "root",
+        spinesweep_server::auth::Role::Admin,
+        "correct horse battery",
+    )
+    .await
+    .expect("user add");
+    let r = call(&s, Method::GET, "/api/v1/setup", Auth::None, None).await;
+    assert_eq!(r.body["pending"], false, "{}", r.text);
+    let body = json!({"token": token, "name": "mallory", "password": "correct horse battery"});
+    let r = call(&s, Method::POST, "/api/v1/setup", Auth::None, Some(body)).await;
+    assert_error(&r, StatusCode::CONFLICT, "conflict");
+    let users: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM users")
+        .fetch_one(&pool)
+        .await
+        .expect("count");
+    assert_eq!(users, 1, "no second admin through the old link");
+}
+
+#[sqlx::test(migrations = "../migrations")]
+async fn the_audit_trail_is_append_only_and_its_chain_shows_tampering(pool: SqlitePool) {
+    use spinesweep_server::audit;
+    let s = state(pool.clone());
+    let cookie = admin(&s).await;
+    let id = new_patient(&s, &cookie, "AUD-1", 170.0, 65.0).await;
+    // Reading a patient's record is audited.
+    let r = call(
+        &s,
+        Method::GET,
+        &format!("/api/v1/patients/{id}"),
+        Auth::Cookie(&cookie),
+        None,
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text);
+    let reads: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM audit WHERE action = 'read' AND target_kind = 'patient' AND target_id = ?",
+    )
+    .bind(id)
+    .fetch_one(&pool)
+    .await
+    .expect("count");
+    assert_eq!(reads, 1);
+    let before = audit::verify(&pool).await.expect("verify");
+    assert!(
+        before.ok && before.unsealed_rows == before.rows && before.rows >= 3,
+        "{before:?}"
+    );
+    assert_eq!(
+        audit::seal(&pool).await.expect("seal"),
+        before.rows as usize
+    );
+    let sealed = audit::verify(&pool).await.expect("verify");
+    assert!(sealed.ok && sealed.unsealed_rows == 0, "{sealed:?}");
+    assert_eq!(
+        audit::seal(&pool).await.expect("seal"),
+        0,
+        "sealing is done once"
+    );
+
+    // The triggers refuse changes and removals, sealed or not.
+    for sql in [
+        "UPDATE audit SET actor_name = 'mallory' WHERE id = 1",
+        "UPDATE audit SET hash = 'x' WHERE id = 1",
+        "DELETE FROM audit WHERE id = 2",
+    ] {
+        let e = sqlx::query(sql).execute(&pool).await.expect_err(sql);
+        assert!(e.to_string().contains("append-only"), "{sql}: {e}");
+    }
+    audit::record(&pool, &audit::Actor::system(), "late", "scan", None, None)
+        .await
+        .expect("row");
+    let e = sqlx::query("UPDATE audit SET detail = 'x' WHERE hash IS NULL")
+        .execute(&pool)
+        .await
+        .expect_err("an unsealed row's fields");
+    assert!(e.to_string().contains("append-only"), "{e}");
+    audit::seal(&pool).await.expect("seal");
+
+    // With the triggers dropped (someone with the database file), the chain still tells: a row
+    // removed from the middle, then a row's field changed.
+    sqlx::query("DROP TRIGGER audit_no_delete")
+        .execute(&pool)
+        .await
+        .expect("drop");
+    sqlx::query("DROP TRIGGER audit_no_update")
+        .execute(&pool)
+        .await
+        .expect("drop");
+    let last: i64 = sqlx::query_scalar("SELECT MAX(id) FROM audit")
+        .fetch_one(&pool)
+        .await
+        .expect("max");
+    sqlx::query("DELETE FROM audit WHERE id = ?")
+        .bind(last - 1)
+        .execute(&pool)
+        .await
+        .expect("delete");
+    let gap = audit::verify(&pool).await.expect("verify");
+    assert_eq!((gap.ok, gap.first_bad_id), (false, Some(last)), "{gap:?}");
+    sqlx::query("UPDATE audit SET actor_name = 'mallory' WHERE id = 2")
+        .execute(&pool)
+        .await
+        .expect("tamper");
+    let broken = audit::verify(&pool).await.expect("verify");
+    assert_eq!(
+        (broken.ok, broken.first_bad_id),
+        (false, Some(2)),
+        "{broken:?}"
+    );
+    assert!(
+        broken
+            .reason
+            .as_deref()
+            .unwrap_or("")
+            .contains("do not match"),
+        "{broken:?}"
+    );
 }

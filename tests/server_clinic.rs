@@ -448,6 +448,29 @@ async fn lan_headers_origins_limits_follow_up_and_a_signed_report_printed_to_pdf
         actions.contains(&"sign"),
         "the sign-off is audited: {actions:?}"
     );
+
+    // The audit trail is sealed by the running server and verifies from the command line.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let report = loop {
+        let out = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
+            .args(["audit", "verify", "--json", "--config"])
+            .arg(&config)
+            .output()
+            .expect("audit verify");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+        if v["unsealed_rows"] == 0 || Instant::now() > deadline {
+            break v;
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    };
+    assert_eq!(report["ok"], true, "{report}");
+    assert_eq!(report["unsealed_rows"], 0, "{report}");
+    assert!(report["rows"].as_i64().unwrap_or(0) >= 5, "{report}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

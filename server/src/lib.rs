@@ -6,6 +6,7 @@
 pub mod api;
 pub mod audit;
 pub mod auth;
+pub mod clock;
 pub mod config;
 pub mod db;
 pub mod dicom;
@@ -32,6 +33,9 @@ use robot::Robot;
 use sqlx::SqlitePool;
 use std::sync::{Arc, Mutex};
 
+/// How long the first-run setup link works after the server printed it.
+pub const SETUP_TOKEN_LIFETIME: std::time::Duration = std::time::Duration::from_secs(24 * 3600);
+
 /// What every handler shares.
 #[derive(Clone)]
 pub struct AppState {
@@ -40,8 +44,10 @@ pub struct AppState {
     pub robot: Arc<dyn Robot>,
     pub live: live::LiveHub,
     pub metrics: Arc<metrics::Metrics>,
-    /// SHA-256 of the one-time setup token, while no account exists.
-    setup_token_hash: Arc<Mutex<Option<String>>>,
+    /// SHA-256 of the one-time setup token and when it was issued, while no account exists.
+    setup_token_hash: Arc<Mutex<Option<(String, std::time::Instant)>>>,
+    /// How long the setup link works ([`SETUP_TOKEN_LIFETIME`]).
+    pub setup_token_lifetime: std::time::Duration,
     /// Held while a scan is started or aborted and while an end reported by the control thread is
     /// recorded, so that the two never interleave.
     pub scan_control: Arc<tokio::sync::Mutex<()>>,
@@ -68,6 +74,7 @@ impl AppState {
             robot,
             live: live::LiveHub::new(256),
             setup_token_hash: Arc::new(Mutex::new(None)),
+            setup_token_lifetime: SETUP_TOKEN_LIFETIME,
             scan_control: Arc::new(tokio::sync::Mutex::new(())),
             results: results::Results::disabled(),
             learn: Arc::new(control::lfd::LearnConfig::default()),
@@ -90,28 +97,52 @@ impl AppState {
             .setup_token_hash
             .lock()
             .map_err(|_| error::ApiError::internal("setup token lock poisoned"))?;
-        *slot = Some(auth::token_hash(&token));
+        *slot = Some((auth::token_hash(&token), std::time::Instant::now()));
         Ok(Some(token))
     }
 
-    /// Takes the setup token if `token` is it (it can be used once).
-    fn take_setup_token(&self, token: &str) -> Result<bool, error::ApiError> {
+    /// Whether the setup link still works: issued less than [`AppState::setup_token_lifetime`]
+    /// ago, and no admin exists (one made with `spinesweep user add` by another process
+    /// included). A dead token is forgotten.
+    async fn setup_token_alive(&self) -> Result<bool, error::ApiError> {
+        let issued = match self.setup_token_hash.lock() {
+            Ok(slot) => slot.as_ref().map(|(_, at)| *at),
+            Err(_) => return Err(error::ApiError::internal("setup token lock poisoned")),
+        };
+        let Some(issued) = issued else {
+            return Ok(false);
+        };
+        let admins: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM users WHERE role = 'admin'")
+            .fetch_one(&self.db)
+            .await?;
+        let alive = admins == 0 && issued.elapsed() < self.setup_token_lifetime;
+        if !alive {
+            if let Ok(mut slot) = self.setup_token_hash.lock() {
+                *slot = None;
+            }
+        }
+        Ok(alive)
+    }
+
+    /// Takes the setup token if `token` is it and it is alive (it can be used once).
+    async fn take_setup_token(&self, token: &str) -> Result<bool, error::ApiError> {
+        if !self.setup_token_alive().await? {
+            return Ok(false);
+        }
         let mut slot = self
             .setup_token_hash
             .lock()
             .map_err(|_| error::ApiError::internal("setup token lock poisoned"))?;
-        let matches = slot.as_deref() == Some(auth::token_hash(token).as_str());
+        let matches =
+            slot.as_ref().map(|(h, _)| h.as_str()) == Some(auth::token_hash(token).as_str());
         if matches {
             *slot = None;
         }
         Ok(matches)
     }
 
-    fn setup_pending(&self) -> bool {
-        self.setup_token_hash
-            .lock()
-            .map(|s| s.is_some())
-            .unwrap_or(false)
+    async fn setup_pending(&self) -> bool {
+        self.setup_token_alive().await.unwrap_or(false)
     }
 }
 

@@ -232,7 +232,7 @@ fn sex_str(s: Sex) -> &'static str {
         (status = 403, body = crate::error::ErrorBody), (status = 422, body = crate::error::ErrorBody)))]
 pub async fn list(
     State(state): State<AppState>,
-    _: Operator,
+    op: Operator,
     Query(q): Query<PatientSearch>,
 ) -> ApiResult<Json<Page<Patient>>> {
     let (limit, offset, page, per_page) = Paging {
@@ -258,7 +258,18 @@ pub async fn list(
     .bind(offset)
     .fetch_all(&state.db)
     .await?;
-    let items = items.into_iter().map(with_bmi).collect();
+    let items: Vec<Patient> = items.into_iter().map(with_bmi).collect();
+    // A list shows names: which records were read is audited (not the search text, which may
+    // itself be a name).
+    audit::record(
+        &state.db,
+        &op.actor(),
+        "read",
+        "patient",
+        None,
+        Some(serde_json::json!({"what": "list", "ids": items.iter().map(|p| p.id).collect::<Vec<_>>()})),
+    )
+    .await?;
     Ok(Json(Page {
         items,
         total,
@@ -273,10 +284,13 @@ pub async fn list(
         (status = 403, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)))]
 pub async fn fetch(
     State(state): State<AppState>,
-    _: Operator,
+    op: Operator,
     Path(id): Path<i64>,
 ) -> ApiResult<Json<Patient>> {
-    Ok(Json(load(&state.db, id).await?))
+    let p = load(&state.db, id).await?;
+    // Reading a patient's record (name, date of birth) is health data access: audited.
+    audit::record(&state.db, &op.actor(), "read", "patient", Some(id), None).await?;
+    Ok(Json(p))
 }
 
 /// Replaces a patient's record.

@@ -53,7 +53,7 @@ pub struct Me {
     responses((status = 200, body = SetupStatus)))]
 pub async fn setup_status(State(state): State<AppState>) -> Json<SetupStatus> {
     Json(SetupStatus {
-        pending: state.setup_pending(),
+        pending: state.setup_pending().await,
     })
 }
 
@@ -65,9 +65,10 @@ pub async fn setup(
     State(state): State<AppState>,
     Json(req): Json<SetupRequest>,
 ) -> ApiResult<Response> {
-    if !state.setup_pending() {
+    if !state.setup_pending().await {
         return Err(ApiError::Conflict(
-            "setup is done: an account exists".into(),
+            "the setup link is no longer valid: an admin account exists, or 24 h have passed"
+                .into(),
         ));
     }
     // Validate before using up the token.
@@ -83,7 +84,7 @@ pub async fn setup(
         "at least 10 characters",
     );
     f.finish()?;
-    if !state.take_setup_token(&req.token)? {
+    if !state.take_setup_token(&req.token).await? {
         return Err(ApiError::Forbidden("invalid setup token".into()));
     }
     let id = auth::create_user(&state.db, &req.name, Role::Admin, &req.password).await?;

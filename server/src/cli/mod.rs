@@ -1,4 +1,5 @@
 //! Command-line subcommands.
+mod audit_cmd;
 mod bench_cmd;
 mod demonstrate_cmd;
 mod emulate_cmd;
@@ -52,6 +53,8 @@ enum Command {
     User(user_cmd::UserArgs),
     /// Manage read-only API keys for tablets (`apikey create --name tablet-1`).
     Apikey(user_cmd::ApiKeyArgs),
+    /// The audit trail's integrity (`audit verify`: the hash chain recomputed).
+    Audit(audit_cmd::AuditArgs),
     /// Speed of the server during a scan: control tick with and without WebSocket clients, REST latency.
     Bench(bench_cmd::BenchArgs),
     /// A scan's records in the formats other tools open (`export dicom --scan ID --out DIR`,
@@ -86,6 +89,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Serve(a) => serve_cmd::run(a),
         Command::User(a) => user_cmd::run_user(a),
         Command::Apikey(a) => user_cmd::run_apikey(a),
+        Command::Audit(a) => audit_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
         Command::Export(a) => export_cmd::run(a),
     }

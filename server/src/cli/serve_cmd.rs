@@ -122,6 +122,8 @@ async fn serve(
         say(format, &format!("(or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)"));
     }
     let pump = pump::spawn_pump(state.clone());
+    let sealer = tokio::spawn(seal_audit(state.db.clone()));
+    let db = state.db.clone();
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
     say(format, &format!("listening on {scheme}://{addr}"));
     match tls {
@@ -145,7 +147,19 @@ async fn serve(
         }
     }
     pump.abort();
+    sealer.abort();
+    let _ = spinesweep_server::audit::seal(&db).await;
     Ok(())
+}
+
+/// Chains new audit rows every 250 ms (`audit::seal`).
+async fn seal_audit(db: sqlx::SqlitePool) {
+    loop {
+        if let Err(e) = spinesweep_server::audit::seal(&db).await {
+            tracing::error!(error = %e, "sealing the audit trail");
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+    }
 }
 
 /// The PACS queue of the `[pacs]` table and its thread (a disabled queue without the table).

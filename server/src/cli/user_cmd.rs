@@ -98,6 +98,7 @@ pub fn run_user(a: UserArgs) -> Result<(), CliError> {
                 Some(serde_json::json!({"name": a.name, "role": a.role.as_str()})),
             )
             .await?;
+            audit::seal(&pool).await?;
             Ok::<_, ApiError>(id)
         })
         .map_err(api_error)?;
@@ -125,6 +126,7 @@ pub fn run_apikey(a: ApiKeyArgs) -> Result<(), CliError> {
                 Some(serde_json::json!({"name": a.name})),
             )
             .await?;
+            audit::seal(&pool).await?;
             Ok::<_, ApiError>((id, key))
         })
         .map_err(api_error)?;

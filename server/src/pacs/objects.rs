@@ -67,7 +67,7 @@ pub async fn for_scan(
             sop_uid: uids.annotated_sop.clone(),
         },
     ];
-    let (date, time) = now_dicom();
+    let (date, time) = crate::clock::dicom_now();
     let report = sr::curves_report(
         &SrHeader {
             study_source: &coronal_obj,
@@ -190,42 +190,9 @@ fn decode_rgb_png(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
     Ok((w, h, buf))
 }
 
-/// Today's date and time in UTC, DICOM DA and TM.
-fn now_dicom() -> (String, String) {
-    let secs = super::queue::unix_now_s() as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    let (y, m, d) = civil_from_days(days);
-    (
-        format!("{y:04}{m:02}{d:02}"),
-        format!("{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60),
-    )
-}
-
-/// Days since 1970-01-01 → proleptic Gregorian (year, month, day) (H. Hinnant's algorithm).
-fn civil_from_days(z: i64) -> (i64, i64, i64) {
-    let z = z + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    (y, m, d)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn civil_dates_from_unix_days() {
-        assert_eq!(civil_from_days(0), (1970, 1, 1));
-        assert_eq!(civil_from_days(11_016), (2000, 2, 29));
-        assert_eq!(civil_from_days(20_819), (2027, 1, 1));
-        assert_eq!(civil_from_days(-1), (1969, 12, 31));
-    }
 
     #[test]
     fn the_annotated_image_keeps_the_study_and_scales_the_spacing() {
