@@ -233,6 +233,95 @@ async fn lan_headers_origins_limits_follow_up_and_a_signed_report_printed_to_pdf
     );
     let angle = curve["angle_deg"].as_f64().expect("angle");
 
+    // --- DICOM for read-only keys: pseudonymised unless the key was made with --phi ---
+    let key_of = |name: &str, phi: bool| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_spinesweep"));
+        cmd.args(["apikey", "create", "--json", "--name", name, "--config"])
+            .arg(&config);
+        if phi {
+            cmd.arg("--phi");
+        }
+        let out = cmd.output().expect("apikey create");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).expect("json");
+        v["key"].as_str().expect("key").to_string()
+    };
+    let patient_of = |bytes: &[u8]| {
+        let obj = dicom_object::from_reader(&bytes[128..])
+            .expect("DICOM")
+            .into_inner();
+        let text = |t| {
+            obj.element(t)
+                .ok()
+                .and_then(|e| {
+                    e.to_str()
+                        .ok()
+                        .map(|s| s.trim_end_matches(['\0', ' ']).to_string())
+                })
+                .unwrap_or_default()
+        };
+        use dicom_dictionary_std::tags;
+        (
+            text(tags::PATIENT_NAME),
+            text(tags::PATIENT_BIRTH_DATE),
+            text(tags::PATIENT_IDENTITY_REMOVED),
+        )
+    };
+    let dcm_path = format!("/api/v1/scans/{id}/coronal.dcm");
+    let tablet = key_of("tablet-1", false);
+    let (s, _, plain) = http(&addr, "GET", &dcm_path, Some(&tablet), None).await;
+    assert_eq!(s, 200);
+    assert_eq!(
+        patient_of(&plain),
+        ("E2E-1".into(), String::new(), "YES".into()),
+        "a read-only key"
+    );
+    let ward = key_of("ward-pc", true);
+    let (s, _, full) = http(&addr, "GET", &dcm_path, Some(&ward), None).await;
+    assert_eq!(s, 200);
+    assert_eq!(
+        patient_of(&full),
+        ("Sim Phantom".into(), "19900501".into(), String::new()),
+        "a --phi key"
+    );
+    let (s, _, mine) = http(&addr, "GET", &dcm_path, Some(&cookie), None).await;
+    assert_eq!(s, 200);
+    assert_eq!(patient_of(&mine).0, "Sim Phantom", "an account");
+
+    // --- the live stream refuses a client message over 4 KiB ---
+    {
+        use futures_util::{SinkExt, StreamExt};
+        use tokio_tungstenite::tungstenite::{client::IntoClientRequest, Message};
+        let mut req = format!("ws://{addr}/api/v1/robot/live")
+            .into_client_request()
+            .expect("request");
+        req.headers_mut()
+            .insert("cookie", cookie.parse().expect("cookie"));
+        let (mut socket, _) = tokio_tungstenite::connect_async(req)
+            .await
+            .expect("upgrade");
+        socket
+            .send(Message::text("x".repeat(5000)))
+            .await
+            .expect("send");
+        let closed = tokio::time::timeout(Duration::from_secs(5), async {
+            loop {
+                match socket.next().await {
+                    None | Some(Err(_)) => return true,
+                    Some(Ok(Message::Close(_))) => return true,
+                    Some(Ok(_)) => {}
+                }
+            }
+        })
+        .await
+        .unwrap_or(false);
+        assert!(closed, "a 5000-byte message closes the socket");
+    }
+
     // --- frames: poses as arrays ---
     let (s, frames) = json_call(
         &addr,

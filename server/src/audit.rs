@@ -80,7 +80,7 @@ pub async fn seal(db: &sqlx::SqlitePool) -> Result<usize, sqlx::Error> {
         .fetch_optional(db)
         .await?;
         let (after, mut prev) = last.unwrap_or((0, String::new()));
-        let rows: Vec<ChainedRow> = sqlx::query_as(
+        let rows: Vec<AuditEntry> = sqlx::query_as(
             "SELECT id, at, actor_kind, actor_id, actor_name, action, target_kind, target_id,
                  detail, prev_hash, hash FROM audit WHERE id > ? ORDER BY id LIMIT 500",
         )
@@ -105,24 +105,8 @@ pub async fn seal(db: &sqlx::SqlitePool) -> Result<usize, sqlx::Error> {
     }
 }
 
-/// An audit row with its chain fields, as stored.
-#[derive(Debug, Clone, sqlx::FromRow)]
-pub struct ChainedRow {
-    pub id: i64,
-    pub at: String,
-    pub actor_kind: String,
-    pub actor_id: Option<i64>,
-    pub actor_name: String,
-    pub action: String,
-    pub target_kind: String,
-    pub target_id: Option<i64>,
-    pub detail: Option<String>,
-    pub prev_hash: Option<String>,
-    pub hash: Option<String>,
-}
-
 /// SHA-256 (hex) of a row's previous hash and fields, as a JSON array (one canonical text).
-pub fn row_hash(r: &ChainedRow) -> String {
+pub fn row_hash(r: &AuditEntry) -> String {
     let text = serde_json::json!([
         r.prev_hash.as_deref().unwrap_or(""),
         r.id,
@@ -155,7 +139,7 @@ pub struct ChainReport {
 
 /// Recomputes the chain over every row in id order.
 pub async fn verify(db: &sqlx::SqlitePool) -> Result<ChainReport, sqlx::Error> {
-    let rows: Vec<ChainedRow> = sqlx::query_as(
+    let rows: Vec<AuditEntry> = sqlx::query_as(
         "SELECT id, at, actor_kind, actor_id, actor_name, action, target_kind, target_id, detail,
              prev_hash, hash FROM audit ORDER BY id",
     )
@@ -169,7 +153,7 @@ pub async fn verify(db: &sqlx::SqlitePool) -> Result<ChainReport, sqlx::Error> {
         reason: None,
         last_hash: None,
     };
-    let mut prev: Option<&ChainedRow> = None;
+    let mut prev: Option<&AuditEntry> = None;
     for r in &rows {
         let bad = match (&r.hash, report.unsealed_rows) {
             (None, _) => {
@@ -215,4 +199,7 @@ pub struct AuditEntry {
     pub target_id: Option<i64>,
     /// JSON text.
     pub detail: Option<String>,
+    /// The previous row's hash and this row's ([`row_hash`]); `null` until the row is sealed.
+    pub prev_hash: Option<String>,
+    pub hash: Option<String>,
 }

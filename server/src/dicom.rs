@@ -100,6 +100,30 @@ fn dicom_sex(sex: Option<&str>) -> &'static str {
     }
 }
 
+/// A Part 10 file of a patient's object with the name replaced by the pseudonym and the birth
+/// date removed (PatientIdentityRemoved YES, PS3.15 E): what a read-only API key gets unless it
+/// was created with `--phi`.
+pub fn pseudonymised(file: &[u8], pseudonym: &str) -> Result<Vec<u8>, String> {
+    let body = file.get(128..).ok_or("not a DICOM Part 10 file")?;
+    let mut obj = dicom_object::from_reader(body).map_err(|e| e.to_string())?;
+    let s = |tag, vr, v: &str| DataElement::new(tag, vr, PrimitiveValue::from(v));
+    for e in [
+        s(tags::PATIENT_NAME, VR::PN, pseudonym),
+        s(tags::PATIENT_BIRTH_DATE, VR::DA, ""),
+        s(tags::PATIENT_IDENTITY_REMOVED, VR::CS, "YES"),
+        s(
+            tags::DEIDENTIFICATION_METHOD,
+            VR::LO,
+            "spinesweep: name replaced by the pseudonym, birth date removed",
+        ),
+    ] {
+        obj.put(e);
+    }
+    let mut out = Vec::with_capacity(file.len());
+    obj.write_all(&mut out).map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
 /// The coronal image as a DICOM Part 10 file.
 pub fn coronal_secondary_capture(c: &CoronalDicom<'_>) -> Result<Vec<u8>, String> {
     if c.pixels.len() != c.width * c.height || c.width == 0 || c.height == 0 {

@@ -200,7 +200,8 @@ pub async fn list_audit(
         .fetch_one(&state.db)
         .await?;
     let items = sqlx::query_as(&format!(
-        "SELECT id, at, actor_kind, actor_id, actor_name, action, target_kind, target_id, detail
+        "SELECT id, at, actor_kind, actor_id, actor_name, action, target_kind, target_id, detail,
+             prev_hash, hash
          FROM audit {filter} ORDER BY id DESC LIMIT ?3 OFFSET ?4"
     ))
     .bind(&q.target_kind)

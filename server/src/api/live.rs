@@ -34,7 +34,16 @@ pub async fn scan_live(
     scans::load(&state.db, id).await?;
     let rx = state.live.subscribe();
     let beats = heartbeats_of(&state, &caller);
-    Ok(ws.on_upgrade(move |socket| forward(socket, rx, Some(id), beats)))
+    Ok(limited(ws).on_upgrade(move |socket| forward(socket, rx, Some(id), beats)))
+}
+
+/// The largest message a client may send (a heartbeat is a few bytes), bytes: a larger one
+/// closes the socket (1009) before it is buffered.
+pub const CLIENT_MESSAGE_MAX: usize = 4096;
+
+fn limited(ws: WebSocketUpgrade) -> WebSocketUpgrade {
+    ws.max_message_size(CLIENT_MESSAGE_MAX)
+        .max_frame_size(CLIENT_MESSAGE_MAX)
 }
 
 /// Whose heartbeats count: a signed-in user's (the operator at the console), not a tablet's.
@@ -60,7 +69,7 @@ pub async fn robot_live(
 ) -> Response {
     let rx = state.live.subscribe();
     let beats = heartbeats_of(&state, &caller);
-    ws.on_upgrade(move |socket| forward(socket, rx, None, beats))
+    limited(ws).on_upgrade(move |socket| forward(socket, rx, None, beats))
 }
 
 async fn forward(

@@ -337,14 +337,36 @@ pub async fn coronal_dcm(
     caller: Caller,
     Path(id): Path<i64>,
 ) -> ApiResult<Response> {
-    let dcm = coronal_for_scan(&state.db, &state.cfg.data_dir, id).await?;
+    let mut dcm = coronal_for_scan(&state.db, &state.cfg.data_dir, id).await?;
+    // A read-only key sees the pseudonym, not the name and birth date, unless it was made for
+    // health data (`spinesweep apikey create --phi`); accounts see the record as it is.
+    let pseudonymised = match &caller {
+        Caller::ApiKey { id: key_id, .. } => {
+            let phi: bool = sqlx::query_scalar("SELECT phi FROM api_keys WHERE id = ?")
+                .bind(key_id)
+                .fetch_optional(&state.db)
+                .await?
+                .unwrap_or(false);
+            !phi
+        }
+        Caller::User(_) => false,
+    };
+    if pseudonymised {
+        let scan = super::scans::load(&state.db, id).await?;
+        let patient = super::patients::load(&state.db, scan.patient_id).await?;
+        dcm.bytes = crate::dicom::pseudonymised(&dcm.bytes, &patient.pseudonym)
+            .map_err(ApiError::internal)?;
+    }
     audit::record(
         &state.db,
         &caller.actor(),
         "export",
         "scan",
         Some(id),
-        Some(serde_json::json!({"what": "coronal.dcm", "sop_instance_uid": dcm.sop_uid})),
+        Some(
+            serde_json::json!({"what": "coronal.dcm", "sop_instance_uid": dcm.sop_uid,
+            "pseudonymised": pseudonymised}),
+        ),
     )
     .await?;
     Ok((

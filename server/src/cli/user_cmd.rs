@@ -50,6 +50,10 @@ pub struct ApiKeyCreateArgs {
     /// Name of the key's holder (e.g. tablet-1).
     #[arg(long)]
     name: String,
+    /// The key may read health data: its DICOM carries the patient's name and birth date
+    /// (without it, the pseudonym only).
+    #[arg(long)]
+    phi: bool,
     #[arg(long, default_value = "config/default.toml")]
     config: PathBuf,
     /// Print one JSON object.
@@ -117,13 +121,19 @@ pub fn run_apikey(a: ApiKeyArgs) -> Result<(), CliError> {
     let (id, key) = rt
         .block_on(async {
             let (id, key) = auth::create_api_key(&pool, &a.name).await?;
+            if a.phi {
+                sqlx::query("UPDATE api_keys SET phi = 1 WHERE id = ?")
+                    .bind(id)
+                    .execute(&pool)
+                    .await?;
+            }
             audit::record(
                 &pool,
                 &Actor::cli(),
                 "create",
                 "api_key",
                 Some(id),
-                Some(serde_json::json!({"name": a.name})),
+                Some(serde_json::json!({"name": a.name, "phi": a.phi})),
             )
             .await?;
             audit::seal(&pool).await?;
@@ -131,7 +141,7 @@ pub fn run_apikey(a: ApiKeyArgs) -> Result<(), CliError> {
         })
         .map_err(api_error)?;
     if a.json {
-        print_json(&serde_json::json!({"id": id, "name": a.name, "key": key}))
+        print_json(&serde_json::json!({"id": id, "name": a.name, "key": key, "phi": a.phi}))
     } else {
         println!("{key}");
         Ok(())

@@ -359,6 +359,22 @@ mod tests {
         }
     }
 
+    /// The text of `tag` in `obj`.
+    fn text(obj: &InMemDicomObject, tag: dicom_core::Tag) -> String {
+        obj.element(tag)
+            .expect("element")
+            .to_str()
+            .expect("text")
+            .trim()
+            .to_string()
+    }
+
+    /// The first item of the sequence `tag` in `obj`.
+    fn first(obj: &InMemDicomObject, tag: dicom_core::Tag) -> InMemDicomObject {
+        obj.element(tag).expect("sequence").items().expect("items")[0].clone()
+    }
+
+    /// Every NUM content item under `obj`: (concept code, value, unit code).
     fn nums(obj: &InMemDicomObject) -> Vec<(String, String, String)> {
         let mut out = Vec::new();
         let items = obj
@@ -368,43 +384,17 @@ mod tests {
             .map(|i| i.to_vec())
             .unwrap_or_default();
         for item in &items {
-            let vt = item
-                .element(tags::VALUE_TYPE)
-                .expect("vt")
-                .to_str()
-                .expect("s");
-            if vt == "NUM" {
-                let name = item
-                    .element(tags::CONCEPT_NAME_CODE_SEQUENCE)
-                    .expect("name")
-                    .items()
-                    .expect("items")[0]
-                    .element(tags::CODE_VALUE)
-                    .expect("cv")
-                    .to_str()
-                    .expect("s")
-                    .to_string();
-                let mv = &item
-                    .element(tags::MEASURED_VALUE_SEQUENCE)
-                    .expect("mv")
-                    .items()
-                    .expect("items")[0];
-                let v = mv
-                    .element(tags::NUMERIC_VALUE)
-                    .expect("nv")
-                    .to_str()
-                    .expect("s");
-                let unit = mv
-                    .element(tags::MEASUREMENT_UNITS_CODE_SEQUENCE)
-                    .expect("u")
-                    .items()
-                    .expect("items")[0]
-                    .element(tags::CODE_VALUE)
-                    .expect("cv")
-                    .to_str()
-                    .expect("s")
-                    .to_string();
-                out.push((name, v.trim().to_string(), unit));
+            if text(item, tags::VALUE_TYPE) == "NUM" {
+                let name = text(
+                    &first(item, tags::CONCEPT_NAME_CODE_SEQUENCE),
+                    tags::CODE_VALUE,
+                );
+                let mv = first(item, tags::MEASURED_VALUE_SEQUENCE);
+                let unit = text(
+                    &first(&mv, tags::MEASUREMENT_UNITS_CODE_SEQUENCE),
+                    tags::CODE_VALUE,
+                );
+                out.push((name, text(&mv, tags::NUMERIC_VALUE), unit));
             }
             out.extend(nums(item));
         }
