@@ -1,6 +1,7 @@
 //! The OpenAPI 3.1 description, generated from the handlers' annotations.
 use crate::api::{
-    admin, clinic, demonstrations, patients, profiles, reports, results, scans, scene, session,
+    admin, clinic, demonstrations, frames, patients, profiles, reports, results, scans, scene,
+    session,
 };
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
@@ -17,7 +18,7 @@ use utoipa::{Modify, OpenApi};
         patients::progression,
         patients::policy,
         scans::create, scans::list, scans::fetch, scans::start, scans::abort, scans::transitions,
-        scans::telemetry_csv, scans::frames, scans::frame_png, scans::pacs_resend, scene::plan,
+        scans::telemetry_csv, frames::frames, frames::frame_png, scans::pacs_resend, scene::plan,
         scene::description, scene::scene,
         results::results, results::coronal_png, results::coronal_annotated_png, results::volume_mha,
         results::coronal_dcm, reports::report_html, reports::signoff, reports::sign,

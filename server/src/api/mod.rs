@@ -2,6 +2,7 @@
 pub mod admin;
 pub mod clinic;
 pub mod demonstrations;
+pub mod frames;
 pub mod live;
 pub mod patients;
 pub mod profiles;
@@ -25,6 +26,7 @@ pub fn router() -> Router<AppState> {
         .merge(clinic::router())
         .merge(patients::router())
         .merge(scans::router())
+        .merge(frames::router())
         .merge(scene::router())
         .merge(results::router())
         .merge(recordings::router())
