@@ -28,6 +28,7 @@ pub fn router() -> Router<AppState> {
     Router::new()
         .route("/scans", get(list).post(create))
         .route("/scans/{id}", get(fetch))
+        .route("/scans/{id}/pacs/resend", post(pacs_resend))
         .route("/scans/{id}/start", post(start))
         .route("/scans/{id}/abort", post(abort))
         .route("/scans/{id}/transitions", get(transitions))
@@ -141,6 +142,8 @@ pub struct NewScan {
     /// An operator's override of the policy's setpoint, N (inside the clamp); needs
     /// `override_reason`.
     pub force_n: Option<f64>,
+    /// Why the setpoint differs from the policy's (at most 500 characters).
+    #[schema(max_length = 500)]
     pub override_reason: Option<String>,
     /// Speed up the spine, mm/s (default 3, at most 10).
     pub speed_mm_s: Option<f64>,
@@ -154,6 +157,8 @@ pub struct NewScan {
 
 #[derive(Debug, Default, Deserialize, ToSchema)]
 pub struct AbortRequest {
+    /// At most 500 characters.
+    #[schema(max_length = 500)]
     pub reason: Option<String>,
 }
 
@@ -205,6 +210,16 @@ pub struct Scan {
     pub result: Option<serde_json::Value>,
 }
 
+/// One scan with where its results stand with the PACS.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ScanDetail {
+    #[serde(flatten)]
+    pub scan: Scan,
+    /// The PACS send of the scan's results: `disabled` when no PACS is configured, `null` while
+    /// there is nothing to send (the results are not ready).
+    pub pacs: Option<crate::pacs::queue::PacsStatus>,
+}
+
 /// One state change.
 #[derive(Debug, Serialize, sqlx::FromRow, ToSchema)]
 pub struct Transition {
@@ -226,6 +241,9 @@ pub struct ScanFilter {
     #[param(minimum = 1, maximum = 200)]
     pub per_page: Option<i64>,
 }
+
+/// The longest abort or override reason, characters.
+pub const REASON_MAX_CHARS: usize = 500;
 
 const COLUMNS: &str = "id, patient_id, state, force_setpoint_n, force_policy_n, force_override,
     override_reason, bmi, speed_mm_s, start_mm, length_mm, profile_id, created_by, created_at,
@@ -329,6 +347,11 @@ pub async fn create(
         "override_reason",
         "required when force_n differs from the policy's setpoint",
     );
+    f.check(
+        reason.is_none_or(|r| r.chars().count() <= REASON_MAX_CHARS),
+        "override_reason",
+        &format!("at most {REASON_MAX_CHARS} characters"),
+    );
     f.finish()?;
     let setpoint = req.force_n.unwrap_or(policy_n);
     let actor = op.actor();
@@ -419,17 +442,52 @@ pub async fn list(
     }))
 }
 
-/// One scan (its status).
+/// One scan (its status, and its results' PACS send).
 #[utoipa::path(get, path = "/api/v1/scans/{id}", tag = "scans", operation_id = "fetch_scan", params(("id" = i64, Path)),
-    responses((status = 200, body = Scan), (status = 401, body = crate::error::ErrorBody),
+    responses((status = 200, body = ScanDetail), (status = 401, body = crate::error::ErrorBody),
         (status = 404, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
 pub async fn fetch(
     State(state): State<AppState>,
     _: Caller,
     Path(id): Path<i64>,
-) -> ApiResult<Json<Scan>> {
-    Ok(Json(load(&state.db, id).await?))
+) -> ApiResult<Json<ScanDetail>> {
+    let scan = load(&state.db, id).await?;
+    let pacs = state.pacs.status(&state.db, id).await?;
+    Ok(Json(ScanDetail { scan, pacs }))
+}
+
+/// Sends the scan's results to the PACS again (queued from attempt 0): after a `failed` send, or
+/// to store them again. 409 when no PACS is configured or the results are not ready.
+#[utoipa::path(post, path = "/api/v1/scans/{id}/pacs/resend", tag = "scans", params(("id" = i64, Path)),
+    responses((status = 202, body = crate::pacs::queue::PacsStatus),
+        (status = 401, body = crate::error::ErrorBody), (status = 403, body = crate::error::ErrorBody),
+        (status = 404, body = crate::error::ErrorBody), (status = 409, body = crate::error::ErrorBody)))]
+pub async fn pacs_resend(
+    State(state): State<AppState>,
+    op: Operator,
+    Path(id): Path<i64>,
+) -> ApiResult<(StatusCode, Json<crate::pacs::queue::PacsStatus>)> {
+    use crate::pacs::queue::ResendError;
+    load(&state.db, id).await?;
+    let status = state
+        .pacs
+        .resend(&state.db, id)
+        .await
+        .map_err(|e| match e {
+            ResendError::Db(e) => ApiError::from(e),
+            other => ApiError::Conflict(other.to_string()),
+        })?;
+    audit::record(
+        &state.db,
+        &op.actor(),
+        "pacs_resend",
+        "scan",
+        Some(id),
+        None,
+    )
+    .await?;
+    Ok((StatusCode::ACCEPTED, Json(status)))
 }
 
 /// The scan's state transitions, oldest first.
@@ -601,7 +659,14 @@ pub async fn abort(
         .filter(|s| !s.is_empty())
         .unwrap_or("aborted by the operator")
         .to_string();
-    // The robot first.
+    // The robot first, whatever the reason's length: a reason over the limit is cut for the
+    // record when something was stopped, and refused (422) only when nothing ran.
+    let too_long = reason.chars().count() > REASON_MAX_CHARS;
+    let reason = if too_long {
+        reason.chars().take(REASON_MAX_CHARS).collect()
+    } else {
+        reason
+    };
     let robot = state.abort_lane.abort(&reason).await;
     let actor = op.actor();
     let scan = load(&state.db, id).await?;
@@ -610,6 +675,12 @@ pub async fn abort(
         // Nothing ran.
         Err(RobotError::Refused(why)) if scan.state == ScanState::Running => {
             return Err(robot_error(RobotError::Refused(why)))
+        }
+        Err(RobotError::Refused(_)) if too_long => {
+            return Err(ApiError::field(
+                "reason",
+                format!("at most {REASON_MAX_CHARS} characters"),
+            ))
         }
         Err(RobotError::Refused(_)) => None,
         Err(e) if scan.state == ScanState::Running => return Err(robot_error(e)),

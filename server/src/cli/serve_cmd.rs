@@ -35,13 +35,21 @@ pub fn run(a: ServeArgs) -> Result<(), CliError> {
         data_lock::LockError::Held { .. } => CliError::Usage(e.to_string()),
         other => CliError::Failed(other.into()),
     })?;
+    // The certificate and key are read before anything starts: a wrong path is a usage error.
+    let tls = match &cfg.tls {
+        Some(files) => Some(std::sync::Arc::new(
+            spinesweep_server::tls::server_config(files)
+                .map_err(|e| CliError::Usage(format!("--config [server.tls]: {e}")))?,
+        )),
+        None => None,
+    };
     spinesweep_server::logging::init(format);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    let served = rt.block_on(serve(cfg, path, format));
+    let served = rt.block_on(serve(cfg, path, format, tls));
     drop(lock);
     served.map_err(CliError::Failed)
 }
@@ -55,7 +63,12 @@ fn say(format: LogFormat, msg: &str) {
     }
 }
 
-async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> anyhow::Result<()> {
+async fn serve(
+    cfg: ServerConfig,
+    config_path: PathBuf,
+    format: LogFormat,
+    tls: Option<std::sync::Arc<rustls::ServerConfig>>,
+) -> anyhow::Result<()> {
     // The data directory holds patient records: never let it be committed by accident.
     let ignore = cfg.data_dir.join(".gitignore");
     if !ignore.exists() {
@@ -99,14 +112,17 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("{}: [learning]", config_path.display()))?,
     );
-    state.results = spinesweep_server::results::Results::start(&cfg, &config_text, pool)
-        .await
-        .map_err(anyhow::Error::msg)
-        .context("starting the reconstruction")?;
+    state.pacs = start_pacs(&cfg, &config_path, &config_text, &pool)?;
+    state.results =
+        spinesweep_server::results::Results::start(&cfg, &config_text, pool, state.pacs.clone())
+            .await
+            .map_err(anyhow::Error::msg)
+            .context("starting the reconstruction")?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind)
         .await
         .with_context(|| format!("binding {}", cfg.bind))?;
     let addr = listener.local_addr()?;
+    let scheme = if tls.is_some() { "https" } else { "http" };
     if let Some(token) = state
         .issue_setup_token()
         .await
@@ -115,34 +131,87 @@ async fn serve(cfg: ServerConfig, config_path: PathBuf, format: LogFormat) -> an
         say(
             format,
             &format!(
-                "no account exists; create the admin account at http://{addr}/setup?token={token}"
+                "no account exists; create the admin account at {scheme}://{addr}/setup?token={token}"
             ),
         );
         say(format, &format!("(or POST /api/v1/setup with {{\"token\": \"{token}\", \"name\": ..., \"password\": ...}}; the link works once)"));
     }
     let pump = pump::spawn_pump(state.clone());
+    let sealer = tokio::spawn(seal_audit(state.db.clone()));
+    let db = state.db.clone();
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
-    say(format, &format!("listening on http://{addr}"));
+    say(format, &format!("listening on {scheme}://{addr}"));
     let stopping = state.clone();
+    // The robot first, while the server still answers (the live streams show the back-off; no
+    // scan starts any more); then the server stops taking requests.
+    let stop_robot_then_serving = async move {
+        let signal = shutdown_signal().await;
+        tracing::info!("{signal}: stopping the robot before the server exits");
+        let stop = shutdown::safe_stop(&stopping, shutdown_bound).await;
+        if stop.ended {
+            tracing::info!(stopped = ?stop.stopped, waited_s = stop.waited.as_secs_f64(), "the robot is in its safe state");
+        } else {
+            tracing::error!(stopped = ?stop.stopped, waited_s = stop.waited.as_secs_f64(),
+                "the stopped task's end was not recorded within the safe state's duration and 1 s");
+        }
+    };
     let service = app(state).into_make_service_with_connect_info::<std::net::SocketAddr>();
-    axum::serve(listener, service)
-        .with_graceful_shutdown(async move {
-            let signal = shutdown_signal().await;
-            // The robot first, while the server still answers (the live streams show the
-            // back-off; no scan starts any more).
-            tracing::info!("{signal}: stopping the robot before the server exits");
-            let stop = shutdown::safe_stop(&stopping, shutdown_bound).await;
-            if stop.ended {
-                tracing::info!(stopped = ?stop.stopped, waited_s = stop.waited.as_secs_f64(), "the robot is in its safe state");
-            } else {
-                tracing::error!(stopped = ?stop.stopped, waited_s = stop.waited.as_secs_f64(),
-                    "the stopped task's end was not recorded within the safe state's duration and 1 s");
-            }
-        })
-        .await
-        .context("serving")?;
+    match tls {
+        None => axum::serve(listener, service)
+            .with_graceful_shutdown(stop_robot_then_serving)
+            .await
+            .context("serving")?,
+        Some(tls) => {
+            let handle = axum_server::Handle::new();
+            let on_signal = handle.clone();
+            tokio::spawn(async move {
+                stop_robot_then_serving.await;
+                on_signal.graceful_shutdown(Some(std::time::Duration::from_secs(5)));
+            });
+            let config = axum_server::tls_rustls::RustlsConfig::from_config(tls);
+            axum_server::from_tcp_rustls(listener.into_std()?, config)?
+                .handle(handle)
+                .serve(service)
+                .await
+                .context("serving over TLS")?
+        }
+    }
     pump.abort();
+    sealer.abort();
+    let _ = spinesweep_server::audit::seal(&db).await;
     Ok(())
+}
+
+/// Chains new audit rows every 250 ms (`audit::seal`).
+async fn seal_audit(db: sqlx::SqlitePool) {
+    loop {
+        if let Err(e) = spinesweep_server::audit::seal(&db).await {
+            tracing::error!(error = %e, "sealing the audit trail");
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+    }
+}
+
+/// The PACS queue of the `[pacs]` table and its thread (a disabled queue without the table).
+fn start_pacs(
+    cfg: &ServerConfig,
+    config_path: &std::path::Path,
+    config_text: &str,
+    pool: &sqlx::SqlitePool,
+) -> anyhow::Result<spinesweep_server::pacs::queue::PacsQueue> {
+    use spinesweep_server::pacs::{config::PacsConfig, queue::PacsQueue, worker};
+    let base = config_path.parent().unwrap_or(std::path::Path::new("."));
+    let Some(pacs) = PacsConfig::from_config_file_str(config_text, base)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{}", config_path.display()))?
+    else {
+        return Ok(PacsQueue::disabled());
+    };
+    let (queue, wake) = PacsQueue::new(pacs);
+    worker::spawn(&queue, wake, pool.clone(), cfg.data_dir.clone())
+        .map_err(anyhow::Error::msg)
+        .context("starting the PACS sending")?;
+    Ok(queue)
 }
 
 /// The `[learning]` table (`min_demos`, `[learning.em]`, `[learning.dtw]`, `[learning.schedule]`,
