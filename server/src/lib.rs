@@ -7,6 +7,7 @@ pub mod abort;
 pub mod api;
 pub mod audit;
 pub mod auth;
+pub mod clock;
 pub mod config;
 pub mod data_lock;
 pub mod db;
@@ -17,14 +18,19 @@ pub mod logging;
 pub mod login_limit;
 pub mod metrics;
 pub mod openapi;
+pub mod pacs;
 pub mod passwords;
+pub mod progression;
 pub mod pump;
 pub mod recording;
+pub mod report;
 pub mod results;
 pub mod robot;
 pub mod scene;
+pub mod security;
 pub mod sessions;
 pub mod shutdown;
+pub mod tls;
 
 use axum::routing::get;
 use axum::Router;
@@ -32,6 +38,9 @@ use config::ServerConfig;
 use robot::Robot;
 use sqlx::SqlitePool;
 use std::sync::{Arc, Mutex};
+
+/// How long the first-run setup link works after the server printed it.
+pub const SETUP_TOKEN_LIFETIME: std::time::Duration = std::time::Duration::from_secs(24 * 3600);
 
 /// What every handler shares.
 #[derive(Clone)]
@@ -41,8 +50,10 @@ pub struct AppState {
     pub robot: Arc<dyn Robot>,
     pub live: live::LiveHub,
     pub metrics: Arc<metrics::Metrics>,
-    /// SHA-256 of the one-time setup token, while no account exists.
-    setup_token_hash: Arc<Mutex<Option<String>>>,
+    /// SHA-256 of the one-time setup token and when it was issued, while no account exists.
+    setup_token_hash: Arc<Mutex<Option<(String, std::time::Instant)>>>,
+    /// How long the setup link works ([`SETUP_TOKEN_LIFETIME`]).
+    pub setup_token_lifetime: std::time::Duration,
     /// Held while a scan or a demonstration is started and while an end reported by the control
     /// thread is recorded, so that the two never interleave. An abort never takes it.
     pub scan_control: Arc<tokio::sync::Mutex<()>>,
@@ -63,6 +74,10 @@ pub struct AppState {
     /// The robot description and the phantom the console's 3D view draws (`serve` loads them at
     /// start; `None`: those routes answer 503).
     pub scene: Option<Arc<scene::Scene>>,
+    /// The PACS send queue (disabled unless `serve` finds a `[pacs]` table).
+    pub pacs: pacs::queue::PacsQueue,
+    /// The Content-Security-Policy of every response ([`security::content_security_policy`]).
+    pub csp: Arc<str>,
 }
 
 impl AppState {
@@ -81,12 +96,14 @@ impl AppState {
             passwords::PasswordPool::server().expect("starting the password hashing threads"),
         );
         AppState {
+            csp: security::content_security_policy(&cfg.web_dir).into(),
             metrics: Arc::new(metrics::Metrics::new(cfg.control_period_s())),
             db,
             cfg: Arc::new(cfg),
             robot,
             live: live::LiveHub::new(256),
             setup_token_hash: Arc::new(Mutex::new(None)),
+            setup_token_lifetime: SETUP_TOKEN_LIFETIME,
             scan_control: Arc::new(tokio::sync::Mutex::new(())),
             abort_lane,
             activity: Arc::new(abort::Activity::default()),
@@ -96,6 +113,7 @@ impl AppState {
             results: results::Results::disabled(),
             learn: Arc::new(control::lfd::LearnConfig::default()),
             scene: None,
+            pacs: pacs::queue::PacsQueue::disabled(),
         }
     }
 
@@ -113,43 +131,88 @@ impl AppState {
             .setup_token_hash
             .lock()
             .map_err(|_| error::ApiError::internal("setup token lock poisoned"))?;
-        *slot = Some(auth::token_hash(&token));
+        *slot = Some((auth::token_hash(&token), std::time::Instant::now()));
         Ok(Some(token))
     }
 
-    /// Takes the setup token if `token` is it (it can be used once).
-    fn take_setup_token(&self, token: &str) -> Result<bool, error::ApiError> {
+    /// Whether the setup link still works: issued less than [`AppState::setup_token_lifetime`]
+    /// ago, and no admin exists (one made with `spinesweep user add` by another process
+    /// included). A dead token is forgotten.
+    async fn setup_token_alive(&self) -> Result<bool, error::ApiError> {
+        let issued = match self.setup_token_hash.lock() {
+            Ok(slot) => slot.as_ref().map(|(_, at)| *at),
+            Err(_) => return Err(error::ApiError::internal("setup token lock poisoned")),
+        };
+        let Some(issued) = issued else {
+            return Ok(false);
+        };
+        let admins: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM users WHERE role = 'admin'")
+            .fetch_one(&self.db)
+            .await?;
+        let alive = admins == 0 && issued.elapsed() < self.setup_token_lifetime;
+        if !alive {
+            if let Ok(mut slot) = self.setup_token_hash.lock() {
+                *slot = None;
+            }
+        }
+        Ok(alive)
+    }
+
+    /// Takes the setup token if `token` is it and it is alive (it can be used once).
+    async fn take_setup_token(&self, token: &str) -> Result<bool, error::ApiError> {
+        if !self.setup_token_alive().await? {
+            return Ok(false);
+        }
         let mut slot = self
             .setup_token_hash
             .lock()
             .map_err(|_| error::ApiError::internal("setup token lock poisoned"))?;
-        let matches = slot.as_deref() == Some(auth::token_hash(token).as_str());
+        let matches =
+            slot.as_ref().map(|(h, _)| h.as_str()) == Some(auth::token_hash(token).as_str());
         if matches {
             *slot = None;
         }
         Ok(matches)
     }
 
-    fn setup_pending(&self) -> bool {
-        self.setup_token_hash
-            .lock()
-            .map(|s| s.is_some())
-            .unwrap_or(false)
+    async fn setup_pending(&self) -> bool {
+        self.setup_token_alive().await.unwrap_or(false)
     }
 }
 
 /// The whole HTTP surface: `/healthz`, `/metrics`, `/api/openapi.json`, `/api/v1/...` and the
-/// console's static files at `/`; every request timed by route ([`metrics::track_http`]) and
-/// logged with its request id ([`logging::layer`]).
+/// console's own static files at `/` ([`security::is_console_asset`]); every request timed by
+/// route ([`metrics::track_http`]), checked and given the security headers ([`security::layer`])
+/// and logged with its request id ([`logging::layer`]).
 pub fn app(state: AppState) -> Router {
     let web = tower_http::services::ServeDir::new(&state.cfg.web_dir)
         .append_index_html_on_directories(true);
+    let console = tower::service_fn(move |req: axum::extract::Request| {
+        let web = web.clone();
+        async move {
+            use axum::response::IntoResponse;
+            use tower::ServiceExt;
+            if !security::is_console_asset(req.uri().path()) {
+                return Ok::<_, std::convert::Infallible>(
+                    (axum::http::StatusCode::NOT_FOUND, "not found").into_response(),
+                );
+            }
+            Ok(web.oneshot(req).await.map_or_else(
+                |e| (axum::http::StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+                |r| r.into_response(),
+            ))
+        }
+    });
     let routes = Router::new()
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics::metrics))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .nest("/api/v1", api::router())
-        .fallback_service(web)
+        .fallback_service(console)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            security::layer,
+        ))
         .layer(axum::middleware::from_fn_with_state(
             state.metrics.clone(),
             metrics::track_http,

@@ -49,7 +49,16 @@ pub async fn scan_live(
         }),
         Caller::ApiKey { .. } => None,
     };
-    Ok(ws.on_upgrade(move |socket| forward(socket, rx, Some(id), beats, session)))
+    Ok(limited(ws).on_upgrade(move |socket| forward(socket, rx, Some(id), beats, session)))
+}
+
+/// The largest message a client may send (a heartbeat is a few bytes), bytes: a larger one
+/// closes the socket (1009) before it is buffered.
+pub const CLIENT_MESSAGE_MAX: usize = 4096;
+
+fn limited(ws: WebSocketUpgrade) -> WebSocketUpgrade {
+    ws.max_message_size(CLIENT_MESSAGE_MAX)
+        .max_frame_size(CLIENT_MESSAGE_MAX)
 }
 
 /// The heartbeats of a signed-in user's socket on a scan's stream: they reach the control thread
@@ -108,7 +117,7 @@ pub async fn robot_live(
 ) -> ApiResult<Response> {
     let session = session_of(&state, &caller, &headers)?;
     let rx = state.live.subscribe();
-    Ok(ws.on_upgrade(move |socket| forward(socket, rx, None, None, session)))
+    Ok(limited(ws).on_upgrade(move |socket| forward(socket, rx, None, None, session)))
 }
 
 async fn forward(

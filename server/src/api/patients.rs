@@ -17,6 +17,7 @@ pub fn router() -> Router<AppState> {
         .route("/patients", get(list).post(create))
         .route("/patients/{id}", get(fetch).put(update))
         .route("/patients/{id}/force-preview", get(force_preview))
+        .route("/patients/{id}/progression", get(progression))
         .route("/force-policy", get(policy))
 }
 
@@ -231,7 +232,7 @@ fn sex_str(s: Sex) -> &'static str {
         (status = 403, body = crate::error::ErrorBody), (status = 422, body = crate::error::ErrorBody)))]
 pub async fn list(
     State(state): State<AppState>,
-    _: Operator,
+    op: Operator,
     Query(q): Query<PatientSearch>,
 ) -> ApiResult<Json<Page<Patient>>> {
     let (limit, offset, page, per_page) = Paging {
@@ -257,7 +258,18 @@ pub async fn list(
     .bind(offset)
     .fetch_all(&state.db)
     .await?;
-    let items = items.into_iter().map(with_bmi).collect();
+    let items: Vec<Patient> = items.into_iter().map(with_bmi).collect();
+    // A list shows names: which records were read is audited (not the search text, which may
+    // itself be a name).
+    audit::record(
+        &state.db,
+        &op.actor(),
+        "read",
+        "patient",
+        None,
+        Some(serde_json::json!({"what": "list", "ids": items.iter().map(|p| p.id).collect::<Vec<_>>()})),
+    )
+    .await?;
     Ok(Json(Page {
         items,
         total,
@@ -272,10 +284,13 @@ pub async fn list(
         (status = 403, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)))]
 pub async fn fetch(
     State(state): State<AppState>,
-    _: Operator,
+    op: Operator,
     Path(id): Path<i64>,
 ) -> ApiResult<Json<Patient>> {
-    Ok(Json(load(&state.db, id).await?))
+    let p = load(&state.db, id).await?;
+    // Reading a patient's record (name, date of birth) is health data access: audited.
+    audit::record(&state.db, &op.actor(), "read", "patient", Some(id), None).await?;
+    Ok(Json(p))
 }
 
 /// Replaces a patient's record.
@@ -370,4 +385,51 @@ pub async fn policy(State(state): State<AppState>, _: Operator) -> Json<PolicyVi
         min_n: p.min_n,
         max_n: p.max_n,
     })
+}
+
+/// The patient's curves across visits: each curve of the completed scans with results, matched by
+/// region and side, its angle over the visits and whether it progressed (an increase of at least
+/// 5°). See [`crate::progression`].
+#[utoipa::path(get, path = "/api/v1/patients/{id}/progression", tag = "patients", params(("id" = i64, Path)),
+    responses((status = 200, body = crate::progression::Progression),
+        (status = 401, body = crate::error::ErrorBody), (status = 403, body = crate::error::ErrorBody),
+        (status = 404, body = crate::error::ErrorBody)))]
+pub async fn progression(
+    State(state): State<AppState>,
+    op: Operator,
+    Path(id): Path<i64>,
+) -> ApiResult<Json<crate::progression::Progression>> {
+    use crate::progression::{follow, MeasuredCurve, Visit};
+    load(&state.db, id).await?;
+    let rows: Vec<(i64, String, Option<String>)> = sqlx::query_as(
+        "SELECT s.id, COALESCE(s.started_at, s.created_at), r.curves
+         FROM scans s JOIN scan_results r ON r.scan_id = s.id
+         WHERE s.patient_id = ? AND s.state = 'completed' AND r.status = 'ready'",
+    )
+    .bind(id)
+    .fetch_all(&state.db)
+    .await?;
+    let visits = rows
+        .into_iter()
+        .map(|(scan_id, date, curves)| {
+            let curves: Vec<MeasuredCurve> =
+                serde_json::from_str(curves.as_deref().unwrap_or("[]"))
+                    .map_err(|e| ApiError::internal(format!("scan {scan_id}'s curves: {e}")))?;
+            Ok(Visit {
+                scan_id,
+                date,
+                curves,
+            })
+        })
+        .collect::<ApiResult<Vec<_>>>()?;
+    audit::record(
+        &state.db,
+        &op.actor(),
+        "read",
+        "patient",
+        Some(id),
+        Some(serde_json::json!({"what": "progression"})),
+    )
+    .await?;
+    Ok(Json(follow(visits)))
 }

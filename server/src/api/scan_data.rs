@@ -1,37 +1,18 @@
-//! A scan's records at the live rate: its telemetry as CSV, its frames' poses and their PNGs.
+//! A scan's telemetry at the live rate, as CSV (its frames are in `frames`).
 use super::scans::load;
-use super::{Json, Page, Paging, Path, Query};
+use super::Path;
 use crate::audit;
 use crate::auth::Caller;
-use crate::error::{ApiError, ApiResult};
+use crate::error::ApiResult;
 use crate::AppState;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
-use serde::Serialize;
-use utoipa::ToSchema;
 
 pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/scans/{id}/telemetry.csv", get(telemetry_csv))
-        .route("/scans/{id}/frames", get(frames))
-        .route("/scans/{id}/frames/{index}", get(frame_png))
-}
-
-/// One stored frame.
-#[derive(Debug, Serialize, sqlx::FromRow, ToSchema)]
-pub struct FrameInfo {
-    #[sqlx(rename = "idx")]
-    pub index: i64,
-    pub t: f64,
-    /// JSON `[x, y, z]`, m.
-    pub position: String,
-    /// JSON `[w, x, y, z]`.
-    pub quaternion: String,
-    pub offset_m: Option<f64>,
-    pub confident: bool,
+    Router::new().route("/scans/{id}/telemetry.csv", get(telemetry_csv))
 }
 
 /// The scan's telemetry at the live rate (50 Hz), as CSV. Recorded in the audit trail as an export.
@@ -73,62 +54,4 @@ pub async fn telemetry_csv(
     )
     .await?;
     Ok(([(header::CONTENT_TYPE, "text/csv")], csv).into_response())
-}
-
-/// The scan's frames with time and pose, paged.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/frames", tag = "scans", params(("id" = i64, Path), Paging),
-    responses((status = 200, body = Page<FrameInfo>), (status = 401, body = crate::error::ErrorBody),
-        (status = 404, body = crate::error::ErrorBody), (status = 422, body = crate::error::ErrorBody)),
-    security(("session" = []), ("api_key" = [])))]
-pub async fn frames(
-    State(state): State<AppState>,
-    _: Caller,
-    Path(id): Path<i64>,
-    Query(p): Query<Paging>,
-) -> ApiResult<Json<Page<FrameInfo>>> {
-    load(&state.db, id).await?;
-    let (limit, offset, page, per_page) = p.resolve()?;
-    let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM frames WHERE scan_id = ?")
-        .bind(id)
-        .fetch_one(&state.db)
-        .await?;
-    let items = sqlx::query_as(
-        "SELECT idx, t, position, quaternion, offset_m, confident FROM frames
-         WHERE scan_id = ? ORDER BY idx LIMIT ? OFFSET ?",
-    )
-    .bind(id)
-    .bind(limit)
-    .bind(offset)
-    .fetch_all(&state.db)
-    .await?;
-    Ok(Json(Page {
-        items,
-        total,
-        page,
-        per_page,
-    }))
-}
-
-/// One frame as PNG.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/frames/{index}", tag = "scans",
-    params(("id" = i64, Path), ("index" = i64, Path)),
-    responses((status = 200, content_type = "image/png", body = Vec<u8>),
-        (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)),
-    security(("session" = []), ("api_key" = [])))]
-pub async fn frame_png(
-    State(state): State<AppState>,
-    _: Caller,
-    Path((id, index)): Path<(i64, i64)>,
-) -> ApiResult<Response> {
-    let file: Option<Option<String>> =
-        sqlx::query_scalar("SELECT file FROM frames WHERE scan_id = ? AND idx = ?")
-            .bind(id)
-            .bind(index)
-            .fetch_optional(&state.db)
-            .await?;
-    let file = file.flatten().ok_or(ApiError::NotFound("frame"))?;
-    let bytes = tokio::fs::read(state.cfg.data_dir.join(file))
-        .await
-        .map_err(ApiError::internal)?;
-    Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
 }
