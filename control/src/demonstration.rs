@@ -317,17 +317,10 @@ impl SimulatedExpert {
     /// The hand's wrench at `t` (from the demonstration's start), `dt` after the last call, with
     /// the probe where `truth` says.
     pub fn step(&mut self, t: f64, dt: f64, truth: &Truth) -> HandStep {
+        let (p, r) = self.feel_motion(dt, truth);
         let hand = &self.hand;
         let phantom = &self.phantom;
         let frame = *phantom.frame();
-        let p = truth.probe_pose.translation.vector;
-        let r = truth.probe_pose.rotation;
-        if let Some((p0, r0)) = self.last {
-            // The hand feels the probe's motion: filtered finite differences.
-            self.v = 0.8 * self.v + 0.2 * (p - p0) / dt;
-            self.w = 0.8 * self.w + 0.2 * (r * r0.inverse()).scaled_axis() / dt;
-        }
-        self.last = Some((p, r));
         if t < ZERO_S {
             // In the air, still: the recorder zeroes the sensor on this.
             return HandStep::Wrench(Vector6::zeros());
@@ -389,10 +382,9 @@ impl SimulatedExpert {
 
     /// Once the stroke is over (or stopped): the hand lifts the probe off the back, `t` s after
     /// it began to, at 3 cm/s for 1 s, then holds it still; `None` after 1.5 s, when it lets go.
-    pub fn release(&mut self, t: f64, dt: f64, truth: &Truth) -> Option<Vector6<f64>> {
-        if t >= 1.5 {
-            return None;
-        }
+    /// The hand feels the probe's motion (filtered finite differences of where `truth` says it
+    /// is); returns the probe's position and orientation.
+    fn feel_motion(&mut self, dt: f64, truth: &Truth) -> (Vector3<f64>, UnitQuaternion<f64>) {
         let p = truth.probe_pose.translation.vector;
         let r = truth.probe_pose.rotation;
         if let Some((p0, r0)) = self.last {
@@ -400,6 +392,14 @@ impl SimulatedExpert {
             self.w = 0.8 * self.w + 0.2 * (r * r0.inverse()).scaled_axis() / dt;
         }
         self.last = Some((p, r));
+        (p, r)
+    }
+
+    pub fn release(&mut self, t: f64, dt: f64, truth: &Truth) -> Option<Vector6<f64>> {
+        if t >= 1.5 {
+            return None;
+        }
+        self.feel_motion(dt, truth);
         let out = self.phantom.frame().out;
         let v_target = if t < 1.0 {
             out * 0.03

@@ -32,18 +32,8 @@ use std::time::{Duration, Instant};
 
 const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
-/// Every activity telemetry reports, in `Activity`'s order.
-const ACTIVITIES: [Activity; 9] = [
-    Activity::Idle,
-    Activity::Transit,
-    Activity::Zeroing,
-    Activity::Approach,
-    Activity::Settle,
-    Activity::Sweep,
-    Activity::Lift,
-    Activity::Safe,
-    Activity::Demonstrate,
-];
+/// Every activity telemetry reports, in the order of its codes.
+const ACTIVITIES: [Activity; 9] = Activity::ALL;
 
 /// Cycles and allocations on the loop's thread, by the activity of the cycle.
 #[derive(Default)]

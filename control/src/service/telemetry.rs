@@ -28,25 +28,24 @@ pub enum Activity {
 }
 
 impl Activity {
+    /// Every activity, in the order of their codes.
+    pub const ALL: [Activity; 9] = [
+        Activity::Idle,
+        Activity::Transit,
+        Activity::Zeroing,
+        Activity::Approach,
+        Activity::Settle,
+        Activity::Sweep,
+        Activity::Lift,
+        Activity::Safe,
+        Activity::Demonstrate,
+    ];
+
     pub(super) fn code(self) -> u64 {
         self as u64
     }
     pub(super) fn from_code(c: u64) -> Self {
-        use Activity::*;
-        [
-            Idle,
-            Transit,
-            Zeroing,
-            Approach,
-            Settle,
-            Sweep,
-            Lift,
-            Safe,
-            Demonstrate,
-        ]
-        .get(c as usize)
-        .copied()
-        .unwrap_or(Safe)
+        Self::ALL.get(c as usize).copied().unwrap_or(Activity::Safe)
     }
 }
 
