@@ -17,10 +17,11 @@ use std::path::{Path, PathBuf};
 const KNOWN_CYCLES: &[(&str, &[&str])] = &[
     // Removed by helper "us" (recon/coronal ↔ recon/curvature).
     ("control", &["recon::coronal", "recon::curvature"]),
-    // Came with issue 20's server work (helper "srvsafe", merged into main): `sessions` takes
-    // `Role`, `User` and `now_unix` from `auth`, which looks sessions up. Theirs to remove (e.g.
-    // the account types in a module of their own, below both).
-    ("server", &["auth", "sessions"]),
+    // Came with the server work merged into main: `sessions` takes `Role`, `User` and `now_unix`
+    // from `auth`, which looks sessions up (issue 20, helper "srvsafe"), and `audit` and `auth`
+    // use each other (issue 23's audit chain, helper "clinic"). Theirs to remove (e.g. the account
+    // types and the actor in a module of their own, below all three).
+    ("server", &["audit", "auth", "sessions"]),
 ];
 
 #[test]
