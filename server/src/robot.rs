@@ -268,17 +268,10 @@ pub mod service {
             .map_err(|e| format!("{}: {e}", cfg.urdf.display()))?;
         let phantom = control::phantom::Phantom::from_file(&cfg.phantom)
             .map_err(|e| format!("{}: {e}", cfg.phantom.display()))?;
-        let actuation = match cfg.actuation.as_str() {
-            "torque" => control::hardware::Actuation::Torque,
-            _ => control::hardware::Actuation::Servo,
-        };
-        let mut sc = ServiceConfig::new(model, phantom, actuation);
+        let mut sc = ServiceConfig::new(model, phantom, cfg.actuation);
         sc.controller = controller;
         sc.sim = sim;
-        sc.speed = match cfg.speed.as_str() {
-            "max" => control::rt::Speed::Max,
-            _ => control::rt::Speed::Realtime,
-        };
+        sc.speed = cfg.speed;
         sc.rt_priority = (cfg.rt_priority > 0).then_some(cfg.rt_priority);
         if cfg.heartbeat_timeout_s > 0.0 {
             sc.heartbeat_timeout_s = cfg.heartbeat_timeout_s;
@@ -308,7 +301,7 @@ pub mod service {
             );
         }
         if hardware.is_simulated() {
-            return RobotService::start(sc);
+            return RobotService::start(sc).map_err(|e| e.to_string());
         }
         sc.watchdog = hardware
             .loop_watchdog(sc.watchdog)
@@ -317,7 +310,7 @@ pub mod service {
             .open()
             .map_err(|e| format!("opening the [hardware] backend: {e}"))?
             .ok_or_else(|| "[hardware] is the simulator".to_string())?;
-        RobotService::start_on(sc, Box::new(hw))
+        RobotService::start_on(sc, Box::new(hw)).map_err(|e| e.to_string())
     }
 
     struct Cursor(TelemetryCursor);
@@ -361,7 +354,7 @@ pub mod service {
 
     fn command_error(e: CommandError) -> RobotError {
         match e {
-            CommandError::Invalid(why) => RobotError::Refused(why),
+            CommandError::Invalid(why) => RobotError::Refused(why.to_string()),
             CommandError::Refused(why) => RobotError::Refused(why.to_string()),
             CommandError::Timeout(d) => RobotError::Timeout(d.as_millis() as u64),
             CommandError::Stopped => RobotError::Stopped,

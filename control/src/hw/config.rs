@@ -124,10 +124,10 @@ impl HardwareConfig {
         }
         self.xarm_config()?
             .validate()
-            .map_err(|e| invalid("xarm", e))?;
+            .map_err(|e| invalid("xarm", e.to_string()))?;
         self.ft300_config()
             .validate()
-            .map_err(|e| invalid("ft300", e))?;
+            .map_err(|e| invalid("ft300", e.to_string()))?;
         Ok(())
     }
 
@@ -135,8 +135,8 @@ impl HardwareConfig {
     /// where those are looser (the drivers fault first otherwise, with the same cause).
     pub fn loop_watchdog(
         &self,
-        base: crate::experiments::Watchdog,
-    ) -> Result<crate::experiments::Watchdog, HardwareConfigError> {
+        base: crate::service::Watchdog,
+    ) -> Result<crate::service::Watchdog, HardwareConfigError> {
         let xarm = self.xarm_config()?;
         let mut w = base;
         w.arm_timeout_s = w

@@ -27,6 +27,7 @@
 use super::net::{self, Conn};
 use super::slot::{word_to_f64, SeqSlot, Words};
 use super::xarm_proto::{self as proto, reg, FrameAssembler, FrameKind, MAX_FRAME};
+use crate::bounds::OutOfRange;
 use crate::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, HardwareError, MAX_JOINTS,
 };
@@ -36,6 +37,10 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+mod io;
+
+use io::{command_loop, report_loop};
 
 /// Device code for "the arm reports that it stopped (state 4) while the driver drives it".
 pub const ERR_ARM_STOPPED: u16 = 0x100;
@@ -87,12 +92,9 @@ impl Default for XArmConfig {
 }
 
 impl XArmConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), XArmConfigError> {
         if !(1..=MAX_JOINTS).contains(&self.joints) {
-            return Err(format!(
-                "joints: {} is outside [1, {MAX_JOINTS}]",
-                self.joints
-            ));
+            return Err(XArmConfigError::Joints(self.joints));
         }
         for (name, v, lo, hi) in [
             ("connect_timeout_s", self.connect_timeout_s, 1e-3, 60.0),
@@ -102,15 +104,24 @@ impl XArmConfig {
             ("velocity_filter_hz", self.velocity_filter_hz, 0.1, 1000.0),
             ("max_servo_rate_hz", self.max_servo_rate_hz, 1.0, 1000.0),
         ] {
-            if !(v.is_finite() && v >= lo && v <= hi) {
-                return Err(format!("{name}: {v} is outside [{lo}, {hi}]"));
-            }
+            OutOfRange::check("", name, v, lo, hi)?;
         }
         if self.uds_dir.is_none() && self.address.is_empty() {
-            return Err("address: must name the control box".into());
+            return Err(XArmConfigError::NoAddress);
         }
         Ok(())
     }
+}
+
+/// Why an [`XArmConfig`] is not usable (fields named as in the `[hardware.xarm]` table).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum XArmConfigError {
+    #[error("joints: {0} is outside [1, {MAX_JOINTS}]")]
+    Joints(usize),
+    #[error(transparent)]
+    Range(#[from] OutOfRange),
+    #[error("address: must name the control box")]
+    NoAddress,
 }
 
 /// The state one report gave, as it travels from the report thread to the loop.
@@ -518,176 +529,6 @@ impl Drop for XArmDriver {
     }
 }
 
-/// Keeps the servo targets at most at `max_servo_rate_hz` on average without delaying a target
-/// that comes on time: a token bucket (one token per period, at most two saved) and a floor of half
-/// a period between two sends.
-///
-/// A plain "at least one period since the last send" delays every target by the largest lateness
-/// the loop has had so far: the loop writes every period with jitter, each late write pushes the
-/// next allowed send later, and an early one cannot pull it back. Measured through the virtual
-/// arm, targets then left 0–4 ms (uniformly, mean 1.9 ms) after the loop wrote them, and 3 % of
-/// them were merged into the next one.
-#[derive(Debug, Clone, Copy)]
-struct Pacer {
-    period: Duration,
-    tokens: f64,
-    last: Instant,
-}
-
-impl Pacer {
-    const DEPTH: f64 = 2.0;
-
-    fn new(period_s: f64, now: Instant) -> Self {
-        Self {
-            period: Duration::from_secs_f64(period_s),
-            tokens: Self::DEPTH,
-            last: now.checked_sub(Duration::from_secs(1)).unwrap_or(now),
-        }
-    }
-
-    fn tokens_at(&self, now: Instant) -> f64 {
-        let earned =
-            now.saturating_duration_since(self.last).as_secs_f64() / self.period.as_secs_f64();
-        (self.tokens + earned).min(Self::DEPTH)
-    }
-
-    /// How long to wait before the next send may go, if at all.
-    fn wait(&self, now: Instant) -> Option<Duration> {
-        let since = now.saturating_duration_since(self.last);
-        let floor = (self.period / 2).saturating_sub(since);
-        let missing = (1.0 - self.tokens_at(now)).max(0.0);
-        let wait = floor.max(self.period.mul_f64(missing));
-        (!wait.is_zero()).then_some(wait)
-    }
-
-    /// A send went at `now`.
-    fn sent(&mut self, now: Instant) {
-        self.tokens = (self.tokens_at(now) - 1.0).max(0.0);
-        self.last = now;
-    }
-}
-
-/// The command thread: sends the latest target at most at `max_servo_rate_hz`, until told to stop;
-/// hands the socket back when it ends.
-fn command_loop(
-    mut client: CommandClient,
-    shared: Arc<Shared>,
-    cfg: XArmConfig,
-    mut sent_generation: u64,
-) -> CommandClient {
-    let mut pacer = Pacer::new(1.0 / cfg.max_servo_rate_hz, Instant::now());
-    let timeout =
-        Duration::from_secs_f64(cfg.reply_timeout_s.min(4.0 * cfg.report_period_s).max(0.02));
-    let mut missed = 0u32;
-    let mut params = [0u8; 40];
-    while !shared.stop.load(Ordering::Acquire) {
-        let generation = shared.target.generation();
-        if generation == sent_generation {
-            std::thread::park_timeout(Duration::from_millis(2));
-            continue;
-        }
-        if let Some(wait) = pacer.wait(Instant::now()) {
-            std::thread::sleep(wait);
-        }
-        let Some((target, g)) = shared.target.try_read::<Target>() else {
-            continue;
-        };
-        sent_generation = g;
-        let q: [f32; 7] = std::array::from_fn(|i| target.q[i] as f32);
-        proto::encode_servoj(&mut params, &q);
-        pacer.sent(Instant::now());
-        shared.sent.fetch_add(1, Ordering::Relaxed);
-        match client.call(reg::MOVE_SERVOJ, &params, timeout) {
-            Ok(info) => {
-                missed = 0;
-                shared.replies.fetch_add(1, Ordering::Relaxed);
-                if info.status & proto::status::ERROR != 0 {
-                    let code = match client.call(reg::GET_ERROR, &[], timeout) {
-                        Ok(e) if e.data_len >= 2 => {
-                            let d = client.data(&e);
-                            u32::from(d[0]) | (u32::from(d[1]) << 8)
-                        }
-                        _ => 0xFF,
-                    };
-                    shared.device_error.store(code.max(1), Ordering::Release);
-                }
-            }
-            Err(CommandError::Timeout(_)) => {
-                missed += 1;
-                if missed > cfg.max_missed_replies {
-                    shared.command_down.store(true, Ordering::Release);
-                }
-            }
-            Err(_) => {
-                shared.command_down.store(true, Ordering::Release);
-                // Keep the thread alive (the loop will see the fault) but stop hammering a dead socket.
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        }
-    }
-    client
-}
-
-/// The report thread: reads frames until told to stop or the socket fails.
-fn report_loop(mut conn: Conn, shared: Arc<Shared>, cfg: XArmConfig, epoch: Instant, n: usize) {
-    let mut asm = FrameAssembler::new(FrameKind::Report);
-    let mut frame = vec![0u8; proto::MAX_REPORT_LEN];
-    let period = cfg.report_period_s;
-    let alpha = {
-        let tau = 1.0 / (2.0 * std::f64::consts::PI * cfg.velocity_filter_hz);
-        period / (period + tau)
-    };
-    let mut prev: Option<Snapshot> = None;
-    let _ = conn.set_read_timeout(Some(Duration::from_millis(50)));
-    while !shared.stop.load(Ordering::Acquire) {
-        match conn.read(asm.spare()) {
-            Ok(0) => break,
-            Ok(k) => asm.filled(k),
-            Err(e) if net::is_timeout(&e) => continue,
-            Err(_) => break,
-        }
-        loop {
-            let len = match asm.next_frame(&mut frame) {
-                Ok(Some(len)) => len,
-                Ok(None) => break,
-                Err(_) => {
-                    shared.report_down.store(true, Ordering::Release);
-                    return;
-                }
-            };
-            let Ok(r) = proto::decode_report(&frame[..len]) else {
-                continue;
-            };
-            let recv_s = epoch.elapsed().as_secs_f64();
-            let mut s = Snapshot {
-                recv_s,
-                state: r.state,
-                mode: r.mode,
-                q: [0.0; MAX_JOINTS],
-                qd: [0.0; MAX_JOINTS],
-                tau: [0.0; MAX_JOINTS],
-            };
-            for i in 0..n {
-                s.q[i] = f64::from(r.angles[i]);
-                s.tau[i] = f64::from(r.torques[i]);
-            }
-            // The arm samples at its own fixed period; arrival times only jitter. Differentiate on
-            // the nominal period, restart the filter after a gap.
-            if let Some(p) = prev {
-                if recv_s - p.recv_s < 2.5 * period {
-                    for i in 0..n {
-                        let raw = (s.q[i] - p.q[i]) / period;
-                        s.qd[i] = p.qd[i] + alpha * (raw - p.qd[i]);
-                    }
-                }
-            }
-            shared.state.write(&s);
-            prev = Some(s);
-        }
-    }
-    shared.report_down.store(true, Ordering::Release);
-}
-
 impl Arm for XArmDriver {
     /// Connects both channels, reads the firmware version (and switches to protocol 3 from 1.8.6,
     /// as the SDK does), checks the axis count, and waits for the first report.
@@ -861,71 +702,4 @@ impl Arm for XArmDriver {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn firmware_versions_as_the_arm_writes_them() {
-        assert_eq!(
-            parse_firmware_version("6,6,XI1300,AC1300,v2.3.0"),
-            Some((2, 3, 0))
-        );
-        assert_eq!(parse_firmware_version("v1.8.6"), Some((1, 8, 6)));
-        assert_eq!(parse_firmware_version("xarm 1.10.0-beta"), Some((1, 10, 0)));
-        assert_eq!(parse_firmware_version("garbage"), None);
-    }
-
-    #[test]
-    fn snapshot_survives_the_slot() {
-        let s = Snapshot {
-            recv_s: 1.5,
-            state: 2,
-            mode: 1,
-            q: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.0],
-            qd: [1.0; MAX_JOINTS],
-            tau: [-2.0; MAX_JOINTS],
-        };
-        let slot = SeqSlot::<SNAPSHOT_WORDS>::new();
-        slot.write(&s);
-        assert_eq!(slot.try_read::<Snapshot>().map(|x| x.0), Some(s));
-    }
-
-    /// Targets written every period with jitter go at once; a loop that writes faster than the
-    /// arm's rate is held to it on average.
-    #[test]
-    fn pacer_never_delays_a_target_on_time_and_caps_the_rate() {
-        let p = Duration::from_millis(4);
-        let t0 = Instant::now();
-        let mut pacer = Pacer::new(0.004, t0);
-        // Writes at k·4 ms ± 0.4 ms (alternating late and early): none waits.
-        for k in 0..1000u32 {
-            let jitter = if k % 2 == 0 { 400 } else { 0 };
-            let now = t0 + p * k + Duration::from_micros(jitter);
-            assert_eq!(pacer.wait(now), None, "write {k}");
-            pacer.sent(now);
-        }
-        // Writes every millisecond: sends are spaced so that the mean rate is 250 Hz.
-        let mut pacer = Pacer::new(0.004, t0);
-        let mut now = t0;
-        let mut sends = 0u32;
-        while now < t0 + Duration::from_secs(1) {
-            if let Some(w) = pacer.wait(now) {
-                now += w;
-            }
-            pacer.sent(now);
-            sends += 1;
-            now += Duration::from_millis(1);
-        }
-        assert!((249..=252).contains(&sends), "{sends} sends in 1 s");
-    }
-
-    #[test]
-    fn config_checks() {
-        assert!(XArmConfig::default().validate().is_ok());
-        let c = XArmConfig {
-            joints: 9,
-            ..XArmConfig::default()
-        };
-        assert!(c.validate().is_err());
-    }
-}
+mod tests;
