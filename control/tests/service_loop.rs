@@ -205,6 +205,18 @@ fn an_abort_backs_off_and_ends_the_scan() {
         peak_after < 14.0,
         "force after the abort peaked at {peak_after} N"
     );
+    // The scan's force error is the sweep's, not the safe state's ramp to zero against the 12 N
+    // setpoint: no larger than the sweep's own telemetry shows (its rows are some of those ticks).
+    let sweep_max_abs = samples
+        .iter()
+        .filter(|s| s.activity == Activity::Sweep)
+        .map(|s| (s.force_true_n - s.force_ref_n).abs())
+        .fold(0.0f64, f64::max);
+    assert!(
+        r.force.max_abs <= sweep_max_abs + 1e-9 && r.force.max_abs < 3.0,
+        "force error {:?} of the scan; the sweep's telemetry peaks at {sweep_max_abs} N",
+        r.force
+    );
     assert!(
         max_force_after_2s < 0.05,
         "still pressing {max_force_after_2s} N 2 s after the abort"

@@ -377,6 +377,7 @@ mod tests {
             eta_s: 0.0,
             update_us,
             dropped: 0,
+            ft_wrench: [0.0; 6],
         }
     }
 

@@ -107,6 +107,10 @@ pub struct LiveSample {
     pub update_us: f64,
     /// Samples the control thread could not publish (slow reader).
     pub dropped: u64,
+    /// The FT300's last reading, whole: `[fx, fy, fz, mx, my, mz]` in N and N·m, sensor frame,
+    /// as the sensor gives it (`force_measured_n` is the controller's estimate of the contact
+    /// force from it).
+    pub ft_wrench: [f64; 6],
 }
 
 /// How a scan ended on the control thread.
@@ -341,6 +345,7 @@ pub mod service {
                 eta_s: s.eta_s,
                 update_us: s.update_us,
                 dropped: s.dropped,
+                ft_wrench: s.ft_wrench,
             })
         }
     }

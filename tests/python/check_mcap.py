@@ -4,6 +4,10 @@ are built on) and checks what any MCAP consumer relies on:
 - the summary (statistics, channels, schemas) reads, and its per-channel counts match the messages;
 - every channel is JSON with a `jsonschema` schema that parses, titled as the schema's name;
 - every message decodes as JSON, its `timestamp` equals its log time, its fields are the schema's;
+- log times are nanoseconds since the Unix epoch (between 2020 and a day from now), as Foxglove
+  and every MCAP tool read them;
+- `/probe/wrench` carries the sensor's whole wrench (force and torque as x/y/z in the sensor's
+  frame, not all zero while the probe presses during the sweep) beside the estimated contact force;
 - the images are `foxglove.CompressedImage` whose base64 `data` decodes to a PNG;
 - per-tick sequence numbers have no gap.
 
@@ -17,6 +21,7 @@ import argparse
 import base64
 import json
 import sys
+import time
 
 from mcap.reader import make_reader
 
@@ -80,7 +85,12 @@ def main():
         gaps = 0
         sweep = [None, None]
         frame_times = []
+        # 2020-01-01T00:00:00Z, and a day from now: a log time outside is not since the epoch.
+        epoch_lo, epoch_hi = 1_577_836_800 * 10**9, int((time.time() + 86400) * 1e9)
+        wrench_pressed = 0.0
         for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if not epoch_lo <= message.log_time <= epoch_hi:
+                fail(f"log time {message.log_time} is not ns since the Unix epoch")
             topic, _, props = topics[channel.id]
             m = json.loads(message.data)
             if set(m) - props:
@@ -101,6 +111,18 @@ def main():
                 if sweep[0] is None:
                     sweep[0] = message.log_time
                 sweep[1] = message.log_time
+            if topic == "/probe/wrench":
+                for part in ("force", "torque"):
+                    v = m[part]
+                    if set(v) != {"x", "y", "z"} or not all(
+                        c is None or isinstance(c, (int, float)) for c in v.values()
+                    ):
+                        fail(f"wrench {part} {v}")
+                if sweep[0] is not None and m["force"]["z"] is not None:
+                    f = m["force"]
+                    wrench_pressed = max(
+                        wrench_pressed, (f["x"] ** 2 + f["y"] ** 2 + f["z"] ** 2) ** 0.5
+                    )
             if topic == "/joint_states" and len(m["position"]) != 6:
                 fail(f"joint state with {len(m['position'])} positions")
             if topic == "/ultrasound/image":
@@ -114,6 +136,8 @@ def main():
             if counted != stats[topic]["count"]:
                 fail(f"{topic}: summary says {counted}, read {stats[topic]['count']}")
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        if sweep[0] is not None and wrench_pressed < 1.0:
+            fail(f"the wrench's force stays at {wrench_pressed} N during the sweep")
 
     out = {"topics": {}, "sequence_gaps": gaps, "metadata": metadata}
     for t, s in stats.items():
@@ -128,6 +152,7 @@ def main():
         n = sum(1 for t in frame_times if sweep[0] <= t <= sweep[1])
         out["sweep"] = {"duration_s": dur, "frames": n, "frame_rate_hz": n / dur}
     out["messages"] = summary.statistics.message_count
+    out["first_log_time_unix_s"] = summary.statistics.message_start_time * 1e-9
     print(json.dumps(out))
 
 

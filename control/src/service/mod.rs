@@ -263,6 +263,9 @@ pub struct Sample {
     pub update_us: f64,
     /// Frames and telemetry samples dropped so far because the server was behind.
     pub dropped: u64,
+    /// The force/torque sensor's last reading, whole: `[fx, fy, fz, mx, my, mz]` in N and N·m,
+    /// sensor frame, as the device gives it (before the controller's zeroing in the air).
+    pub ft_wrench: [f64; 6],
 }
 
 /// Fault codes in telemetry for the controller's own faults.
@@ -322,6 +325,9 @@ impl Words<SAMPLE_WORDS> for Sample {
         w[23] = f64_to_word(self.eta_s);
         w[24] = f64_to_word(self.update_us);
         w[25] = self.dropped;
+        for i in 0..6 {
+            w[26 + i] = f64_to_word(self.ft_wrench[i]);
+        }
     }
     fn from_words(w: &[u64; SAMPLE_WORDS]) -> Self {
         Self {
@@ -341,6 +347,7 @@ impl Words<SAMPLE_WORDS> for Sample {
             eta_s: word_to_f64(w[23]),
             update_us: word_to_f64(w[24]),
             dropped: w[25],
+            ft_wrench: std::array::from_fn(|i| word_to_f64(w[26 + i])),
         }
     }
 }
@@ -1734,14 +1741,23 @@ impl ScanTask {
     fn into_result(self: Box<Self>) -> Box<ScanResult> {
         // Without ground truth (the drivers) the force error is the measured one.
         let truth = self.rows.iter().all(|r| r.force_true_n.is_finite());
-        let force = ErrorFigures::of(self.rows.iter().map(|r| {
+        // The figures are the sweep's: after a fault the rows go on through the safe state (its
+        // back-off is checked on them), whose ramp of the force to zero against the setpoint is
+        // no tracking error (issue 23).
+        let (sweep_t0, fault_t) = (self.sweep_t0.unwrap_or(0.0), self.fault_t);
+        let sweep = || {
+            self.rows
+                .iter()
+                .filter(move |r| fault_t.is_none_or(|tf| sweep_t0 + r.t < tf))
+        };
+        let force = ErrorFigures::of(sweep().map(|r| {
             if truth {
                 r.force_true_n - r.force_ref_n
             } else {
                 r.force_measured_n - r.force_ref_n
             }
         }));
-        let lateral_mm = ErrorFigures::of(self.rows.iter().map(|r| r.lateral_error_m * 1000.0));
+        let lateral_mm = ErrorFigures::of(sweep().map(|r| r.lateral_error_m * 1000.0));
         let me = *self;
         Box::new(ScanResult {
             scan_id: me.scan_id,
@@ -2247,6 +2263,7 @@ impl ServiceCycle {
             eta_s: 0.0,
             update_us: 0.0,
             dropped: self.dropped,
+            ft_wrench: self.io.ft.wrench.into(),
         };
         self.ring.push(&sample);
         self.seq += 1;
@@ -2302,6 +2319,7 @@ impl ServiceCycle {
             eta_s: eta,
             update_us: self.last_update_us,
             dropped: self.dropped,
+            ft_wrench: self.io.ft.wrench.into(),
         };
         self.ring.push(&sample);
         self.seq += 1;

@@ -34,6 +34,8 @@ pub(super) struct OpenRecording {
     /// The scan's end, once reported.
     pub(super) end: Option<ScanEnded>,
     last_flush: std::time::Instant,
+    /// Unix time (ns) of control-thread time 0: log times are this plus the sample's `t`.
+    epoch_ns_at_t0: i128,
 }
 
 impl OpenRecording {
@@ -57,15 +59,26 @@ impl OpenRecording {
             messages: 0,
             end: None,
             last_flush: std::time::Instant::now(),
+            epoch_ns_at_t0: 0,
         }
     }
 
+    /// Opens the file at the scan's first record, of control-thread time `first_t` (s).
     pub(super) fn create(
         dir: &Path,
         scan_id: i64,
         control_period_s: f64,
         dropped_at_open: u64,
+        first_t: f64,
     ) -> Result<Self, RecordingError> {
+        // MCAP tools (Foxglove's among them) read log times as ns since the Unix epoch. The
+        // control thread's clock counts from the service's start, and at `speed = "max"` runs
+        // faster than the wall: anchor it to the wall clock once, at the first record, so that
+        // the file starts at the time it was recorded and keeps the control thread's spacing.
+        let now_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as i128);
+        let epoch_ns_at_t0 = now_ns - signed_nanos(first_t);
         std::fs::create_dir_all(dir)?;
         let partial = dir.join(PARTIAL_NAME);
         let file = File::create(&partial)?;
@@ -122,7 +135,13 @@ impl OpenRecording {
             ("scan_id".to_string(), scan_id.to_string()),
             (
                 "clock".to_string(),
-                "control-thread time: seconds since the control service started".to_string(),
+                "log times in ns since the Unix epoch: the wall clock at the recording's first \
+                 record, then the control thread's time (at speed = max a simulated clock)"
+                    .to_string(),
+            ),
+            (
+                "epoch_ns_at_control_t0".to_string(),
+                epoch_ns_at_t0.to_string(),
             ),
             ("control_period_s".to_string(), control_period_s.to_string()),
             ("joint_names".to_string(), JOINT_NAMES.join(",")),
@@ -142,6 +161,7 @@ impl OpenRecording {
             messages: 0,
             end: None,
             last_flush: std::time::Instant::now(),
+            epoch_ns_at_t0,
         })
     }
 
@@ -157,11 +177,16 @@ impl OpenRecording {
         Ok(())
     }
 
+    /// Log time of control-thread time `t`, ns since the Unix epoch.
+    fn log_time_ns(&self, t: f64) -> u64 {
+        (self.epoch_ns_at_t0 + signed_nanos(t)).clamp(0, u64::MAX as i128) as u64
+    }
+
     fn write<T: Serialize>(
         &mut self,
         channel_id: u16,
         sequence: u32,
-        t: f64,
+        ns: u64,
         msg: &T,
     ) -> Result<(), RecordingError> {
         let Some(w) = &mut self.mcap else {
@@ -169,7 +194,6 @@ impl OpenRecording {
         };
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, msg)?;
-        let ns = nanos(t);
         w.write_to_known_channel(
             &MessageHeader {
                 channel_id,
@@ -184,13 +208,14 @@ impl OpenRecording {
     }
 
     pub(super) fn sample(&mut self, s: &LiveSample) -> Result<(), RecordingError> {
-        let ts = Time::of(s.t);
+        let ns = self.log_time_ns(s.t);
+        let ts = Time::of(ns);
         let seq = s.seq as u32; // wraps after 200 days of 250 Hz ticks
         let empty: [f64; 0] = [];
         self.write(
             self.ch.joints,
             seq,
-            s.t,
+            ns,
             &JointState {
                 timestamp: ts,
                 name: &JOINT_NAMES,
@@ -202,7 +227,7 @@ impl OpenRecording {
         self.write(
             self.ch.pose,
             seq,
-            s.t,
+            ns,
             &PoseInFrame {
                 timestamp: ts,
                 frame_id: "base",
@@ -212,17 +237,19 @@ impl OpenRecording {
         self.write(
             self.ch.wrench,
             seq,
-            s.t,
+            ns,
             &ContactWrench {
                 timestamp: ts,
-                frame_id: "probe",
+                frame_id: "ft300",
+                force: Vector3::of(&s.ft_wrench[..3]),
+                torque: Vector3::of(&s.ft_wrench[3..]),
                 force_normal_n: s.force_measured_n,
             },
         )?;
         self.write(
             self.ch.setpoint,
             seq,
-            s.t,
+            ns,
             &Setpoint {
                 timestamp: ts,
                 force_ref_n: s.force_ref_n,
@@ -231,7 +258,7 @@ impl OpenRecording {
         self.write(
             self.ch.guidance,
             seq,
-            s.t,
+            ns,
             &GuidanceState {
                 timestamp: ts,
                 activity: &s.activity,
@@ -244,7 +271,7 @@ impl OpenRecording {
         self.write(
             self.ch.tick,
             seq,
-            s.t,
+            ns,
             &ControlTick {
                 timestamp: ts,
                 seq: s.seq,
@@ -255,11 +282,12 @@ impl OpenRecording {
     }
 
     pub(super) fn frame(&mut self, f: &LiveFrame) -> Result<(), RecordingError> {
-        let ts = Time::of(f.t);
+        let ns = self.log_time_ns(f.t);
+        let ts = Time::of(ns);
         self.write(
             self.ch.image,
             f.index,
-            f.t,
+            ns,
             &CompressedImage {
                 timestamp: ts,
                 frame_id: "ultrasound",
@@ -270,7 +298,7 @@ impl OpenRecording {
         self.write(
             self.ch.frame,
             f.index,
-            f.t,
+            ns,
             &UltrasoundFrame {
                 timestamp: ts,
                 frame_id: "base",
@@ -325,9 +353,10 @@ impl OpenRecording {
     }
 }
 
-fn nanos(t: f64) -> u64 {
-    if t.is_finite() && t > 0.0 {
-        (t * 1e9).round() as u64
+/// `t` s in ns (0 when not finite).
+fn signed_nanos(t: f64) -> i128 {
+    if t.is_finite() {
+        (t * 1e9).round() as i128
     } else {
         0
     }
@@ -341,8 +370,7 @@ struct Time {
 }
 
 impl Time {
-    fn of(t: f64) -> Self {
-        let ns = nanos(t);
+    fn of(ns: u64) -> Self {
         Time {
             sec: ns / 1_000_000_000,
             nsec: (ns % 1_000_000_000) as u32,
@@ -355,6 +383,16 @@ struct Vector3 {
     x: f64,
     y: f64,
     z: f64,
+}
+
+impl Vector3 {
+    fn of(v: &[f64]) -> Self {
+        Vector3 {
+            x: v[0],
+            y: v[1],
+            z: v[2],
+        }
+    }
 }
 
 #[derive(Serialize)]
@@ -409,7 +447,12 @@ struct PoseInFrame<'a> {
 #[derive(Serialize)]
 struct ContactWrench<'a> {
     timestamp: Time,
+    /// The sensor's frame, which `force` and `torque` are in.
     frame_id: &'a str,
+    /// The FT300's reading, N and N·m.
+    force: Vector3,
+    torque: Vector3,
+    /// The controller's estimate of the contact force along the probe's axis, N.
     force_normal_n: f64,
 }
 

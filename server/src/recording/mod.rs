@@ -13,9 +13,11 @@
 //! `spinesweep.scan_end` metadata) — except at `speed = "max"`, a simulated clock, where the pump
 //! waits for room instead (and the control thread waits for the pump), so nothing is lost.
 //!
-//! Channels: message encoding `json`, schema encoding `jsonschema`; log and publish time are the
-//! control thread's clock (s since the service started, as `t` of the telemetry), in ns; the
-//! `sequence` of a per-tick message is the control tick's number, so a gap shows a lost tick.
+//! Channels: message encoding `json`, schema encoding `jsonschema`; log and publish time are ns
+//! since the Unix epoch, as MCAP tools expect: the wall clock when the recording opened at its
+//! first record, then the control thread's clock from there (metadata `epoch_ns_at_control_t0`
+//! maps them back to the telemetry's `t`); the `sequence` of a per-tick message is the control
+//! tick's number, so a gap shows a lost tick.
 //!
 //! | topic               | schema                      | rate                              |
 //! |---------------------|-----------------------------|-----------------------------------|
@@ -29,9 +31,10 @@
 //! | `/ultrasound/frame` | `spinesweep.UltrasoundFrame`| every frame (pose and detection)  |
 //!
 //! What the telemetry sample does not carry is not invented: joint velocities and torques are
-//! left empty (the `sensor_msgs/JointState` convention for "not measured"), the wrench holds the
-//! measured normal contact force only, and the setpoint the force reference only (the sample has
-//! no pose reference).
+//! left empty (the `sensor_msgs/JointState` convention for "not measured"), and the setpoint holds
+//! the force reference only (the sample has no pose reference). The wrench is the FT300's whole
+//! reading (force and torque, `foxglove.Vector3`-style, sensor frame `ft300`) beside the
+//! controller's estimate of the contact force along the probe's axis.
 //!
 //! Files: this one has the pump's side ([`Recorder`]) and the writer thread's state; `file` one
 //! scan's open MCAP file and its messages, `schemas` the channels' JSON schemas, `reader` reading
@@ -217,7 +220,7 @@ impl Writer {
                         }
                         continue;
                     };
-                    if let Some(open) = self.recording(id) {
+                    if let Some(open) = self.recording(id, s.t) {
                         if let Err(e) = open.sample(s) {
                             self.fail(e);
                         }
@@ -225,7 +228,7 @@ impl Writer {
                 }
             }
             Record::Frame(f) => {
-                if let Some(open) = self.recording(f.scan_id) {
+                if let Some(open) = self.recording(f.scan_id, f.t) {
                     if let Err(e) = open.frame(&f) {
                         self.fail(e);
                     }
@@ -244,9 +247,9 @@ impl Writer {
         }
     }
 
-    /// The open recording of `scan_id`, opening it (and closing another scan's) if needed; `None`
-    /// if it cannot be opened (logged) or failed before.
-    fn recording(&mut self, scan_id: i64) -> Option<&mut OpenRecording> {
+    /// The open recording of `scan_id`, opening it (and closing another scan's) if needed at a
+    /// record of control-thread time `t`; `None` if it cannot be opened (logged) or failed before.
+    fn recording(&mut self, scan_id: i64, t: f64) -> Option<&mut OpenRecording> {
         if self.closed.contains(&scan_id) {
             return None;
         }
@@ -264,6 +267,7 @@ impl Writer {
                 scan_id,
                 self.control_period_s,
                 self.dropped.load(Ordering::Relaxed),
+                t,
             ) {
                 Ok(o) => self.open = Some(o),
                 Err(e) => {

@@ -40,13 +40,22 @@ pub fn pose_in_frame() -> Value {
             "pose": pose()}})
 }
 
+fn vector3(description: &str) -> Value {
+    json!({"title": "foxglove.Vector3", "type": "object", "description": description,
+        "properties": {
+            "x": {"type": ["number", "null"]}, "y": {"type": ["number", "null"]},
+            "z": {"type": ["number", "null"]}}})
+}
+
 pub fn contact_wrench() -> Value {
     json!({"title": "spinesweep.ContactWrench", "type": "object",
-        "description": "Measured contact force of the probe on the skin along the probe's axis (the telemetry carries this component only)",
+        "description": "The force/torque sensor's whole reading in its own frame (as the sensor gives it, before the controller's zeroing in the air), and the controller's estimate of the contact force along the probe's axis",
         "properties": {
             "timestamp": time(),
-            "frame_id": {"type": "string"},
-            "force_normal_n": {"type": ["number", "null"], "description": "N"}}})
+            "frame_id": {"type": "string", "description": "the sensor's frame"},
+            "force": vector3("N, sensor frame"),
+            "torque": vector3("N·m, sensor frame"),
+            "force_normal_n": {"type": ["number", "null"], "description": "estimated contact force along the probe's axis, N"}}})
 }
 
 pub fn setpoint() -> Value {

@@ -21,6 +21,7 @@ fn sample(seq: u64, t: f64, scan_id: Option<i64>) -> LiveSample {
         eta_s: 3.0,
         update_us: 120.0,
         dropped: 0,
+        ft_wrench: [0.5, -0.25, 9.5, 0.01, -0.02, 0.003],
     }
 }
 
@@ -43,7 +44,15 @@ fn a_scan_is_written_whole_and_reads_back_channel_by_channel() {
     let samples: Vec<_> = (0..100)
         .map(|i| sample(i, 1.0 + i as f64 * 0.004, Some(7)))
         .collect();
+    let unix_ns = || {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .expect("after 1970")
+            .as_nanos() as u64
+    };
+    let opened_after_ns = unix_ns();
     w.apply(Record::Samples(samples));
+    let opened_before_ns = unix_ns();
     w.apply(Record::Frame(LiveFrame {
         scan_id: 7,
         index: 0,
@@ -77,9 +86,18 @@ fn a_scan_is_written_whole_and_reads_back_channel_by_channel() {
     assert!(!scan_dir(&dir, 7).join(PARTIAL_NAME).exists());
     let bytes = std::fs::read(&path).expect("finished file");
     let mut image = None;
+    let mut wrench = None;
+    let mut first_log_ns = None;
     let c = read(&bytes, |m| {
+        first_log_ns.get_or_insert(m.log_time);
         if m.channel.topic == "/ultrasound/image" {
-            image = Some(serde_json::from_slice::<serde_json::Value>(&m.data)?);
+            image = Some((
+                m.log_time,
+                serde_json::from_slice::<serde_json::Value>(&m.data)?,
+            ));
+        }
+        if m.channel.topic == "/probe/wrench" && wrench.is_none() {
+            wrench = Some(serde_json::from_slice::<serde_json::Value>(&m.data)?);
         }
         Ok(())
     })
@@ -99,12 +117,34 @@ fn a_scan_is_written_whole_and_reads_back_channel_by_channel() {
     assert_eq!(c.channels["/ultrasound/frame"], 1);
     assert_eq!(c.messages, 101 * 6 + 2);
     assert!((c.duration_s - 0.4).abs() < 1e-9, "{}", c.duration_s);
-    let image = image.expect("an image");
+    // Log times are ns since the Unix epoch: the first record's is the wall clock when the file
+    // was opened, and the rest keep the control thread's spacing (the frame at t = 1.2 s is
+    // 0.2 s after the first sample at t = 1.0 s).
+    let first_log_ns = first_log_ns.expect("messages");
+    assert!(
+        (opened_after_ns..=opened_before_ns).contains(&first_log_ns),
+        "first log time {first_log_ns} ns, opened between {opened_after_ns} and {opened_before_ns}"
+    );
+    let (image_log_ns, image) = image.expect("an image");
+    assert_eq!(image_log_ns - first_log_ns, 200_000_000);
     assert_eq!(image["format"], "png");
     assert_eq!(
         image["timestamp"],
-        serde_json::json!({"sec": 1, "nsec": 200_000_000})
+        serde_json::json!({"sec": image_log_ns / 1_000_000_000,
+            "nsec": image_log_ns % 1_000_000_000})
     );
+    // The FT300's whole reading in its frame, beside the estimated contact force.
+    let wrench = wrench.expect("a wrench");
+    assert_eq!(wrench["frame_id"], "ft300");
+    assert_eq!(
+        wrench["force"],
+        serde_json::json!({"x": 0.5, "y": -0.25, "z": 9.5})
+    );
+    assert_eq!(
+        wrench["torque"],
+        serde_json::json!({"x": 0.01, "y": -0.02, "z": 0.003})
+    );
+    assert_eq!(wrench["force_normal_n"], 9.5);
     let png = base64::engine::general_purpose::STANDARD
         .decode(image["data"].as_str().expect("base64"))
         .expect("decodes");
