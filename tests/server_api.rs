@@ -1916,6 +1916,7 @@ async fn the_setup_link_expires_and_dies_once_an_admin_exists(pool: SqlitePool) 
     let token = s.issue_setup_token().await.expect("ok").expect("token");
     spinesweep_server::auth::create_user(
         &pool,
+        &s.passwords,
         "root",
         spinesweep_server::auth::Role::Admin,
         "correct horse battery",

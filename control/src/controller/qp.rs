@@ -13,17 +13,37 @@
 //! constrained directions: zero for METHOD.md's rigid contact, a damping term for a compliant one, or
 //! an admittance law in servo actuation.
 //!
-//! The Clarabel solver is built once from the first problem (so its equilibration fits the real data)
-//! and updated in place every tick, as Clarabel's `data_updating` allows. Our code allocates nothing
-//! per tick; Clarabel 0.11.1 itself makes one small allocation per solve (its timers rebuild a
-//! nested map on every `solve()`, and they cannot be switched off; `controller_no_alloc` pins this
+//! Each tick the problem is first solved with its inequalities left out, in closed form
+//! (`equality_qp.rs`): when that minimiser satisfies every bound and the pyramid, it is the QP's
+//! solution (all KKT conditions hold with zero multipliers on the inequalities; it is checked
+//! against the contact rows too). In contact, pressing well inside `[0, f_max]` with torques inside
+//! their limits, that is the usual case. Otherwise an inequality binds and Clarabel solves it.
+//!
+//! The Clarabel solver is built once from the first problem and updated in place whenever it is
+//! needed, as Clarabel's `data_updating` allows. Nothing here allocates per tick (Clarabel's solve
+//! timers are kept from allocating, see `keep_solver_timers`; `controller_no_alloc` pins this
 //! down). A solver status other than `Solved` is returned as data, never a panic.
 
+use super::equality_qp::EqualityQp;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use nalgebra::{DMatrix, DVector};
+
+/// How far the closed-form solution may miss a contact row, relative to the row's size.
+const EQUALITY_TOL: f64 = 1e-9;
+
+/// Why the solver could not be built (set-up, not real-time).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum QpSetupError {
+    #[error("clarabel settings: {0}")]
+    Settings(String),
+    #[error("clarabel: {0}")]
+    Solver(String),
+    #[error("first QP: {0:?}")]
+    FirstProblem(QpFailure),
+}
 
 /// Why the QP did not give a usable solution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -121,11 +141,20 @@ pub struct InnerQp {
     objective: f64,
     /// `μ/√2` of the last problem's friction pyramid.
     mu_p: f64,
+    /// Fault injection's hook: the next solve's pressing-force bounds cross.
+    fail_next: bool,
+    /// The closed form with the inequalities left out, its candidate, and the last solution's
+    /// multipliers (Clarabel's `z`, or `[λ; 0]` from the closed form).
+    equality: EqualityQp,
+    candidate: Vec<f64>,
+    dual: Vec<f64>,
+    closed_form: bool,
+    closed_form_enabled: bool,
 }
 
 impl InnerQp {
     /// Builds the solver for `n` joints and `n_c` contact forces from a first problem.
-    pub fn new(n: usize, nc: usize, first: &QpInputs) -> Result<Self, String> {
+    pub fn new(n: usize, nc: usize, first: &QpInputs) -> Result<Self, QpSetupError> {
         let m = n + nc;
         let nv = n + 6;
         let n_pyr = if nc == 3 { 4 } else { 0 };
@@ -170,24 +199,38 @@ impl InnerQp {
                 SupportedConeT::NonnegativeConeT(2 * m),
             ]
         };
-        // Clarabel's defaults, but for two measured choices. Ruiz equilibration off: these
-        // problems are small and their scale is set by the task weights on purpose, and
-        // equilibrating them took 9.3 interior-point iterations per tick on the board run against
-        // 5.3 without (`cargo bench --bench tick`, `qp_iterations_mean`), with the same board
-        // figures to the fourth digit. Gap and feasibility tolerances 1e-7 instead of 1e-8: a
-        // newton-metre torque and a newton force solved to 1e-7 relative is far below the
-        // sensor's 0.01 N resolution, and saves about 0.4 iterations more.
+        // Clarabel's defaults, but for these measured choices (the controller's own QPs along
+        // 3,000 ticks of the board run replayed through Clarabel, medians per solve on this
+        // machine; `controller_qp` checks the KKT residuals of the solutions either way):
+        // - Ruiz equilibration off: these problems are small and their scale is set by the task
+        //   weights on purpose; equilibrating them took 9.3 interior-point iterations per tick
+        //   against 5.5 without, with the same board figures to the fourth digit.
+        // - Gap and feasibility tolerances 1e-7 instead of 1e-8: a newton-metre torque and a
+        //   newton force solved to 1e-7 relative is far below the sensor's 0.01 N resolution, and
+        //   saves about 0.4 iterations more.
+        // - No iterative refinement of the KKT solves: each of the two solves per iteration
+        //   otherwise takes one refinement step (a residual and a second solve) for directions
+        //   the next iteration corrects anyway: 34.5 → 26.5 µs per solve, the same iterations,
+        //   the equality residual 2e-13 instead of 8e-14 relative (the test bound is 1e-7).
+        // - Steps to 0.999 of the way to the cone's boundary instead of 0.99: 5.5 → 4.7
+        //   iterations, 26.5 → 22.6 µs.
+        // The direct solver stays QDLDL ("auto" picks it; faer is for large problems), presolve
+        // stays off (it removes infinite bounds, which these problems have none of, and forbids
+        // data updates), and the data are updated in place every tick (`update_P/q/A/b`).
         let settings: DefaultSettings<f64> = DefaultSettingsBuilder::default()
             .equilibrate_enable(false)
             .tol_gap_abs(1e-7)
             .tol_gap_rel(1e-7)
             .tol_feas(1e-7)
+            .iterative_refinement_enable(false)
+            .max_step_fraction(0.999)
+            .direct_solve_method("qdldl".to_string())
             .verbose(false)
             .presolve_enable(false)
             .input_sparse_dropzeros(false)
             .max_iter(60)
             .build()
-            .map_err(|e| format!("clarabel settings: {e}"))?;
+            .map_err(|e| QpSetupError::Settings(e.to_string()))?;
         let mut me = Self {
             n,
             nc,
@@ -215,14 +258,20 @@ impl InnerQp {
                 &[SupportedConeT::NonnegativeConeT(1)],
                 DefaultSettings::default(),
             )
-            .map_err(|e| format!("clarabel: {e}"))?,
+            .map_err(|e| QpSetupError::Solver(e.to_string()))?,
             u: vec![0.0; m],
             status: QpStatus::Other,
             iterations: 0,
             objective: 0.0,
             mu_p: 0.0,
+            fail_next: false,
+            equality: EqualityQp::new(m, nc),
+            candidate: vec![0.0; m],
+            dual: vec![0.0; n_con],
+            closed_form: false,
+            closed_form_enabled: true,
         };
-        me.build(first).map_err(|e| format!("first QP: {e:?}"))?;
+        me.build(first).map_err(QpSetupError::FirstProblem)?;
         let p_csc = CscMatrix {
             nzval: me.p_vals.clone(),
             ..p_csc
@@ -232,8 +281,11 @@ impl InnerQp {
             ..a_csc
         };
         me.solver = DefaultSolver::new(&p_csc, &me.q, &a_csc, &me.b_con, &cones, settings)
-            .map_err(|e| format!("clarabel: {e}"))?;
+            .map_err(|e| QpSetupError::Solver(e.to_string()))?;
         me.keep_solver_timers();
+        // One solve now, so that the timers' maps exist before the loop: most ticks need no
+        // Clarabel solve, and the first one may come late (the status of this one is not used).
+        me.solver.solve();
         Ok(me)
     }
 
@@ -255,7 +307,27 @@ impl InnerQp {
 
     /// Fills `A`, `b`, `P`, `q` and the constraint data from the inputs (no solve).
     fn build(&mut self, x: &QpInputs) -> Result<(), QpFailure> {
-        let (n, nc, m) = (self.n, self.nc, self.m);
+        self.build_task_map(x);
+        self.build_objective(x);
+        self.build_contact_rows(x);
+        self.build_constraint_data(x);
+        let finite = self
+            .p_vals
+            .iter()
+            .chain(&self.q)
+            .chain(&self.a_vals)
+            .chain(&self.b_con)
+            .all(|v| v.is_finite());
+        if finite {
+            Ok(())
+        } else {
+            Err(QpFailure::NonFiniteData)
+        }
+    }
+
+    /// `v = A u + b`: `Γ`, `M⁻¹ J_cᵀ`, `A` and `b`.
+    fn build_task_map(&mut self, x: &QpInputs) {
+        let (n, nc) = (self.n, self.nc);
         let nu = 6 - nc;
         // Γ = M⁻¹ (J_uᵀ f_u − c − g)
         for i in 0..n {
@@ -312,7 +384,11 @@ impl InnerQp {
         for c in 0..nc {
             self.b[n + nu + c] = 0.0;
         }
-        // P = Aᵀ W A, q = Aᵀ W (b − v*)
+    }
+
+    /// `P = Aᵀ W A` (and its upper triangle, Clarabel's), `q = Aᵀ W (b − v*)`.
+    fn build_objective(&mut self, x: &QpInputs) {
+        let m = self.m;
         for r in 0..self.nv {
             for j in 0..m {
                 self.wa[(r, j)] = x.weights[r] * self.a[(r, j)];
@@ -333,6 +409,11 @@ impl InnerQp {
                 k += 1;
             }
         }
+    }
+
+    /// The contact constraint's rows and right-hand side.
+    fn build_contact_rows(&mut self, x: &QpInputs) {
+        let (n, nc) = (self.n, self.nc);
         // Contact constraint rows: [J_c M⁻¹, J_c M⁻¹ J_cᵀ] u = a_n − J̇_c q̇ − J_c Γ.
         for c in 0..nc {
             for j in 0..n {
@@ -355,6 +436,12 @@ impl InnerQp {
             }
             self.b_con[c] = rhs;
         }
+    }
+
+    /// The constraint matrix's values in Clarabel's pattern (contact rows, bounds, pyramid) and
+    /// the right-hand sides of the bounds (crossed once for fault injection's hook).
+    fn build_constraint_data(&mut self, x: &QpInputs) {
+        let (n, nc, m) = (self.n, self.nc, self.m);
         let mu_p = x.mu / std::f64::consts::SQRT_2;
         self.mu_p = mu_p;
         let mut k = 0;
@@ -386,26 +473,22 @@ impl InnerQp {
             self.b_con[nc + j] = x.u_max[j];
             self.b_con[nc + m + j] = -x.u_min[j];
         }
+        if std::mem::take(&mut self.fail_next) {
+            // f_max + 1 ≤ f_c ≤ f_max: no solution, and Clarabel finds none.
+            self.b_con[nc + 2 * m - 1] = -(x.u_max[m - 1] + 1.0);
+        }
         for r in nc + 2 * m..self.n_con {
             self.b_con[r] = 0.0;
-        }
-        let finite = self
-            .p_vals
-            .iter()
-            .chain(&self.q)
-            .chain(&self.a_vals)
-            .chain(&self.b_con)
-            .all(|v| v.is_finite());
-        if finite {
-            Ok(())
-        } else {
-            Err(QpFailure::NonFiniteData)
         }
     }
 
     /// Builds and solves this tick's QP; on success the solution is in [`u`](Self::u).
     pub fn solve(&mut self, x: &QpInputs) -> Result<(), QpFailure> {
         self.build(x)?;
+        self.closed_form = self.closed_form_enabled && self.solve_without_inequalities();
+        if self.closed_form {
+            return Ok(());
+        }
         let updated = self
             .solver
             .update_P(&self.p_vals)
@@ -425,7 +508,93 @@ impl InnerQp {
             return Err(QpFailure::Status(self.status));
         }
         self.u.copy_from_slice(&sol.x);
+        self.dual.copy_from_slice(&sol.z);
         Ok(())
+    }
+
+    /// The closed-form minimiser with the inequalities left out, taken as the solution when it
+    /// meets the contact rows and satisfies every inequality.
+    fn solve_without_inequalities(&mut self) -> bool {
+        let nc = self.nc;
+        let mut lambda = [0.0; 3];
+        let solved = self.equality.solve(
+            &self.p,
+            &self.q,
+            &self.eq_row,
+            &self.b_con[..nc],
+            &mut self.candidate,
+            &mut lambda[..nc],
+        );
+        if !(solved && self.meets_contact_rows() && self.within_inequalities()) {
+            return false;
+        }
+        self.u.copy_from_slice(&self.candidate);
+        self.dual.fill(0.0);
+        self.dual[..nc].copy_from_slice(&lambda[..nc]);
+        self.status = QpStatus::Solved;
+        self.iterations = 0;
+        let u = &self.u;
+        let mut objective = 0.0;
+        for i in 0..self.m {
+            let mut pu = 0.0;
+            for j in 0..self.m {
+                pu += self.p[(i, j)] * u[j];
+            }
+            objective += u[i] * (0.5 * pu + self.q[i]);
+        }
+        self.objective = objective;
+        true
+    }
+
+    /// The candidate on the contact rows `E u = d`, to `EQUALITY_TOL` of each row's size.
+    fn meets_contact_rows(&self) -> bool {
+        let u = &self.candidate;
+        (0..self.nc).all(|c| {
+            let (mut eu, mut size) = (0.0, self.b_con[c].abs());
+            for j in 0..self.m {
+                eu += self.eq_row[(c, j)] * u[j];
+                size += (self.eq_row[(c, j)] * u[j]).abs();
+            }
+            (eu - self.b_con[c]).abs() <= EQUALITY_TOL * size.max(1.0)
+        })
+    }
+
+    /// The candidate inside the bounds (as this tick's constraint data state them) and, for
+    /// `n_c = 3`, inside the friction pyramid `|f_x|, |f_y| ≤ μ/√2 · f_n`.
+    fn within_inequalities(&self) -> bool {
+        let (n, nc, m) = (self.n, self.nc, self.m);
+        let u = &self.candidate;
+        let bounded = (0..m).all(|j| u[j] <= self.b_con[nc + j] && -u[j] <= self.b_con[nc + m + j]);
+        if !bounded || nc != 3 {
+            return bounded;
+        }
+        let limit = self.mu_p * u[n + 2];
+        [u[n], -u[n], u[n + 1], -u[n + 1]]
+            .iter()
+            .all(|f| *f <= limit)
+    }
+
+    /// For checks and benchmarks: with `false`, every problem goes to Clarabel (as before the
+    /// closed form existed); `true` (the default) tries the closed form first.
+    pub fn set_closed_form(&mut self, enabled: bool) {
+        self.closed_form_enabled = enabled;
+    }
+
+    /// Whether the last solution came from the closed form (no inequality bound), not Clarabel.
+    pub fn solved_in_closed_form(&self) -> bool {
+        self.closed_form
+    }
+
+    /// Fault injection's solver-failure hook: the next solve is given crossing bounds on the
+    /// pressing force (`f_max + 1 ≤ f_c ≤ f_max`), so that Clarabel finds it infeasible and the
+    /// failure path runs exactly as for a real one. The bounds are the caller's again after it.
+    pub fn fail_next_solve(&mut self) {
+        self.fail_next = true;
+    }
+
+    /// The pressing force of the last solution, N (the last entry of `u`).
+    pub fn pressing_force_n(&self) -> f64 {
+        self.u[self.m - 1]
     }
 
     /// The last solution `u = [τ; f_c]`.
@@ -443,6 +612,7 @@ impl InnerQp {
     pub fn status(&self) -> QpStatus {
         self.status
     }
+    /// Clarabel's interior-point iterations for the last solution (0: the closed form).
     pub fn iterations(&self) -> u32 {
         self.iterations
     }
@@ -478,6 +648,6 @@ impl InnerQp {
     }
     /// The dual solution `z` (Clarabel's sign convention: `P u + q + Aᵀ z = 0`).
     pub fn dual(&self) -> &[f64] {
-        &self.solver.solution.z
+        &self.dual
     }
 }

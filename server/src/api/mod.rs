@@ -9,6 +9,7 @@ pub mod profiles;
 pub mod recordings;
 pub mod reports;
 pub mod results;
+pub mod scan_data;
 pub mod scans;
 pub mod scene;
 pub mod session;
@@ -26,6 +27,7 @@ pub fn router() -> Router<AppState> {
         .merge(clinic::router())
         .merge(patients::router())
         .merge(scans::router())
+        .merge(scan_data::router())
         .merge(frames::router())
         .merge(scene::router())
         .merge(results::router())

@@ -1,5 +1,6 @@
 //! Command-line subcommands.
 mod audit_cmd;
+mod bench_abort;
 mod bench_cmd;
 mod demonstrate_cmd;
 mod emulate_cmd;
