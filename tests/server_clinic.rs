@@ -9,7 +9,10 @@
 //!   5° (the earlier visits are records written into the database beside the real scan);
 //! - the printable report, signed by the admin, printed to PDF by headless Chromium
 //!   (`--print-to-pdf`), its pages counted (`pdfinfo`) and its text read (`pdftotext`);
-//! - HTTPS with a certificate the test makes (openssl): HSTS and `Secure` cookies.
+//! - HTTPS with a certificate the test makes (openssl): HSTS and `Secure` cookies;
+//! - accounts: disabled and enabled, passwords changed, sessions and API keys revoked, by the
+//!   admin API and by `spinesweep user` / `spinesweep apikey` beside the running server; each
+//!   ends the requests and the live sockets it should, and each is in the audit trail.
 //!
 //! Needs chromium, poppler-utils and openssl (scripts/test installs them); without them it fails.
 use serde_json::{json, Value};
@@ -649,4 +652,371 @@ async fn https_with_a_certificate_the_test_makes_sends_hsts_and_secure_cookies()
         !String::from_utf8_lossy(&plain.stdout).contains("\"ok\""),
         "plain HTTP answered"
     );
+}
+
+/// Signs `name` in; the session cookie (`None`: refused, with the status).
+async fn login(addr: &str, name: &str, password: &str) -> Result<String, u16> {
+    let (s, h, _) = http(
+        addr,
+        "POST",
+        "/api/v1/session",
+        None,
+        Some(json!({"name": name, "password": password})),
+    )
+    .await;
+    if s != 200 {
+        return Err(s);
+    }
+    let set = header(&h, "set-cookie").expect("a cookie");
+    Ok(set.split(';').next().expect("cookie").to_string())
+}
+
+/// The robot's live stream, opened with a session cookie or (`ssk_…`) an API key.
+async fn robot_socket(addr: &str, credential: &str) -> Ws {
+    if !credential.starts_with("ssk_") {
+        return live_socket(addr, "/api/v1/robot/live", credential).await;
+    }
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut req = format!("ws://{addr}/api/v1/robot/live")
+        .into_client_request()
+        .expect("request");
+    req.headers_mut().insert(
+        "authorization",
+        format!("Bearer {credential}").parse().expect("header"),
+    );
+    tokio_tungstenite::connect_async(req)
+        .await
+        .expect("websocket")
+        .0
+}
+
+/// Reads the socket until the server closes it; the close code. Panics if it is still open after
+/// `within` (a revocation that did not reach the socket).
+async fn closed_by_server(ws: &mut Ws, within: Duration) -> u16 {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let read = async {
+        while let Some(m) = ws.next().await {
+            match m {
+                Ok(Message::Close(f)) => return f.map_or(1005, |f| u16::from(f.code)),
+                Ok(_) => continue,
+                Err(_) => return 1006,
+            }
+        }
+        1006
+    };
+    tokio::time::timeout(within, read)
+        .await
+        .expect("the socket was not closed")
+}
+
+/// Runs `spinesweep ARGS --config CONFIG --json` with `stdin`; its JSON output.
+fn cli(config: &Path, args: &[&str], stdin: &str) -> Value {
+    use std::io::Write;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_spinesweep"))
+        .args(args)
+        .arg("--config")
+        .arg(config)
+        .arg("--json")
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    child
+        .stdin
+        .take()
+        .expect("stdin")
+        .write_all(stdin.as_bytes())
+        .expect("write");
+    let out = child.wait_with_output().expect("run");
+    assert!(
+        out.status.success(),
+        "spinesweep {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("one JSON object")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn accounts_disabled_passwords_changed_and_keys_revoked_end_their_sessions_and_sockets() {
+    let dir = tempdir("accounts");
+    let config = write_config(&dir, "max");
+    let server = start(&config);
+    let addr = server.addr.clone();
+    let admin = setup_admin(&server).await;
+    let (s, bob) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/users",
+        Some(&admin),
+        Some(json!({"name": "bob", "role": "operator", "password": "bob's first password"})),
+    )
+    .await;
+    assert_eq!(s, 201, "{bob}");
+    let bob_id = bob["id"].as_i64().expect("id");
+    assert_eq!(bob["disabled_at"], Value::Null);
+    let me = |cookie: String| {
+        let addr = addr.clone();
+        async move {
+            http(&addr, "GET", "/api/v1/session", Some(&cookie), None)
+                .await
+                .0
+        }
+    };
+
+    // --- the admin disables bob: his session and socket end at once, he cannot sign in ---
+    let session = login(&addr, "bob", "bob's first password")
+        .await
+        .expect("login");
+    let mut socket = robot_socket(&addr, &session).await;
+    assert_eq!(me(session.clone()).await, 200);
+    let (s, b) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/users/{bob_id}/disable"),
+        Some(&session),
+        None,
+    )
+    .await;
+    assert_eq!(s, 403, "an operator may not: {b}");
+    let (s, b) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/users/{bob_id}/disable"),
+        Some(&admin),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{b}");
+    assert!(b["disabled_at"].is_string() && b["sessions"] == 0, "{b}");
+    assert_eq!(me(session.clone()).await, 401, "the next request");
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(5)).await,
+        1008
+    );
+    assert_eq!(login(&addr, "bob", "bob's first password").await, Err(403));
+    let (s, b) = json_call(&addr, "POST", "/api/v1/users/1/disable", Some(&admin), None).await;
+    assert_eq!(s, 409, "not one's own account: {b}");
+
+    // --- enabled again; the admin sets his password: old sessions end, the old password fails ---
+    let (s, b) = json_call(
+        &addr,
+        "POST",
+        &format!("/api/v1/users/{bob_id}/enable"),
+        Some(&admin),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200, "{b}");
+    let session = login(&addr, "bob", "bob's first password")
+        .await
+        .expect("enabled");
+    let mut socket = robot_socket(&addr, &session).await;
+    let (s, _, _) = http(
+        &addr,
+        "PUT",
+        &format!("/api/v1/users/{bob_id}/password"),
+        Some(&admin),
+        Some(json!({"password": "bob's second password"})),
+    )
+    .await;
+    assert_eq!(s, 204);
+    assert_eq!(me(session.clone()).await, 401);
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(5)).await,
+        1008
+    );
+    assert_eq!(login(&addr, "bob", "bob's first password").await, Err(401));
+
+    // --- bob changes his own: his other sessions end, the new cookie works ---
+    let first = login(&addr, "bob", "bob's second password")
+        .await
+        .expect("login");
+    let second = login(&addr, "bob", "bob's second password")
+        .await
+        .expect("login");
+    let (s, h, _) = http(
+        &addr,
+        "PUT",
+        "/api/v1/session/password",
+        Some(&first),
+        Some(json!({"current_password": "bob's second password", "password": "bob's third password"})),
+    )
+    .await;
+    assert_eq!(s, 200);
+    let renewed = header(&h, "set-cookie").expect("a new cookie");
+    let renewed = renewed.split(';').next().expect("cookie").to_string();
+    assert_eq!(me(first).await, 401);
+    assert_eq!(me(second.clone()).await, 401);
+    assert_eq!(me(renewed.clone()).await, 200);
+
+    // --- the admin ends all his sessions ---
+    let mut socket = robot_socket(&addr, &renewed).await;
+    let (s, _, _) = http(
+        &addr,
+        "DELETE",
+        &format!("/api/v1/users/{bob_id}/sessions"),
+        Some(&admin),
+        None,
+    )
+    .await;
+    assert_eq!(s, 204);
+    assert_eq!(me(renewed).await, 401);
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(5)).await,
+        1008
+    );
+
+    // --- the command line beside the running server: disable, and a running server sees it ---
+    let session = login(&addr, "bob", "bob's third password")
+        .await
+        .expect("login");
+    let mut socket = robot_socket(&addr, &session).await;
+    let out = cli(&config, &["user", "disable", "bob"], "");
+    assert_eq!(out["disabled"], true, "{out}");
+    assert_eq!(out["sessions_ended"], 1, "{out}");
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(10)).await,
+        1008
+    );
+    assert_eq!(me(session).await, 401);
+    let listed = cli(&config, &["user", "list"], "");
+    let row = listed["users"]
+        .as_array()
+        .expect("users")
+        .iter()
+        .find(|u| u["name"] == "bob")
+        .expect("bob")
+        .clone();
+    assert!(row["disabled_at"].is_string(), "{row}");
+    cli(&config, &["user", "enable", "bob"], "");
+    cli(
+        &config,
+        &["user", "passwd", "bob"],
+        "bob's fourth password\n",
+    );
+    assert_eq!(login(&addr, "bob", "bob's third password").await, Err(401));
+    let session = login(&addr, "bob", "bob's fourth password")
+        .await
+        .expect("login");
+    let out = cli(&config, &["user", "revoke-sessions", "bob"], "");
+    assert_eq!(out["sessions_ended"], 1, "{out}");
+
+    // --- API keys: listed, revoked by the API and by the command line ---
+    let tablet = cli(&config, &["apikey", "create", "--name", "tablet-1"], "");
+    let tablet_key = tablet["key"].as_str().expect("key").to_string();
+    let (s, k) = json_call(
+        &addr,
+        "POST",
+        "/api/v1/api-keys",
+        Some(&admin),
+        Some(json!({"name": "tablet-2", "phi": true})),
+    )
+    .await;
+    assert_eq!(s, 201, "{k}");
+    let second_key = k["key"].as_str().expect("key").to_string();
+    let (s, keys) = json_call(&addr, "GET", "/api/v1/api-keys", Some(&admin), None).await;
+    assert_eq!(s, 200);
+    let phi: Vec<(String, bool)> = keys
+        .as_array()
+        .expect("keys")
+        .iter()
+        .map(|k| {
+            (
+                k["name"].as_str().unwrap_or("").to_string(),
+                k["phi"] == true,
+            )
+        })
+        .collect();
+    assert_eq!(
+        phi,
+        [
+            ("tablet-1".to_string(), false),
+            ("tablet-2".to_string(), true)
+        ]
+    );
+    assert_eq!(me(tablet_key.clone()).await, 200);
+    let mut socket = robot_socket(&addr, &tablet_key).await;
+    let (s, _, _) = http(
+        &addr,
+        "DELETE",
+        &format!("/api/v1/api-keys/{}", tablet["id"]),
+        Some(&admin),
+        None,
+    )
+    .await;
+    assert_eq!(s, 204);
+    assert_eq!(me(tablet_key).await, 401, "a revoked key stops at once");
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(5)).await,
+        1008
+    );
+    let mut socket = robot_socket(&addr, &second_key).await;
+    let out = cli(&config, &["apikey", "revoke", "tablet-2"], "");
+    assert_eq!(out["revoked"], true, "{out}");
+    assert_eq!(
+        me(second_key).await,
+        401,
+        "revoked by the command line: at once"
+    );
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(10)).await,
+        1008
+    );
+    let listed = cli(&config, &["apikey", "list"], "");
+    assert!(
+        listed["api_keys"]
+            .as_array()
+            .expect("keys")
+            .iter()
+            .all(|k| k["revoked_at"].is_string()),
+        "{listed}"
+    );
+
+    // --- every action is in the audit trail, by whom ---
+    tokio::time::sleep(Duration::from_millis(400)).await; // the sealer's period
+    let (s, audit) = json_call(
+        &addr,
+        "GET",
+        "/api/v1/audit?per_page=200",
+        Some(&admin),
+        None,
+    )
+    .await;
+    assert_eq!(s, 200);
+    let rows: Vec<(String, String, String)> = audit["items"]
+        .as_array()
+        .expect("items")
+        .iter()
+        .map(|r| {
+            (
+                r["actor_kind"].as_str().unwrap_or("").to_string(),
+                r["action"].as_str().unwrap_or("").to_string(),
+                r["target_kind"].as_str().unwrap_or("").to_string(),
+            )
+        })
+        .collect();
+    for (actor, action, target) in [
+        ("user", "disable", "user"),
+        ("user", "login_refused", "user"),
+        ("user", "enable", "user"),
+        ("user", "set_password", "user"),
+        ("user", "change_password", "user"),
+        ("user", "revoke_sessions", "user"),
+        ("cli", "disable", "user"),
+        ("cli", "enable", "user"),
+        ("cli", "set_password", "user"),
+        ("cli", "revoke_sessions", "user"),
+        ("user", "revoke", "api_key"),
+        ("cli", "revoke", "api_key"),
+    ] {
+        assert!(
+            rows.iter()
+                .any(|r| r == &(actor.to_string(), action.to_string(), target.to_string())),
+            "no audit row {actor} {action} {target} in {rows:?}"
+        );
+    }
+    drop(server);
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -146,7 +146,15 @@ async fn schemathesis_finds_no_server_error_and_the_server_survives() {
         (
             "admin session",
             format!("Cookie: {cookie}"),
-            vec!["--exclude-operation-id", "logout"],
+            // Each of these ends the admin's own session, and the rest of the run with it.
+            vec![
+                "--exclude-operation-id",
+                "logout",
+                "--exclude-operation-id",
+                "revoke_sessions",
+                "--exclude-operation-id",
+                "set_password",
+            ],
         ),
     ];
     let mut failed = Vec::new();

@@ -163,7 +163,7 @@ async fn caller_of(parts: &Parts, state: &AppState) -> Result<Caller, ApiError> 
     }
     let row: Option<(i64, String, String, i64)> = sqlx::query_as(
         "SELECT u.id, u.name, u.role, s.expires_at FROM sessions s JOIN users u ON u.id = s.user_id
-         WHERE s.token_hash = ? AND s.expires_at > ?",
+         WHERE s.token_hash = ? AND s.expires_at > ? AND u.disabled_at IS NULL",
     )
     .bind(&hash)
     .bind(now)

@@ -4,6 +4,7 @@
 //! [`app`] builds the whole router from an [`AppState`]; `spinesweep serve` binds it, and the tests
 //! call it with `oneshot` on a fresh database.
 pub mod abort;
+pub mod accounts;
 pub mod api;
 pub mod audit;
 pub mod auth;

@@ -12,8 +12,10 @@ use utoipa::{Modify, OpenApi};
     paths(
         crate::healthz, clinic::clinic,
         session::setup_status, session::setup, session::login, session::logout, session::me,
-        admin::create_user, admin::list_users, admin::create_key, admin::list_keys, admin::revoke_key,
-        admin::list_audit,
+        session::change_password,
+        admin::create_user, admin::list_users, admin::disable_user, admin::enable_user,
+        admin::set_password, admin::revoke_sessions, admin::create_key, admin::list_keys,
+        admin::revoke_key, admin::list_audit,
         patients::create, patients::list, patients::fetch, patients::update, patients::force_preview,
         patients::progression,
         patients::policy,

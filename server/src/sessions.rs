@@ -8,7 +8,12 @@
 //! that time.
 //!
 //! Each entry also tells the live sockets opened with it when it ends ([`SessionEnd`]): at logout,
-//! when it is found revoked, and at its expiry.
+//! when it is found revoked, and at its expiry. Sockets opened with an API key are told the same
+//! way when the key is revoked ([`SessionCache::watch_key`]).
+//!
+//! An account disabled, a password changed or a key revoked by this server ends its entries at
+//! once; by another process (`spinesweep user`, `spinesweep apikey`), within [`REVOCATION_POLL`]:
+//! `serve` compares the cache with the database that often ([`SessionCache::drop_revoked`]).
 use crate::auth::{Role, User};
 use sqlx::SqlitePool;
 use std::collections::HashMap;
@@ -18,6 +23,12 @@ use tokio::sync::watch;
 
 /// How old an entry may be before a request that may query the database checks it again.
 pub const RECHECK: Duration = Duration::from_secs(10);
+
+/// How often `serve` looks in the database for sessions and API keys revoked by another process.
+pub const REVOCATION_POLL: Duration = Duration::from_secs(1);
+
+/// How far off a key's sockets' [`SessionEnd::expires_at`] is: keys do not expire.
+const KEY_LIFETIME_S: i64 = 100 * 365 * 86_400;
 
 /// What the cache knows of a session token (by its SHA-256).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -62,6 +73,8 @@ struct Entry {
 #[derive(Default)]
 pub struct SessionCache {
     entries: Mutex<HashMap<String, Entry>>,
+    /// API keys with live sockets, by key id: told when the key is revoked.
+    keys: Mutex<HashMap<i64, watch::Sender<bool>>>,
 }
 
 impl SessionCache {
@@ -153,6 +166,67 @@ impl SessionCache {
             ended: e.ended.subscribe(),
             expires_at: e.expires_at,
         })
+    }
+
+    /// For a live socket opened with an API key: when the key is revoked.
+    pub fn watch_key(&self, key_id: i64) -> SessionEnd {
+        let mut keys = self.keys.lock().unwrap_or_else(|e| e.into_inner());
+        let ended = keys
+            .entry(key_id)
+            .or_insert_with(|| watch::Sender::new(false))
+            .subscribe();
+        SessionEnd {
+            ended,
+            expires_at: crate::auth::now_unix() + KEY_LIFETIME_S,
+        }
+    }
+
+    /// A key was revoked: its sockets close.
+    pub fn end_key(&self, key_id: i64) {
+        let mut keys = self.keys.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(tx) = keys.remove(&key_id) {
+            tx.send_replace(true);
+        }
+    }
+
+    /// Ends what the database no longer holds: sessions deleted (a password changed, an account
+    /// disabled, sessions revoked) and API keys revoked, by another process. An entry checked
+    /// after the query began (a login meanwhile) is kept.
+    pub async fn drop_revoked(&self, db: &SqlitePool) -> Result<(), sqlx::Error> {
+        let began = Instant::now();
+        let live: Vec<String> = sqlx::query_scalar(
+            "SELECT s.token_hash FROM sessions s JOIN users u ON u.id = s.user_id
+             WHERE s.expires_at > ? AND u.disabled_at IS NULL",
+        )
+        .bind(crate::auth::now_unix())
+        .fetch_all(db)
+        .await?;
+        let live: std::collections::HashSet<String> = live.into_iter().collect();
+        self.lock().retain(|hash, e| {
+            let keep = live.contains(hash) || e.checked >= began;
+            if !keep {
+                e.ended.send_replace(true);
+            }
+            keep
+        });
+        let watched: Vec<i64> = {
+            let mut keys = self.keys.lock().unwrap_or_else(|e| e.into_inner());
+            // Keys whose every socket has closed are forgotten.
+            keys.retain(|_, tx| tx.receiver_count() > 0);
+            keys.keys().copied().collect()
+        };
+        for id in watched {
+            let revoked: bool = sqlx::query_scalar(
+                "SELECT COUNT(*) = 0 FROM api_keys WHERE id = ? AND revoked_at IS NULL",
+            )
+            .bind(id)
+            .fetch_one(db)
+            .await?;
+            if revoked {
+                self.end_key(id);
+            }
+        }
+        Ok(())
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Entry>> {

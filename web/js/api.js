@@ -79,6 +79,17 @@ export const api = {
   signReport: (id, statement) => request('POST', `/scans/${id}/report/signoff`, statement ? { statement } : {}),
   audit: (params) => request('GET', '/audit' + q(params)),
 
+  users: () => request('GET', '/users'),
+  createUser: (u) => request('POST', '/users', u),
+  disableUser: (id) => request('POST', `/users/${id}/disable`),
+  enableUser: (id) => request('POST', `/users/${id}/enable`),
+  setUserPassword: (id, password) => request('PUT', `/users/${id}/password`, { password }),
+  revokeUserSessions: (id) => request('DELETE', `/users/${id}/sessions`),
+  changeOwnPassword: (current_password, password) => request('PUT', '/session/password', { current_password, password }),
+  apiKeys: () => request('GET', '/api-keys'),
+  createApiKey: (k) => request('POST', '/api-keys', k),
+  revokeApiKey: (id) => request('DELETE', `/api-keys/${id}`),
+
   demonstrations: (params) => request('GET', '/demonstrations' + q(params)),
   demonstration: (id) => request('GET', `/demonstrations/${id}`),
   recordDemonstration: (d) => request('POST', '/demonstrations', d),

@@ -16,6 +16,7 @@ const routes = [
   [/^\/demonstrations$/, () => import('./pages/demonstrations.js'), { nav: 'demonstrations' }],
   [/^\/profiles$/, () => import('./pages/profiles.js'), { nav: 'profiles', params: () => ({ id: null }) }],
   [/^\/profiles\/(\d+)$/, () => import('./pages/profiles.js'), { nav: 'profiles', params: (m) => ({ id: Number(m[1]) }) }],
+  [/^\/admin$/, () => import('./pages/admin.js'), { nav: 'admin' }],
 ];
 
 const SIGNED_IN = 'spinesweep.signed-in';
@@ -101,6 +102,8 @@ function showShell(me, nav) {
   top.hidden = !me;
   if (!me) return;
   document.getElementById('who').textContent = `${me.name} (${me.role || me.kind})`;
+  // The accounts page is an admin's; the server refuses its calls to anyone else all the same.
+  document.getElementById('nav-admin').hidden = me.role !== 'admin';
   for (const a of top.querySelectorAll('nav a')) {
     if (a.dataset.nav === nav) a.setAttribute('aria-current', 'page');
     else a.removeAttribute('aria-current');

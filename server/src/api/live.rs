@@ -27,7 +27,7 @@ pub fn router() -> Router<AppState> {
 
 /// Live telemetry (JSON at 50 Hz) and frames (binary PNG at 10 fps) of one scan.
 #[utoipa::path(get, path = "/api/v1/scans/{id}/live", tag = "live", params(("id" = i64, Path)),
-    responses((status = 101, description = "WebSocket: JSON text messages of type `sample`, `frame` (followed by a binary PNG), `ended`, `lagged`. The console of the operator who started the scan sends `{\"type\":\"heartbeat\"}` here at least every `heartbeat_timeout_s` while it runs, or the scan faults (nobody else's heartbeats count, nor hers on another stream). A session's socket closes (1008) when the session ends: logout, revocation, expiry"),
+    responses((status = 101, description = "WebSocket: JSON text messages of type `sample`, `frame` (followed by a binary PNG), `ended`, `lagged`. The console of the operator who started the scan sends `{\"type\":\"heartbeat\"}` here at least every `heartbeat_timeout_s` while it runs, or the scan faults (nobody else's heartbeats count, nor hers on another stream). A session's socket closes (1008) when the session ends: logout, revocation, expiry; an API key's when the key is revoked"),
         (status = 401, body = crate::error::ErrorBody), (status = 404, body = crate::error::ErrorBody)),
     security(("session" = []), ("api_key" = [])))]
 pub async fn scan_live(
@@ -78,14 +78,14 @@ impl Beats {
     }
 }
 
-/// When a person's socket must close: when their session ends (`None` for an API key).
+/// When a socket must close: when the person's session ends, or the API key is revoked.
 fn session_of(
     state: &AppState,
     caller: &Caller,
     headers: &HeaderMap,
 ) -> ApiResult<Option<SessionEnd>> {
     match caller {
-        Caller::ApiKey { .. } => Ok(None),
+        Caller::ApiKey { id, .. } => Ok(Some(state.sessions.watch_key(*id))),
         Caller::User(_) => {
             let token = auth::session_cookie(headers).ok_or(ApiError::Unauthorized)?;
             state

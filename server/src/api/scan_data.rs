@@ -12,8 +12,7 @@ use axum::routing::get;
 use axum::Router;
 
 pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/scans/{id}/telemetry.csv", get(telemetry_csv))
+    Router::new().route("/scans/{id}/telemetry.csv", get(telemetry_csv))
 }
 
 /// The scan's telemetry at the live rate (50 Hz), as CSV. Recorded in the audit trail as an export.

@@ -1,13 +1,14 @@
-//! First-run setup, login and logout.
+//! First-run setup, login and logout, and changing one's own password.
 use super::Json;
+use crate::accounts;
 use crate::audit::{self, Actor};
-use crate::auth::{self, Caller, ClientAddr, Role, User, SESSION_COOKIE};
+use crate::auth::{self, Caller, ClientAddr, Operator, Role, User, SESSION_COOKIE};
 use crate::error::{ApiError, ApiResult};
 use crate::AppState;
 use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{get, put};
 use axum::Router;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -16,6 +17,55 @@ pub fn router() -> Router<AppState> {
     Router::new()
         .route("/setup", get(setup_status).post(setup))
         .route("/session", get(me).post(login).delete(logout))
+        .route("/session/password", put(change_password))
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+pub struct PasswordChange {
+    pub current_password: String,
+    /// At least 10 characters.
+    pub password: String,
+}
+
+/// Changes the caller's own password. Every session of the account ends (its sockets close) and
+/// this one is replaced by a new session cookie. Audited.
+#[utoipa::path(put, path = "/api/v1/session/password", tag = "session", request_body = PasswordChange,
+    responses((status = 200, body = User), (status = 401, body = crate::error::ErrorBody),
+        (status = 403, description = "the current password is wrong, or an API key", body = crate::error::ErrorBody),
+        (status = 422, body = crate::error::ErrorBody)))]
+pub async fn change_password(
+    State(state): State<AppState>,
+    Operator(user): Operator,
+    Json(req): Json<PasswordChange>,
+) -> ApiResult<Response> {
+    if auth::check_password(&req.password).is_err() {
+        return Err(ApiError::field("password", "at least 10 characters"));
+    }
+    let phc: String = sqlx::query_scalar("SELECT password_hash FROM users WHERE id = ?")
+        .bind(user.id)
+        .fetch_one(&state.db)
+        .await?;
+    let ok = state
+        .passwords
+        .place()?
+        .verify(req.current_password.clone(), Some(phc))
+        .await?;
+    if !ok {
+        return Err(ApiError::Forbidden("the current password is wrong".into()));
+    }
+    let ended = accounts::set_password(&state.db, &state.passwords, user.id, &req.password).await?;
+    state.sessions.end_user(user.id);
+    audit::record(
+        &state.db,
+        &Caller::User(user.clone()).actor(),
+        "change_password",
+        "user",
+        Some(user.id),
+        Some(serde_json::json!({"sessions_ended": ended})),
+    )
+    .await?;
+    let cookie = new_session(&state, &user).await?;
+    Ok((cookie, Json(user)).into_response())
 }
 
 /// How long a refused login (429, 503) is held before it is answered.
@@ -137,15 +187,16 @@ pub async fn login(
             return Err(e);
         }
     };
-    let row: Option<(i64, String, String)> =
-        sqlx::query_as("SELECT id, role, password_hash FROM users WHERE name = ?")
-            .bind(&req.name)
-            .fetch_optional(&state.db)
-            .await?;
+    let row: Option<(i64, String, String, bool)> = sqlx::query_as(
+        "SELECT id, role, password_hash, disabled_at IS NOT NULL FROM users WHERE name = ?",
+    )
+    .bind(&req.name)
+    .fetch_optional(&state.db)
+    .await?;
     // An unknown name is checked against a stand-in hash, so timing does not tell names.
-    let (id, role, phc) = match row {
-        Some((id, role, phc)) => (id, role, Some(phc)),
-        None => (0, String::new(), None),
+    let (id, role, phc, disabled) = match row {
+        Some((id, role, phc, disabled)) => (id, role, Some(phc), disabled),
+        None => (0, String::new(), None, false),
     };
     let ok = place.verify(req.password.clone(), phc).await?;
     let role = Role::parse(&role);
@@ -167,6 +218,25 @@ pub async fn login(
         return Err(ApiError::Unauthorized);
     };
     state.login_limits.succeeded(&req.name);
+    if disabled {
+        // Told only to whoever knows the password: it says nothing of which names exist.
+        audit::record(
+            &state.db,
+            &Actor {
+                kind: "user",
+                id: Some(id),
+                name: req.name.clone(),
+            },
+            "login_refused",
+            "user",
+            Some(id),
+            Some(serde_json::json!({"reason": "the account is disabled"})),
+        )
+        .await?;
+        return Err(ApiError::Forbidden(
+            "this account is disabled: ask an administrator".into(),
+        ));
+    }
     let user = User {
         id,
         name: req.name,

@@ -50,9 +50,10 @@ enum Command {
     Emulate(emulate_cmd::EmulateArgs),
     /// Run the scanning server: HTTP API, operator console, live streams, records.
     Serve(serve_cmd::ServeArgs),
-    /// Manage accounts (`user add --role operator NAME`, password from stdin).
+    /// Manage accounts (`user add --role operator NAME`, `list`, `disable`, `enable`, `passwd`,
+    /// `revoke-sessions`; passwords from stdin).
     User(user_cmd::UserArgs),
-    /// Manage read-only API keys for tablets (`apikey create --name tablet-1`).
+    /// Manage read-only API keys for tablets (`apikey create --name tablet-1`, `list`, `revoke`).
     Apikey(user_cmd::ApiKeyArgs),
     /// The audit trail's integrity (`audit verify`: the hash chain recomputed).
     Audit(audit_cmd::AuditArgs),

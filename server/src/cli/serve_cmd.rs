@@ -138,6 +138,7 @@ async fn serve(
     }
     let pump = pump::spawn_pump(state.clone());
     let sealer = tokio::spawn(seal_audit(state.db.clone()));
+    let revocations = tokio::spawn(watch_revocations(state.clone()));
     let db = state.db.clone();
     tracing::info!(%addr, data = %cfg.data_dir.display(), "listening");
     say(format, &format!("listening on {scheme}://{addr}"));
@@ -178,6 +179,7 @@ async fn serve(
     }
     pump.abort();
     sealer.abort();
+    revocations.abort();
     let _ = spinesweep_server::audit::seal(&db).await;
     Ok(())
 }
@@ -189,6 +191,18 @@ async fn seal_audit(db: sqlx::SqlitePool) {
             tracing::error!(error = %e, "sealing the audit trail");
         }
         tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+    }
+}
+
+/// Ends the sessions and API keys' sockets that another process (`spinesweep user`, `spinesweep
+/// apikey`) revoked, every `sessions::REVOCATION_POLL`.
+async fn watch_revocations(state: AppState) {
+    use spinesweep_server::sessions::REVOCATION_POLL;
+    loop {
+        tokio::time::sleep(REVOCATION_POLL).await;
+        if let Err(e) = state.sessions.drop_revoked(&state.db).await {
+            tracing::warn!(error = %e, "looking for revoked sessions and API keys");
+        }
     }
 }
 

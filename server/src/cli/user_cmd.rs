@@ -1,6 +1,9 @@
-//! `spinesweep user add` and `spinesweep apikey create`: accounts and tablet keys from the command
-//! line (the password is read from stdin, never from an argument).
+//! `spinesweep user add|list|disable|enable|passwd|revoke-sessions` and `spinesweep apikey
+//! create|list|revoke`: accounts and tablet keys from the command line (a password is read from
+//! stdin, never from an argument). Each change is audited as the command line's; a running server
+//! ends the sessions and sockets it revokes within `sessions::REVOCATION_POLL`.
 use super::{print_json, CliError};
+use spinesweep_server::accounts;
 use spinesweep_server::audit::{self, Actor};
 use spinesweep_server::auth::{self, Role};
 use spinesweep_server::error::ApiError;
@@ -17,6 +20,47 @@ pub struct UserArgs {
 enum UserWhat {
     /// Create an account; the password is the first line of stdin.
     Add(UserAddArgs),
+    /// List the accounts (disabled or not, live sessions).
+    List(ListArgs),
+    /// Disable an account: it cannot sign in, its sessions end.
+    Disable(UserTarget),
+    /// Enable a disabled account again.
+    Enable(UserTarget),
+    /// Set an account's password (the first line of stdin); its sessions end.
+    Passwd(UserTarget),
+    /// End every session of an account.
+    RevokeSessions(UserTarget),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct UserTarget {
+    /// Account name.
+    name: String,
+    #[arg(long, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ListArgs {
+    #[arg(long, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct KeyTarget {
+    /// The key's holder name, or its id.
+    name: String,
+    #[arg(long, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -43,6 +87,10 @@ pub struct ApiKeyArgs {
 enum ApiKeyWhat {
     /// Create a read-only API key (shown once; stored hashed).
     Create(ApiKeyCreateArgs),
+    /// List the API keys (never the keys).
+    List(ListArgs),
+    /// Revoke an API key: it stops working.
+    Revoke(KeyTarget),
 }
 
 #[derive(Debug, clap::Args)]
@@ -74,27 +122,110 @@ fn api_error(e: ApiError) -> CliError {
                 .join("; "),
         ),
         ApiError::Conflict(m) => CliError::Failed(anyhow::anyhow!(m)),
+        ApiError::NotFound(what) => CliError::Usage(format!("no such {what}")),
         other => CliError::Failed(anyhow::anyhow!("{other}: {other:?}")),
     }
 }
 
 pub fn run_user(a: UserArgs) -> Result<(), CliError> {
-    let UserWhat::Add(a) = a.what;
-    auth::check_name(&a.name).map_err(|e| CliError::Usage(format!("NAME: {e}")))?;
+    match a.what {
+        UserWhat::Add(a) => add_user(a),
+        UserWhat::List(a) => {
+            let (rt, pool) = super::serve_cmd::open_db(&a.config)?;
+            let users = rt
+                .block_on(accounts::list_users(&pool))
+                .map_err(api_error)?;
+            if a.json {
+                return print_json(&serde_json::json!({ "users": users }));
+            }
+            for u in users {
+                let state = if u.disabled_at.is_some() {
+                    "disabled"
+                } else {
+                    "active"
+                };
+                println!(
+                    "{:>4}  {:<24} {:<9} {:<9} {} sessions",
+                    u.id, u.name, u.role, state, u.sessions
+                );
+            }
+            Ok(())
+        }
+        UserWhat::Disable(t) => change_user(t, "disable"),
+        UserWhat::Enable(t) => change_user(t, "enable"),
+        UserWhat::Passwd(t) => change_user(t, "set_password"),
+        UserWhat::RevokeSessions(t) => change_user(t, "revoke_sessions"),
+    }
+}
+
+/// The first line of stdin, checked as a password.
+fn read_password() -> Result<String, CliError> {
     let mut password = String::new();
     std::io::stdin()
         .lock()
         .read_line(&mut password)
         .map_err(|e| CliError::Usage(format!("reading the password from stdin: {e}")))?;
-    let password = password.trim_end_matches(['\n', '\r']);
-    auth::check_password(password)
+    let password = password.trim_end_matches(['\n', '\r']).to_string();
+    auth::check_password(&password)
         .map_err(|e| CliError::Usage(format!("password (stdin): {e}")))?;
+    Ok(password)
+}
+
+/// One audited change of an account: `disable`, `enable`, `set_password`, `revoke_sessions`.
+fn change_user(t: UserTarget, action: &'static str) -> Result<(), CliError> {
+    let password = match action {
+        "set_password" => Some(read_password()?),
+        _ => None,
+    };
+    let (rt, pool) = super::serve_cmd::open_db(&t.config)?;
+    let (user, ended) = rt
+        .block_on(async {
+            let user = accounts::user_named(&pool, &t.name).await?;
+            let ended = match (action, &password) {
+                ("disable", _) => accounts::set_disabled(&pool, user.id, true).await?.1,
+                ("enable", _) => accounts::set_disabled(&pool, user.id, false).await?.1,
+                ("set_password", Some(pw)) => {
+                    let passwords = spinesweep_server::passwords::PasswordPool::new(1, 1)
+                        .map_err(ApiError::internal)?;
+                    accounts::set_password(&pool, &passwords, user.id, pw).await?
+                }
+                _ => accounts::revoke_sessions(&pool, user.id).await?,
+            };
+            audit::record(
+                &pool,
+                &Actor::cli(),
+                action,
+                "user",
+                Some(user.id),
+                Some(serde_json::json!({"name": user.name, "sessions_ended": ended})),
+            )
+            .await?;
+            audit::seal(&pool).await?;
+            Ok::<_, ApiError>((accounts::user(&pool, user.id).await?, ended))
+        })
+        .map_err(api_error)?;
+    if t.json {
+        print_json(&serde_json::json!({
+            "id": user.id, "name": user.name, "action": action,
+            "disabled": user.disabled_at.is_some(), "sessions_ended": ended}))
+    } else {
+        println!(
+            "{action} '{}' (id {}): {ended} sessions ended",
+            user.name, user.id
+        );
+        Ok(())
+    }
+}
+
+fn add_user(a: UserAddArgs) -> Result<(), CliError> {
+    auth::check_name(&a.name).map_err(|e| CliError::Usage(format!("NAME: {e}")))?;
+    let password = read_password()?;
     let (rt, pool) = super::serve_cmd::open_db(&a.config)?;
     let passwords = spinesweep_server::passwords::PasswordPool::new(1, 1)
         .map_err(|e| CliError::Failed(anyhow::anyhow!("starting the password hashing: {e}")))?;
     let id = rt
         .block_on(async {
-            let id = auth::create_user(&pool, &passwords, &a.name, a.role, password).await?;
+            let id = auth::create_user(&pool, &passwords, &a.name, a.role, &password).await?;
             audit::record(
                 &pool,
                 &Actor::cli(),
@@ -117,18 +248,56 @@ pub fn run_user(a: UserArgs) -> Result<(), CliError> {
 }
 
 pub fn run_apikey(a: ApiKeyArgs) -> Result<(), CliError> {
-    let ApiKeyWhat::Create(a) = a.what;
+    match a.what {
+        ApiKeyWhat::Create(a) => create_key(a),
+        ApiKeyWhat::List(a) => {
+            let (rt, pool) = super::serve_cmd::open_db(&a.config)?;
+            let keys = rt.block_on(accounts::list_keys(&pool)).map_err(api_error)?;
+            if a.json {
+                return print_json(&serde_json::json!({ "api_keys": keys }));
+            }
+            for k in keys {
+                let state = k.revoked_at.as_deref().unwrap_or("active");
+                let phi = if k.phi { "phi" } else { "pseudonymised" };
+                println!("{:>4}  {:<24} {:<13} {state}", k.id, k.name, phi);
+            }
+            Ok(())
+        }
+        ApiKeyWhat::Revoke(t) => {
+            let (rt, pool) = super::serve_cmd::open_db(&t.config)?;
+            let key = rt
+                .block_on(async {
+                    let key = accounts::key_named(&pool, &t.name).await?;
+                    accounts::revoke_key(&pool, key.id).await?;
+                    audit::record(
+                        &pool,
+                        &Actor::cli(),
+                        "revoke",
+                        "api_key",
+                        Some(key.id),
+                        Some(serde_json::json!({"name": key.name})),
+                    )
+                    .await?;
+                    audit::seal(&pool).await?;
+                    Ok::<_, ApiError>(key)
+                })
+                .map_err(api_error)?;
+            if t.json {
+                print_json(&serde_json::json!({"id": key.id, "name": key.name, "revoked": true}))
+            } else {
+                println!("revoked API key '{}' (id {})", key.name, key.id);
+                Ok(())
+            }
+        }
+    }
+}
+
+fn create_key(a: ApiKeyCreateArgs) -> Result<(), CliError> {
     auth::check_name(&a.name).map_err(|e| CliError::Usage(format!("--name: {e}")))?;
     let (rt, pool) = super::serve_cmd::open_db(&a.config)?;
     let (id, key) = rt
         .block_on(async {
-            let (id, key) = auth::create_api_key(&pool, &a.name).await?;
-            if a.phi {
-                sqlx::query("UPDATE api_keys SET phi = 1 WHERE id = ?")
-                    .bind(id)
-                    .execute(&pool)
-                    .await?;
-            }
+            let (id, key) = accounts::create_key(&pool, &a.name, a.phi).await?;
             audit::record(
                 &pool,
                 &Actor::cli(),
