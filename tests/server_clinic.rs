@@ -900,8 +900,14 @@ async fn accounts_disabled_passwords_changed_and_keys_revoked_end_their_sessions
     let session = login(&addr, "bob", "bob's fourth password")
         .await
         .expect("login");
+    let mut socket = robot_socket(&addr, &session).await;
     let out = cli(&config, &["user", "revoke-sessions", "bob"], "");
     assert_eq!(out["sessions_ended"], 1, "{out}");
+    assert_eq!(
+        closed_by_server(&mut socket, Duration::from_secs(10)).await,
+        1008
+    );
+    assert_eq!(me(session).await, 401);
 
     // --- API keys: listed, revoked by the API and by the command line ---
     let tablet = cli(&config, &["apikey", "create", "--name", "tablet-1"], "");

@@ -268,6 +268,19 @@ mod tests {
         assert_eq!(c.lookup("h4", 0), Lookup::Missing);
     }
 
+    #[test]
+    fn an_api_keys_sockets_end_when_it_is_revoked_and_no_other_keys() {
+        let c = SessionCache::new();
+        let (a, b, other) = (c.watch_key(7), c.watch_key(7), c.watch_key(8));
+        c.end_key(7);
+        assert!(*a.ended.borrow() && *b.ended.borrow());
+        assert!(!*other.ended.borrow());
+        assert!(
+            other.expires_at > crate::auth::now_unix() + 86_400,
+            "keys do not expire"
+        );
+    }
+
     #[tokio::test]
     async fn a_sockets_wait_ends_at_logout_or_expiry() {
         let c = SessionCache::new();

@@ -23,18 +23,19 @@ enum UserWhat {
     /// List the accounts (disabled or not, live sessions).
     List(ListArgs),
     /// Disable an account: it cannot sign in, its sessions end.
-    Disable(UserTarget),
+    Disable(Target),
     /// Enable a disabled account again.
-    Enable(UserTarget),
+    Enable(Target),
     /// Set an account's password (the first line of stdin); its sessions end.
-    Passwd(UserTarget),
+    Passwd(Target),
     /// End every session of an account.
-    RevokeSessions(UserTarget),
+    RevokeSessions(Target),
 }
 
+/// The account, or the API key, a command changes.
 #[derive(Debug, clap::Args)]
-pub struct UserTarget {
-    /// Account name.
+pub struct Target {
+    /// The account's name; for a key, its holder's name or its id.
     name: String,
     #[arg(long, default_value = "config/default.toml")]
     config: PathBuf,
@@ -45,17 +46,6 @@ pub struct UserTarget {
 
 #[derive(Debug, clap::Args)]
 pub struct ListArgs {
-    #[arg(long, default_value = "config/default.toml")]
-    config: PathBuf,
-    /// Print one JSON object.
-    #[arg(long)]
-    json: bool,
-}
-
-#[derive(Debug, clap::Args)]
-pub struct KeyTarget {
-    /// The key's holder name, or its id.
-    name: String,
     #[arg(long, default_value = "config/default.toml")]
     config: PathBuf,
     /// Print one JSON object.
@@ -90,7 +80,7 @@ enum ApiKeyWhat {
     /// List the API keys (never the keys).
     List(ListArgs),
     /// Revoke an API key: it stops working.
-    Revoke(KeyTarget),
+    Revoke(Target),
 }
 
 #[derive(Debug, clap::Args)]
@@ -172,7 +162,7 @@ fn read_password() -> Result<String, CliError> {
 }
 
 /// One audited change of an account: `disable`, `enable`, `set_password`, `revoke_sessions`.
-fn change_user(t: UserTarget, action: &'static str) -> Result<(), CliError> {
+fn change_user(t: Target, action: &'static str) -> Result<(), CliError> {
     let password = match action {
         "set_password" => Some(read_password()?),
         _ => None,
