@@ -450,6 +450,7 @@ impl ServiceCycle {
             eta_s: 0.0,
             update_us: self.last_update_us,
             dropped: self.dropped,
+            ft_wrench: self.io.ft.wrench.into(),
         }
     }
 }

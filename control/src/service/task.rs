@@ -209,14 +209,23 @@ impl ScanTask {
     pub(super) fn into_result(self: Box<Self>) -> Box<ScanResult> {
         // Without ground truth (the drivers) the force error is the measured one.
         let truth = self.rows.iter().all(|r| r.force_true_n.is_finite());
-        let force = ErrorFigures::of(self.rows.iter().map(|r| {
+        // The figures are the sweep's: after a fault the rows go on through the safe state (its
+        // back-off is checked on them), whose ramp of the force to zero against the setpoint is
+        // no tracking error (issue 23).
+        let (sweep_t0, fault_t) = (self.sweep_t0.unwrap_or(0.0), self.fault_t);
+        let sweep = || {
+            self.rows
+                .iter()
+                .filter(move |r| fault_t.is_none_or(|tf| sweep_t0 + r.t < tf))
+        };
+        let force = ErrorFigures::of(sweep().map(|r| {
             if truth {
                 r.force_true_n - r.force_ref_n
             } else {
                 r.force_measured_n - r.force_ref_n
             }
         }));
-        let lateral_mm = ErrorFigures::of(self.rows.iter().map(|r| r.lateral_error_m * 1000.0));
+        let lateral_mm = ErrorFigures::of(sweep().map(|r| r.lateral_error_m * 1000.0));
         let me = *self;
         Box::new(ScanResult {
             scan_id: me.scan_id,

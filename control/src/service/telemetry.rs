@@ -78,6 +78,9 @@ pub struct Sample {
     pub update_us: f64,
     /// Frames and telemetry samples dropped so far because the server was behind.
     pub dropped: u64,
+    /// The force/torque sensor's last reading, whole: `[fx, fy, fz, mx, my, mz]` in N and N·m,
+    /// sensor frame, as the device gives it (before the controller's zeroing in the air).
+    pub ft_wrench: [f64; 6],
 }
 
 /// Fault codes in telemetry for the controller's own faults.
@@ -137,6 +140,9 @@ impl Words<SAMPLE_WORDS> for Sample {
         w[23] = f64_to_word(self.eta_s);
         w[24] = f64_to_word(self.update_us);
         w[25] = self.dropped;
+        for i in 0..6 {
+            w[26 + i] = f64_to_word(self.ft_wrench[i]);
+        }
     }
     fn from_words(w: &[u64; SAMPLE_WORDS]) -> Self {
         Self {
@@ -156,6 +162,7 @@ impl Words<SAMPLE_WORDS> for Sample {
             eta_s: word_to_f64(w[23]),
             update_us: word_to_f64(w[24]),
             dropped: w[25],
+            ft_wrench: std::array::from_fn(|i| word_to_f64(w[26 + i])),
         }
     }
 }
