@@ -305,11 +305,23 @@ async fn a_scan_gets_its_results_and_its_coronal_image_exports_as_dicom_read_bac
     let files = listed["files"].as_array().expect("files");
     assert_eq!(files.len(), 1, "{listed}");
     let file = PathBuf::from(files[0].as_str().expect("path"));
+    // The command line (at the server, with the records' access) writes the record as it is;
+    // the tablet's key, made without --phi, gets the same instance pseudonymised.
+    let exported = std::fs::read(&file).expect("the exported file");
+    assert_ne!(exported, dcm, "a read-only key without --phi gets no name or birth date");
     assert_eq!(
-        std::fs::read(&file).expect("the exported file"),
+        spinesweep_server::dicom::pseudonymised(&exported, "E2E-1").expect("pseudonymise"),
         dcm,
         "one instance per scan"
     );
+    let (s, _, by_operator) = get(
+        &addr,
+        &format!("/api/v1/scans/{id}/coronal.dcm"),
+        Some(&cookie),
+    )
+    .await;
+    assert_eq!(s, 200);
+    assert_eq!(by_operator, exported, "an account gets the record as it is");
     for (args, needle) in [
         (vec!["--scan", "999999"], "scan not found"),
         (vec!["--scan", "abc"], "abc"),
