@@ -11,18 +11,9 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-/// Cycles other helpers of issue 19 are removing, each named by its crate and its modules (sorted).
-/// Remove an entry when the cycle is gone; the test fails on a stale entry. The coordinator empties
-/// this list when the branches are merged.
-const KNOWN_CYCLES: &[(&str, &[&str])] = &[
-    // Removed by helper "us" (recon/coronal ↔ recon/curvature).
-    ("control", &["recon::coronal", "recon::curvature"]),
-    // Came with the server work merged into main: `sessions` takes `Role`, `User` and `now_unix`
-    // from `auth`, which looks sessions up (issue 20, helper "srvsafe"), and `audit` and `auth`
-    // use each other (issue 23's audit chain, helper "clinic"). Theirs to remove (e.g. the account
-    // types and the actor in a module of their own, below all three).
-    ("server", &["audit", "auth", "sessions"]),
-];
+/// Cycles tolerated for a while, each named by its crate and its modules (sorted); the test fails
+/// on a stale entry. Empty since issue 19: a new cycle is a failure, not an entry here.
+const KNOWN_CYCLES: &[(&str, &[&str])] = &[];
 
 #[test]
 fn no_module_reaches_itself_through_crate_paths() {

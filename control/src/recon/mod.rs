@@ -43,10 +43,12 @@
 //! nearest the apex, the kind follows from it (T2..T11 thoracic, T12..L1 thoracolumbar, L2..
 //! lumbar).
 
+mod annotate;
 pub mod coronal;
 pub mod curvature;
 pub mod frames;
 pub mod image;
+pub mod tips;
 mod volume;
 
 pub use curvature::{measure, MeasuredCurveReport, Measurement, VertebraPoint};
