@@ -120,7 +120,7 @@ pub fn row_hash(r: &AuditEntry) -> String {
         r.detail,
     ])
     .to_string();
-    crate::auth::token_hash(&text)
+    crate::identity::token_hash(&text)
 }
 
 /// What `spinesweep audit verify` found.

@@ -7,53 +7,17 @@
 //! [`SessionOperator`] finds it nowhere else.
 use crate::audit::Actor;
 use crate::error::ApiError;
+use crate::identity::hex;
+pub use crate::identity::{now_unix, token_hash, Role, User};
 use crate::passwords::PasswordPool;
 use crate::sessions::Lookup;
 use crate::AppState;
 use axum::extract::FromRequestParts;
 use axum::http::header::{AUTHORIZATION, COOKIE};
 use axum::http::request::Parts;
-use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
-use utoipa::ToSchema;
 
 /// Name of the session cookie.
 pub const SESSION_COOKIE: &str = "spinesweep_session";
-
-/// Roles of a person's account.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum Role {
-    /// Manages accounts and API keys, reads the audit trail, and can do all an operator can.
-    Admin,
-    /// Registers patients, creates, starts and aborts scans.
-    Operator,
-}
-
-impl Role {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Role::Admin => "admin",
-            Role::Operator => "operator",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Role> {
-        match s {
-            "admin" => Some(Role::Admin),
-            "operator" => Some(Role::Operator),
-            _ => None,
-        }
-    }
-}
-
-/// A logged-in person.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, ToSchema)]
-pub struct User {
-    pub id: i64,
-    pub name: String,
-    pub role: Role,
-}
 
 /// An authenticated caller.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -86,21 +50,6 @@ pub fn random_token() -> Result<String, ApiError> {
     Ok(hex(&b))
 }
 
-/// SHA-256 of a secret, hex.
-pub fn token_hash(token: &str) -> String {
-    hex(&Sha256::digest(token.as_bytes()))
-}
-
-fn hex(bytes: &[u8]) -> String {
-    use std::fmt::Write as _;
-    bytes
-        .iter()
-        .fold(String::with_capacity(bytes.len() * 2), |mut s, b| {
-            let _ = write!(s, "{b:02x}");
-            s
-        })
-}
-
 pub use crate::passwords::{hash_password, verify_password};
 
 /// Rules for account names and passwords (the same for the API and the command line).
@@ -117,13 +66,6 @@ pub fn check_password(password: &str) -> Result<(), &'static str> {
     (password.chars().count() >= 10 && password.len() <= 1024)
         .then_some(())
         .ok_or("at least 10 characters")
-}
-
-pub fn now_unix() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs() as i64)
-        .unwrap_or(0)
 }
 
 fn bearer(parts: &Parts) -> Option<&str> {

@@ -14,6 +14,7 @@ pub mod data_lock;
 pub mod db;
 pub mod dicom;
 pub mod error;
+pub mod identity;
 pub mod live;
 pub mod logging;
 pub mod login_limit;

@@ -14,7 +14,7 @@
 //! An account disabled, a password changed or a key revoked by this server ends its entries at
 //! once; by another process (`spinesweep user`, `spinesweep apikey`), within [`REVOCATION_POLL`]:
 //! `serve` compares the cache with the database that often ([`SessionCache::drop_revoked`]).
-use crate::auth::{Role, User};
+use crate::identity::{Role, User};
 use sqlx::SqlitePool;
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -53,7 +53,7 @@ pub struct SessionEnd {
 impl SessionEnd {
     /// Resolves when the session ends: ended, or expired.
     pub async fn wait(&mut self) {
-        let left_s = (self.expires_at - crate::auth::now_unix()).max(0) as u64;
+        let left_s = (self.expires_at - crate::identity::now_unix()).max(0) as u64;
         let expiry = tokio::time::sleep(Duration::from_secs(left_s));
         tokio::select! {
             _ = expiry => {}
@@ -88,7 +88,7 @@ impl SessionCache {
             "SELECT s.token_hash, u.id, u.name, u.role, s.expires_at
              FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.expires_at > ?",
         )
-        .bind(crate::auth::now_unix())
+        .bind(crate::identity::now_unix())
         .fetch_all(db)
         .await?;
         let n = rows.len();
@@ -177,7 +177,7 @@ impl SessionCache {
             .subscribe();
         SessionEnd {
             ended,
-            expires_at: crate::auth::now_unix() + KEY_LIFETIME_S,
+            expires_at: crate::identity::now_unix() + KEY_LIFETIME_S,
         }
     }
 
@@ -198,7 +198,7 @@ impl SessionCache {
             "SELECT s.token_hash FROM sessions s JOIN users u ON u.id = s.user_id
              WHERE s.expires_at > ? AND u.disabled_at IS NULL",
         )
-        .bind(crate::auth::now_unix())
+        .bind(crate::identity::now_unix())
         .fetch_all(db)
         .await?;
         let live: std::collections::HashSet<String> = live.into_iter().collect();
@@ -276,7 +276,7 @@ mod tests {
         assert!(*a.ended.borrow() && *b.ended.borrow());
         assert!(!*other.ended.borrow());
         assert!(
-            other.expires_at > crate::auth::now_unix() + 86_400,
+            other.expires_at > crate::identity::now_unix() + 86_400,
             "keys do not expire"
         );
     }
@@ -284,7 +284,7 @@ mod tests {
     #[tokio::test]
     async fn a_sockets_wait_ends_at_logout_or_expiry() {
         let c = SessionCache::new();
-        c.insert("h", ada(), crate::auth::now_unix() + 3600);
+        c.insert("h", ada(), crate::identity::now_unix() + 3600);
         let mut end = c.watch("h").expect("live");
         let waiting = tokio::spawn(async move { end.wait().await });
         tokio::task::yield_now().await;
@@ -294,7 +294,7 @@ mod tests {
             .await
             .expect("ended at logout")
             .expect("task");
-        c.insert("e", ada(), crate::auth::now_unix() - 1);
+        c.insert("e", ada(), crate::identity::now_unix() - 1);
         let mut end = c.watch("e").expect("still in the map");
         tokio::time::timeout(Duration::from_secs(1), end.wait())
             .await
