@@ -1,6 +1,9 @@
 //! The operator console end to end in headless Chromium: runs `node web/tests/e2e.mjs` (playwright-core
 //! driving Debian's /usr/bin/chromium) against `spinesweep serve` with the simulator at max speed,
-//! and fails if it fails. It installs the console's npm dev dependencies from web/package-lock.json
+//! and fails if it fails. With issue 23's console items (web/tests/clinic.mjs): the length field, the
+//! checklist's patient position, the audit table's width, the PACS panel and its resend, the signed
+//! report and its print CSS, the accounts page, and the follow-up over two visits (the server
+//! restarted on the same data directory with another back). It installs the console's npm dev dependencies from web/package-lock.json
 //! when web/node_modules lacks them. Screenshots and the server's log land in target/console-e2e/.
 //!
 //! Needs node, npm and chromium (`scripts/test` installs chromium). Set SPINESWEEP_SKIP_CONSOLE_E2E=1

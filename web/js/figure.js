@@ -1,6 +1,7 @@
-// Static line figures as SVG (the learned profile's plots): a panel with axes, ticks and labels,
-// polylines, bands (a filled region between two curves) and ellipses. Small on purpose, like
-// plot.js: the console draws a handful of paper-style figures, not a general charting library.
+// Static line figures as SVG (the learned profile's plots, the patient's follow-up): a panel with
+// axes, ticks and labels, polylines, point markers, bands (a filled region between two curves) and
+// ellipses. Small on purpose, like plot.js: the console draws a handful of paper-style figures, not
+// a general charting library.
 
 const NS = 'http://www.w3.org/2000/svg';
 
@@ -34,14 +35,16 @@ function extent(values) {
 
 /**
  * One panel. `layers`: [{ kind: 'line', x, y, color, width?, dash?, opacity? },
- * { kind: 'band', x, lo, hi, color, opacity? }, { kind: 'ellipse', cx, cy, rx, ry, angle, color }].
+ * { kind: 'points', x, y, color, r?, titles?, name? } (a marker per point, each with its title; a
+ * single point, which a line does not show, is seen), { kind: 'band', x, lo, hi, color, opacity? },
+ * { kind: 'ellipse', cx, cy, rx, ry, angle, color }].
  * `legend`: [{ label, color }]. Returns an <svg role="img"> with `label` as its accessible name.
  */
 export function panel({ label, xLabel, yLabel, layers, legend = [], width = 640, height = 220 }) {
   const L = 64, R = 12, T = 24, B = 36;
   const xs = [], ys = [];
   for (const l of layers) {
-    if (l.kind === 'line') { xs.push(...l.x); ys.push(...l.y); }
+    if (l.kind === 'line' || l.kind === 'points') { xs.push(...l.x); ys.push(...l.y); }
     if (l.kind === 'band') { xs.push(...l.x); ys.push(...l.lo, ...l.hi); }
   }
   const [x0, x1] = extent(xs);
@@ -80,6 +83,12 @@ export function panel({ label, xLabel, yLabel, layers, legend = [], width = 640,
         points: pts, fill: 'none', stroke: l.color, 'stroke-width': l.width ?? 1.5,
         'stroke-dasharray': l.dash, 'stroke-opacity': l.opacity ?? 1, class: l.className || 'line',
       }));
+    } else if (l.kind === 'points') {
+      l.x.forEach((x, i) => {
+        const c = svgEl('circle', { cx: X(x).toFixed(1), cy: Y(l.y[i]).toFixed(1), r: l.r ?? 4, fill: l.color, stroke: '#fff', 'stroke-width': 1, class: 'point', 'data-series': l.name });
+        if (l.titles) c.append(svgEl('title', {}, l.titles[i]));
+        g.append(c);
+      });
     } else if (l.kind === 'ellipse') {
       // In data units: drawn as a polygon through the data → pixel map (the axes' scales differ).
       const pts = [];

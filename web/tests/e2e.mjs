@@ -7,12 +7,23 @@
 // render (its pixels sampled), aborts with Esc, sees the scan marked aborted (page and API), opens
 // the results; records two demonstrations (one stopped), learns a profile from them, sees its
 // figures drawn and creates a scan with it; fails on any console error. Screenshots go to target/console-e2e/ (SPINESWEEP_E2E_OUT).
+// Issue 23's console items (web/tests/clinic.mjs) on the same server and browser: the length field
+// takes any whole millimetre (120) and refuses out of range; the checklist names the configured
+// patient position; the audit table fits at 1280 px and tablet widths; a completed whole-spine scan
+// shows PACS "disabled" without a [pacs] table; a clinician's account made on #/admin signs its
+// report from a second browser (the printable report's print CSS checked); the admin disables that
+// account (its session ends), enables it, and makes, uses and revokes an API key. Then the server
+// restarts on the same data directory with another back (right thoracic 25° → 35°), the patient
+// prone and a PACS that does not answer: the checklist says prone, the failed send is shown and
+// resent, and the patient's follow-up charts both visits with the progression flagged.
 import { spawn } from 'node:child_process';
 import { mkdirSync, mkdtempSync, readFileSync, rmSync, writeFileSync, existsSync } from 'node:fs';
 import { tmpdir } from 'node:os';
 import { dirname, join, resolve } from 'node:path';
 import { fileURLToPath } from 'node:url';
+import { createServer } from 'node:net';
 import { chromium } from 'playwright-core';
+import * as clinic from './clinic.mjs';
 
 const repo = resolve(dirname(fileURLToPath(import.meta.url)), '../..');
 const bin = process.env.SPINESWEEP_BIN || join(repo, 'target/debug/spinesweep');
@@ -25,8 +36,9 @@ function fail(msg) {
   throw new Error(msg);
 }
 
-/** config/default.toml with its [server] tables replaced by the test's. */
-function testConfig(dataDir) {
+/** config/default.toml with its [server] tables replaced by the test's: the phantom scanned, the
+ * patient position the checklist names, and a [pacs] table when `pacs` is given. */
+function testConfig(dataDir, { phantom, position, pacs }) {
   const text = readFileSync(join(repo, 'config/default.toml'), 'utf8');
   const kept = [];
   let inServer = false;
@@ -40,40 +52,68 @@ function testConfig(dataDir) {
     'bind = "127.0.0.1:0"',
     `data_dir = ${q(dataDir)}`,
     `web_dir = ${q(join(repo, 'web'))}`,
-    `phantom = ${q(join(repo, 'config/phantoms/straight.toml'))}`,
+    `phantom = ${q(join(repo, 'config/phantoms', phantom))}`,
     `urdf = ${q(join(repo, 'config/robots/xarm6.urdf'))}`,
     'speed = "max"',
     'rt_priority = 0',
+    `patient_position = ${q(position)}`,
     '');
+  if (pacs) {
+    kept.push('[pacs]', `host = ${q(pacs.host)}`, `port = ${pacs.port}`, 'called_ae_title = "ORTHANC"',
+      `timeout_s = ${pacs.timeout_s}`, 'max_attempts = 1', '');
+  }
   return kept.join('\n');
 }
 
-function startServer(dir) {
-  const cfg = join(dir, 'config.toml');
-  writeFileSync(cfg, testConfig(join(dir, 'data')));
+/** `spinesweep serve` on `dir`'s data directory; ready once it listens (and, on a first start,
+ * has printed the setup link). */
+function startServer(dir, name, opts, { firstStart }) {
+  const cfg = join(dir, `config-${name}.toml`);
+  writeFileSync(cfg, testConfig(join(dir, 'data'), opts));
   if (!existsSync(bin)) fail(`no spinesweep binary at ${bin} (cargo build -p spinesweep-server, or set SPINESWEEP_BIN)`);
   const child = spawn(bin, ['serve', '--config', cfg], { stdio: ['ignore', 'pipe', 'pipe'], env: { ...process.env, RUST_LOG: 'warn' } });
   let stderr = '';
   const ready = new Promise((res, rej) => {
-    const timer = setTimeout(() => rej(new Error('the server printed no setup link within 60 s:\n' + stderr)), 60000);
+    const timer = setTimeout(() => rej(new Error(`the server (${name}) was not ready within 60 s:\n` + stderr)), 60000);
     child.stderr.on('data', (d) => {
       stderr += d.toString();
       const link = stderr.match(/create the admin account at (http:\/\/\S+\/setup\?token=[0-9a-f]+)/);
       const listening = stderr.match(/listening on (http:\/\/\S+)/);
-      if (link && listening) { clearTimeout(timer); res({ link: link[1], base: listening[1] }); }
+      if ((link || !firstStart) && listening) { clearTimeout(timer); res({ link: link && link[1], base: listening[1] }); }
     });
-    child.on('exit', (code) => { clearTimeout(timer); rej(new Error(`the server exited (${code}) before it was ready:\n${stderr}`)); });
+    child.on('exit', (code) => { clearTimeout(timer); rej(new Error(`the server (${name}) exited (${code}) before it was ready:\n${stderr}`)); });
   });
   child.stdout.on('data', () => {});
-  return { child, ready, stderr: () => stderr };
+  const exited = new Promise((r) => child.once('exit', r));
+  /** SIGTERM, then the log saved; resolves once it has exited (or after 5 s). */
+  const stop = async () => {
+    if (child.exitCode === null && child.signalCode === null) child.kill('SIGTERM');
+    await Promise.race([exited, new Promise((r) => setTimeout(r, 5000))]);
+    writeFileSync(join(out, `server-${name}.log`), stderr);
+  };
+  return { child, ready, stop };
+}
+
+/** A TCP port that accepts connections and never answers: a PACS that does not respond, so each
+ * send waits for its timeout and then fails (the resend is seen queued first). */
+function silentPacs() {
+  const held = [];
+  const srv = createServer((sock) => { held.push(sock); sock.on('error', () => {}); });
+  return new Promise((res) => srv.listen(0, '127.0.0.1', () => res({
+    host: '127.0.0.1', port: srv.address().port, timeout_s: 3,
+    close: () => { held.forEach((s) => s.destroy()); srv.close(); },
+  })));
 }
 
 async function main() {
   mkdirSync(out, { recursive: true });
   rmSync(join(out, 'failure.png'), { force: true }); // from an earlier failed run
   const dir = mkdtempSync(join(tmpdir(), 'spinesweep-console-e2e-'));
-  const server = startServer(dir);
-  let browser, page;
+  // The first visit scans a right thoracic 25° back with the patient standing, and no PACS; the
+  // second (the server restarted on the same data directory) a right thoracic 35° one, lying prone,
+  // with a PACS that does not answer.
+  let server = startServer(dir, 'first', { phantom: 'right-thoracic-25.toml', position: 'standing' }, { firstStart: true });
+  let browser, page, pacs;
   const problems = [];
   try {
     const { link, base } = await server.ready;
@@ -85,17 +125,22 @@ async function main() {
     });
     page = await browser.newPage({ viewport: { width: 1280, height: 800 } });
     let expect401 = false; // the wrong-password step answers 401, which Chromium logs
-    page.on('console', (m) => {
-      if (m.type() !== 'error') return;
-      if (expect401 && /status of 401/.test(m.text())) return;
-      problems.push(`console error: ${m.text()}`);
-    });
-    page.on('pageerror', (e) => problems.push(`page error: ${e.message}`));
-    page.on('requestfailed', (r) => {
-      const f = r.failure();
-      // A WebSocket or fetch cut by a navigation is not an error of the page.
-      if (f && !/ERR_ABORTED/.test(f.errorText)) problems.push(`request failed: ${r.url()} ${f.errorText}`);
-    });
+    /** Fails the run on the page's console errors (but the refusals `refused()` says are expected),
+     * uncaught errors and failed requests. */
+    const watch = (p, who, refused) => {
+      p.on('console', (m) => {
+        if (m.type() !== 'error') return;
+        if (refused() && /status of 40[13]/.test(m.text())) return;
+        problems.push(`${who}: console error: ${m.text()}`);
+      });
+      p.on('pageerror', (e) => problems.push(`${who}: page error: ${e.message}`));
+      p.on('requestfailed', (r) => {
+        const f = r.failure();
+        // A WebSocket or fetch cut by a navigation is not an error of the page.
+        if (f && !/ERR_ABORTED/.test(f.errorText)) problems.push(`${who}: request failed: ${r.url()} ${f.errorText}`);
+      });
+    };
+    watch(page, 'admin', () => expect401);
     const shot = async (name) => { await page.screenshot({ path: join(out, name + '.png') }); log('screenshot', name); };
 
     // First-run setup from the printed link.
@@ -142,7 +187,12 @@ async function main() {
     await page.waitForURL(/#\/patients\/\d+$/);
     await page.getByRole('heading', { name: 'Patient E2E-001' }).waitFor();
     await page.locator('#policy-force').filter({ hasText: '10.0 N' }).waitFor();
+    const patientId = Number(page.url().match(/#\/patients\/(\d+)$/)[1]);
     await shot('03-patient');
+    // Issue 23: any whole millimetre of length in range (120 mm was refused); out of range, refused
+    // with the range said.
+    await clinic.lengthField(page, patientId);
+    log('length field: 120 mm taken, 0, 401 and 120.5 refused');
     // The list finds it.
     log('patient registered');
 
@@ -177,7 +227,7 @@ async function main() {
       return { ...v.dataset, l5Px: c.dataset.l5Px, t1Px: c.dataset.t1Px, caption: document.querySelector('#view-caption').textContent };
     });
     log('3D scene:', JSON.stringify({ served, drawn }));
-    if (served.phantom !== 'straight' || drawn.phantom !== served.phantom) fail(`the 3D view's phantom is ${drawn.phantom}, the server's ${served.phantom}`);
+    if (served.phantom !== 'right-thoracic-25' || drawn.phantom !== served.phantom) fail(`the 3D view's phantom is ${drawn.phantom}, the server's ${served.phantom}`);
     if (Number(drawn.scenePoints) !== served.points || Number(drawn.backVertices) !== served.points || Number(drawn.backTriangles) !== served.triangles) {
       fail(`the back mesh is not the server's height field: ${JSON.stringify({ served, drawn })}`);
     }
@@ -185,7 +235,7 @@ async function main() {
       fail(`the planned range is not the server's plan: ${JSON.stringify({ served, drawn })}`);
     }
     if (!served.urdfFromApi || served.urdfStatic) fail(`the arm was not built from /api/v1/robot/description: ${JSON.stringify(served)}`);
-    if (!/phantom straight/.test(drawn.caption) || !/Planned range 0–400 mm/.test(drawn.caption)) fail(`the view's caption: ${drawn.caption}`);
+    if (!/phantom right-thoracic-25/.test(drawn.caption) || !/Planned range 0–400 mm/.test(drawn.caption)) fail(`the view's caption: ${drawn.caption}`);
     await page.waitForTimeout(500);
     const ink = await page.evaluate(() => {
       const c = document.querySelector('#robot-view canvas');
@@ -224,6 +274,7 @@ async function main() {
     log('screenshot', '04a-scene-back-and-plan');
     const start = page.locator('#start');
     if (!(await start.isDisabled())) fail('Start is enabled before the checklist');
+    log('checklist:', await clinic.checklistSays(page, 'standing'));
     // The checklist and Start by keyboard: Space ticks, Tab moves on, the focus is visible.
     await page.locator('input[name="check-gel"]').focus();
     await page.keyboard.press('Space');
@@ -326,9 +377,14 @@ async function main() {
     await page.getByRole('link', { name: /Full recording \(MCAP/ }).waitFor();
     await page.waitForTimeout(1500);
     await shot('08-results');
+    // Issue 23: the audit trail fits the results page at 1280 px and at tablet widths.
+    log('audit table:', JSON.stringify(await clinic.auditFits(page, [[1280, 800], [820, 1180], [768, 1024]])));
+    await shot('08a-results-tablet');
+    await page.setViewportSize({ width: 1280, height: 800 });
 
-    // A short scan that completes (through the API, 4 cm at 10 mm/s): its results page shows the
-    // reconstruction made while it ran, and the annotated coronal image loads.
+    // A scan that completes (through the API, the whole spine at 10 mm/s): its results page shows
+    // the reconstruction made while it ran, and the annotated coronal image loads. It is the first
+    // visit of the follow-up and the report signed below.
     const doneId = await page.evaluate(async (abortedId) => {
       const call = async (method, path, body) => {
         const r = await fetch('/api/v1' + path, { method, headers: body ? { 'Content-Type': 'application/json' } : {}, body: body ? JSON.stringify(body) : undefined });
@@ -337,15 +393,17 @@ async function main() {
         return j;
       };
       const { patient_id } = await call('GET', `/scans/${abortedId}`);
-      const s = await call('POST', '/scans', { patient_id, speed_mm_s: 10, start_mm: 0, length_mm: 40 });
+      const s = await call('POST', '/scans', { patient_id, speed_mm_s: 10, start_mm: 0 });
       await call('POST', `/scans/${s.id}/start`);
-      for (let i = 0; i < 240; i++) {
+      const t = Date.now();
+      while (Date.now() - t < 300e3) {
         const r = await call('GET', `/scans/${s.id}/results`);
-        if (r.status !== 'pending') return { id: s.id, status: r.status, reason: r.reason };
+        if (r.status !== 'pending') return { id: s.id, status: r.status, reason: r.reason, s: (Date.now() - t) / 1000 };
         await new Promise((res) => setTimeout(res, 500));
       }
-      return { id: s.id, status: 'pending after 120 s' };
+      return { id: s.id, status: 'pending after 300 s' };
     }, scanId);
+    log(`full scan ${doneId.id}: results ${doneId.status} after ${doneId.s} s`);
     if (doneId.status !== 'ready') fail(`the completed scan's results are ${doneId.status}: ${doneId.reason}`);
     await page.goto(`${new URL(page.url()).origin}/#/scans/${doneId.id}/results`);
     await page.getByRole('heading', { name: 'Reconstruction' }).waitFor();
@@ -354,9 +412,42 @@ async function main() {
     await page.getByRole('link', { name: 'Coronal image (DICOM Secondary Capture)' }).waitFor();
     log('completed scan: results shown');
     await shot('08b-results-reconstruction');
+    await clinic.pacsDisabled(page);
+    log('PACS: disabled, no resend offered');
+
+    // Issue 23's accounts and report: the admin makes a clinician's account on #/admin; the
+    // clinician (a second browser) signs the report; the admin disables and enables the account,
+    // and makes, lists and revokes an API key.
+    const origin = new URL(page.url()).origin;
+    await page.getByRole('link', { name: 'Accounts' }).click();
+    await page.getByRole('heading', { name: 'Accounts and API keys' }).waitFor();
+    const clinician = { name: 'dr-lee', role: 'operator', password: 'clinician pass 1' };
+    await clinic.createAccount(page, clinician.name, clinician.role, clinician.password);
+    const clinicianCtx = await browser.newContext({ viewport: { width: 1280, height: 800 } });
+    const pc = await clinicianCtx.newPage();
+    let clinicianRefused = false;
+    watch(pc, 'clinician', () => clinicianRefused);
+    await pc.goto(`${origin}/#/login`);
+    await clinic.logIn(pc, clinician.name, clinician.password);
+    await pc.waitForURL(/#\/patients$/);
+    log('report print CSS:', JSON.stringify(await clinic.signReport(pc, doneId.id, clinician)));
+    await pc.screenshot({ path: join(out, '08c-report-signed.png') });
+    const signed = (await clinic.apiFrom(page, 'GET', `/audit?target_kind=scan&target_id=${doneId.id}&per_page=100`)).items
+      .filter((a) => a.action === 'sign').map((a) => a.actor_name);
+    if (signed.join() !== clinician.name) fail(`the audit trail's sign-offs of scan ${doneId.id}: ${JSON.stringify(signed)}`);
+    await clinic.disableAndEnable(page, pc, clinician, (on) => { clinicianRefused = on; });
+    log('account disabled (session ended, login refused) and enabled');
+    await clinic.apiKeyListedAndRevoked(page, origin, 'tablet-e2e');
+    await shot('08d-accounts');
+    await clinicianCtx.close();
+    log('API key listed, used and revoked');
+    // The follow-up after one visit: each curve a lone marker.
+    const visit1 = await clinic.followUp(page, patientId);
+    log('follow-up, one visit:', JSON.stringify(visit1));
+    if (!visit1.curves.some((c) => c.kind === 'thoracic' && c.side === 'right' && c.angles.length === 1)) fail(`no right thoracic curve at the first visit: ${JSON.stringify(visit1)}`);
 
     // The patient list and search.
-    await page.getByRole('link', { name: 'Patients' }).click();
+    await page.getByRole('link', { name: 'Patients', exact: true }).click();
     await page.getByLabel('Search patients').fill('E2E');
     await page.getByRole('link', { name: 'E2E-001' }).waitFor();
 
@@ -428,12 +519,12 @@ async function main() {
     await shot('13-demonstrations-tablet');
     await page.setViewportSize({ width: 1280, height: 800 });
     // A scan can be created with it from a patient's page.
-    await page.getByRole('link', { name: 'Patients' }).click();
+    await page.getByRole('link', { name: 'Patients', exact: true }).click();
     await page.getByRole('link', { name: 'E2E-001' }).click();
     await page.locator('select[name="profile_id"] option', { hasText: 'e2e-two-strokes' }).waitFor({ state: 'attached' });
     const option = (await page.locator('select[name="profile_id"] option').allTextContents()).find((t) => t.startsWith('e2e-two-strokes'));
     await page.getByLabel('Impedance profile').selectOption({ label: option });
-    await page.getByLabel('Length (mm)').fill('41');
+    await page.getByLabel('Length (mm)').fill('120');
     await page.getByLabel('Speed (mm/s)').fill('10');
     await page.locator('#new-scan').getByRole('button', { name: 'Create scan' }).click();
     await page.waitForURL(/#\/scans\/\d+$/);
@@ -441,10 +532,54 @@ async function main() {
       const id = Number(location.hash.match(/scans\/(\d+)/)[1]);
       const s = await (await fetch(`/api/v1/scans/${id}`)).json();
       const profiles = (await (await fetch('/api/v1/profiles')).json()).items;
-      return { scan: s.profile_id, profile: profiles[0].id };
+      return { scan: s.profile_id, profile: profiles[0].id, length: s.length_mm };
     });
     if (withProfile.scan !== withProfile.profile) fail(`the scan was created with profile ${withProfile.scan}, not ${withProfile.profile}`);
-    log('a scan created with the learned profile');
+    if (withProfile.length !== 120) fail(`the scan was created ${withProfile.length} mm long, not 120`);
+    log('a scan created with the learned profile, 120 mm long');
+
+    // The second visit: the server restarted on the same data directory with another back (a right
+    // thoracic curve of 35°), the patient prone, and a PACS that does not answer. The console's
+    // checklist says prone; the results page shows the failed send and resends it; the patient's
+    // follow-up has two visits of the right thoracic curve, the 10° increase flagged.
+    await page.goto('about:blank');
+    await server.stop();
+    pacs = await silentPacs();
+    server = startServer(dir, 'second', { phantom: 'double-rt35-ll30.toml', position: 'prone', pacs }, { firstStart: false });
+    const base2 = (await server.ready).base;
+    log('server restarted at', base2);
+    await page.goto(`${base2}/#/login`);
+    await clinic.logIn(page, 'admin', 'correct horse battery');
+    await page.waitForURL(/#\/patients$/);
+    await page.goto(`${base2}/#/patients/${patientId}`);
+    await page.getByLabel('Speed (mm/s)').fill('10');
+    await page.locator('#new-scan').getByRole('button', { name: 'Create scan' }).click();
+    await page.waitForURL(/#\/scans\/\d+$/);
+    const visit2Id = Number(page.url().match(/#\/scans\/(\d+)$/)[1]);
+    log('checklist:', await clinic.checklistSays(page, 'prone'));
+    for (const c of await page.locator('input[name^="check-"]').all()) await c.check();
+    await page.locator('#start').click();
+    await page.locator('[data-state="running"]').first().waitFor({ timeout: 20000 });
+    // Off the live page while it sweeps (the 3D view's software rendering would slow the simulator).
+    await page.getByRole('link', { name: 'Patients', exact: true }).click();
+    const t2 = Date.now();
+    for (;;) {
+      const r = await clinic.apiFrom(page, 'GET', `/scans/${visit2Id}/results`);
+      if (r.status === 'ready') break;
+      if (r.status !== 'pending' || Date.now() - t2 > 300e3) fail(`the second visit's results: ${JSON.stringify(r)}`);
+      await page.waitForTimeout(500);
+    }
+    log(`second visit: scan ${visit2Id}, results ready after ${(Date.now() - t2) / 1000} s`);
+    await page.goto(`${base2}/#/scans/${visit2Id}/results`);
+    await page.getByRole('heading', { name: 'Reconstruction' }).waitFor();
+    log('PACS:', await clinic.pacsResend(page, visit2Id));
+    await shot('14-results-pacs-failed');
+    const visit2 = await clinic.followUp(page, patientId);
+    log('follow-up, two visits:', JSON.stringify(visit2));
+    const thoracic = visit2.curves.find((c) => c.kind === 'thoracic' && c.side === 'right');
+    if (!thoracic || thoracic.angles.length !== 2 || !thoracic.progressed) fail(`the right thoracic curve from 25° to 35° is not a progression: ${JSON.stringify(visit2)}`);
+    await page.locator('#progression').scrollIntoViewIfNeeded();
+    await shot('15-follow-up');
 
     if (problems.length) fail('the page reported problems:\n  ' + problems.join('\n  '));
     log('passed');
@@ -454,10 +589,11 @@ async function main() {
     throw e;
   } finally {
     if (browser) await browser.close().catch(() => {});
-    server.child.kill('SIGTERM');
-    await new Promise((r) => { server.child.once('exit', r); setTimeout(r, 5000); });
-    writeFileSync(join(out, 'server.log'), server.stderr());
-    rmSync(dir, { recursive: true, force: true });
+    await server.stop();
+    if (pacs) pacs.close();
+    // SPINESWEEP_E2E_KEEP=1 keeps the data directory (its path is printed), to look at afterwards.
+    if (process.env.SPINESWEEP_E2E_KEEP) log('data directory kept:', dir);
+    else rmSync(dir, { recursive: true, force: true });
   }
 }
 

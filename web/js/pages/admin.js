@@ -65,9 +65,9 @@ export async function render(view, _params, ctx) {
   }
 
   function newUserForm() {
-    const name = el('input', { name: 'name', required: true, autocomplete: 'off' });
-    const role = el('select', { name: 'role' }, el('option', { value: 'operator' }, 'operator'), el('option', { value: 'admin' }, 'admin'));
-    const password = el('input', { name: 'password', type: 'password', required: true, autocomplete: 'new-password', minlength: '10' });
+    const name = el('input#user-name', { name: 'name', required: true, autocomplete: 'off' });
+    const role = el('select#user-role', { name: 'role' }, el('option', { value: 'operator' }, 'operator'), el('option', { value: 'admin' }, 'admin'));
+    const password = el('input#user-password', { name: 'password', type: 'password', required: true, autocomplete: 'new-password', minlength: '10' });
     const form = el('form#new-user', el('h3', 'New account'),
       el('div.form-grid', field('Name', name), field('Role', role), field('Password', password, 'At least 10 characters.')),
       el('button.primary', { type: 'submit' }, 'Create'));
@@ -86,8 +86,10 @@ export async function render(view, _params, ctx) {
   }
 
   function newKeyForm() {
-    const name = el('input', { name: 'name', required: true, autocomplete: 'off', placeholder: 'tablet-1' });
-    const phi = el('input', { name: 'phi', type: 'checkbox' });
+    // Ids of their own: field() would name both forms' `name` inputs f-name, and the Holder label
+    // would point at the account's name.
+    const name = el('input#key-name', { name: 'name', required: true, autocomplete: 'off', placeholder: 'tablet-1' });
+    const phi = el('input#key-phi', { name: 'phi', type: 'checkbox' });
     const shown = el('div', { 'aria-live': 'polite' });
     const form = el('form#new-key', el('h3', 'New API key'),
       el('div.form-grid', field('Holder', name), field('Health data', el('label', phi, ' names and birth dates in DICOM'))),

@@ -167,7 +167,7 @@ export async function render(view, { id }, ctx) {
         reasonField,
         field('Speed (mm/s)', speed, 'Up the spine, at most 10.'),
         field('Start above L5 (mm)', start),
-        field('Length (mm)', length, 'Empty: to T1.'),
+        field('Length (mm)', length, 'Whole millimetres, 1–400; empty: to T1.'),
         field('Impedance profile', profile, 'Learned from demonstrations.')),
       btn);
     f.addEventListener('submit', async (e) => {
@@ -203,8 +203,13 @@ export async function render(view, { id }, ctx) {
       if (!p.curves.length) { box.append(el('p.not-available', 'No curve measured yet: completed scans with results appear here.')); return; }
       const t0 = Math.min(...p.curves.flatMap((c) => c.points.map((q) => Date.parse(q.date))));
       const days = (d) => (Date.parse(d) - t0) / 86400e3;
-      const layers = p.curves.map((c, i) => ({ kind: 'line', x: c.points.map((q) => days(q.date)), y: c.points.map((q) => q.angle_deg),
-        color: COLORS[i % COLORS.length], width: c.progressed ? 3 : 2 }));
+      // Each visit's angle as a marker (a curve seen at one visit is a lone point, which a line
+      // alone would not show), joined by a line from visit to visit.
+      const layers = p.curves.flatMap((c, i) => {
+        const x = c.points.map((q) => days(q.date)), y = c.points.map((q) => q.angle_deg), color = COLORS[i % COLORS.length];
+        const titles = c.points.map((q) => `${c.kind} ${c.side}: ${fmt.n(q.angle_deg, 1)}° (apex ${q.apex}), scan #${q.scan_id}, ${fmt.when(q.date)}`);
+        return [{ kind: 'line', x, y, color, width: c.progressed ? 3 : 2 }, { kind: 'points', x, y, color, titles, name: `${c.kind} ${c.side}` }];
+      });
       const legend = p.curves.map((c, i) => ({ label: `${c.kind} ${c.side}${c.progressed ? ' (progressed)' : ''}`, color: COLORS[i % COLORS.length] }));
       box.append(panel({ label: 'Curve angles against the visit date', xLabel: 'days since the first visit', yLabel: 'angle (°)', layers, legend, height: 240 }));
       box.append(el('table.progression',
