@@ -2,8 +2,12 @@
 //! runs `tests/python/drive_virtual_xarm.py` on the built binary and asserts it exits 0. The script
 //! checks that the arm moves under `set_servo_angle_j` and `vc_set_joint_velocity`, that
 //! `get_servo_angle`, `get_joint_states` and the rich reports agree, that the arm refuses a servo
-//! target more than 10 mm away (error 60) and one beyond a joint limit (error 23), and that
-//! `emergency_stop` stops it; once over the SDK's Unix sockets with every default, once over TCP.
+//! target more than 10 mm away (error 60) and one beyond a joint limit (error 23), that the arm's
+//! own protections are set and read back by the SDK's setters and getters
+//! (`set_reduced_max_tcp_speed`, `set_reduced_tcp_boundary`, `set_fence_mode`, `set_reduced_mode`,
+//! `get_reduced_mode`, `get_reduced_states`, `set_collision_sensitivity` and, over the rich
+//! report, `collision_sensitivity`) and a target beyond the boundary is refused (error 35), and
+//! that `emergency_stop` stops it; once over the SDK's Unix sockets with every default, once over TCP.
 //!
 //! The Python with the SDK is `$SPINESWEEP_PYTHON`, or else `target/pyenv/bin/python` of the
 //! workspace; `scripts/test` sets both up. Without it this test fails rather than skips.
@@ -84,5 +88,6 @@ fn vendor_sdk_drives_the_virtual_xarm() {
     for pass in ["uds", "tcp"] {
         let moved = figures[pass]["servo_moved_rad"].as_f64().expect("figure");
         assert!((moved - 0.1).abs() < 0.01, "{pass}: moved {moved}");
+        assert_eq!(figures[pass]["boundary_error"], 35, "{pass}: {figures}");
     }
 }

@@ -150,7 +150,15 @@
     </inertial>
   </link>
 
-  <!-- Ultrasound probe: 0.200 kg, 100 mm long, face 80 mm x 15 mm; `probe` is the face centre. -->
+  <!-- Ultrasound probe: 0.200 kg, 100 mm long, face 80 mm x 15 mm; `probe` is the face centre.
+       A compliant holder (`[tool.holder]`: stiffness_n_per_mm, travel_mm) makes this joint a passive
+       slide along z: the probe is pushed back toward the sensor by d = f / k (0 <= d <= travel).
+       It stays `fixed` here, on purpose: the slide has no motor and no encoder, so it is no degree
+       of freedom the controller can command or measure. This tree is the slide at rest; the plant
+       adds the spring (control/src/sim/plant/holder.rs) and the controller places the face d
+       behind `probe` from the measured force and the configured stiffness (control/src/tool.rs).
+       A prismatic joint here would give the model a seventh, unactuated coordinate that the QP,
+       IK and joint limits would all have to ignore. -->
   <joint name="probe_mount" type="fixed">
     <parent link="probe_holder"/>
     <child link="probe_body"/>

@@ -30,4 +30,5 @@ pub mod rt;
 pub mod service;
 pub mod sim;
 pub mod so3;
+pub mod tool;
 pub mod ultrasound;

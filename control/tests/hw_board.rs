@@ -95,12 +95,12 @@ fn run(profile: ForceProfile) -> board::BoardOutcome {
         pty.display(),
         e.report.expect("tcp").port()
     );
+    let mut setup = BoardSetup::new(profile, Actuation::Servo);
     let hw = HardwareConfig::from_toml_str(&text)
         .expect("config")
-        .open()
+        .open(&setup.controller.limits)
         .expect("drivers configure")
         .expect("real drivers");
-    let mut setup = BoardSetup::new(profile, Actuation::Servo);
     setup.speed = Speed::Realtime;
     let hw = Evaluated {
         hw,

@@ -99,7 +99,7 @@ fn drivers_selected_by_configuration_run_under_the_real_time_loop() {
     );
     let cfg = HardwareConfig::from_toml_str(&text).expect("config");
     let mut hw = cfg
-        .open()
+        .open(&control::controller::LimitsConfig::default())
         .expect("drivers configure")
         .expect("real drivers");
     hw.arm.activate(Actuation::Servo).expect("servo mode");

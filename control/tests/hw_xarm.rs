@@ -1,12 +1,16 @@
 //! The xArm driver against the virtual xArm over real sockets (loopback TCP and Unix sockets):
 //! servo streaming moves the simulated arm, the arm's refusals reach the loop as device errors,
 //! and injected faults (silent reports, slow or lost replies) become faults within their bounds.
-//! Every loop here is bounded in count and in wall time.
+//! The arm's own protections: set at connect, read back, and enforced by the virtual arm after
+//! the host is gone. Every loop here is bounded in count and in wall time.
 #![cfg(feature = "emulators")]
-use control::hardware::{Actuation, Arm, ArmCommand, ArmState, CycleStatus, MAX_JOINTS};
+use control::hardware::{
+    Actuation, Arm, ArmCommand, ArmState, CycleStatus, HardwareError, MAX_JOINTS,
+};
 use control::hw::xarm_driver::{XArmConfig, XArmDriver};
 use control::hw::xarm_emulator::{board_start, XArmEmulator, XArmEmulatorConfig, XArmFaults};
 use control::hw::xarm_proto::error_code;
+use control::hw::xarm_safety;
 use control::model::RobotModel;
 use control::sim::{NoSurface, SimConfig, Simulator};
 use std::path::PathBuf;
@@ -80,11 +84,25 @@ fn stream_move(
     delta: f64,
     secs: f64,
 ) -> (Vec<CycleStatus>, ArmState) {
+    stream_ticks(drv, q0, delta, secs, (secs / 0.004) as usize + 100)
+}
+
+/// The same move, stopped after `stop_after_s`: the host dies mid-motion.
+fn stream_dying(drv: &mut XArmDriver, q0: &[f64], delta: f64, secs: f64, stop_after_s: f64) {
+    let _ = stream_ticks(drv, q0, delta, secs, (stop_after_s / 0.004) as usize);
+}
+
+fn stream_ticks(
+    drv: &mut XArmDriver,
+    q0: &[f64],
+    delta: f64,
+    secs: f64,
+    ticks: usize,
+) -> (Vec<CycleStatus>, ArmState) {
     let n = q0.len();
     let mut st = ArmState::new(n);
     let mut statuses = Vec::new();
     let period = 0.004;
-    let ticks = (secs / period) as usize + 100;
     let start = Instant::now();
     for k in 0..ticks {
         let t = k as f64 * period;
@@ -334,4 +352,152 @@ fn report_jitter_below_the_staleness_bound_is_tolerated_and_above_it_is_a_fault(
         );
         emu.shutdown();
     }
+}
+
+/// A driver whose workspace box has its `+y` face `margin_m` beside the probe's start (the
+/// virtual arm's TCP is the probe frame), so that a short move of joint 1 heads out of it.
+fn driver_with_box(emu: &XArmEmulator, y_max_m: f64, speed_mm_s: f64) -> XArmDriver {
+    let e = emu.endpoints();
+    let mut cfg = XArmConfig {
+        address: "127.0.0.1".into(),
+        command_port: e.command.expect("tcp").port(),
+        report_port: e.report.expect("tcp").port(),
+        stale_periods: 10.0,
+        ..XArmConfig::default()
+    };
+    cfg.workspace_m.1[1] = y_max_m;
+    cfg.protection.reduced_max_tcp_speed_mm_s = speed_mm_s;
+    XArmDriver::new(cfg).expect("driver")
+}
+
+fn probe_position(emu: &XArmEmulator) -> [f64; 3] {
+    let p = emu.status().truth.expect("truth").probe_pose.translation.vector;
+    [p.x, p.y, p.z]
+}
+
+#[test]
+fn configure_sets_the_arms_protections_and_reads_them_back() {
+    let _serial = one_at_a_time();
+    let (emu, _) = emulator(tcp_config());
+    let before = emu.status().protection;
+    assert!(!before.states.fence_mode && !before.states.reduced_mode);
+    let mut drv = driver_for(&emu);
+    drv.configure().expect("configure");
+    // What the driver read back, and what the arm holds.
+    let read = *drv.protections().expect("read back at configure");
+    let held = emu.status().protection;
+    assert_eq!(read, held.states);
+    assert!(held.states.fence_mode && held.states.reduced_mode);
+    // The controller's default workspace box, in mm, as the boundary.
+    assert_eq!(held.states.boundary.min, [300, -200, -50]);
+    assert_eq!(held.states.boundary.max, [700, 200, 550]);
+    assert_eq!(held.states.tcp_speed_mm_s, 500.0);
+    assert_eq!(held.collision_sensitivity, 5);
+    assert_eq!(drv.read_protections().expect("query"), held.states);
+    emu.shutdown();
+}
+
+#[test]
+fn a_refused_protection_is_a_connect_error() {
+    let _serial = one_at_a_time();
+    let (emu, _) = emulator(XArmEmulatorConfig {
+        faults: XArmFaults {
+            refuse_registers: vec![xarm_safety::reg::SET_FENCE_ON],
+            ..XArmFaults::default()
+        },
+        ..tcp_config()
+    });
+    let mut drv = driver_for(&emu);
+    let e = drv.configure().expect_err("the arm refused set_fence_mode");
+    let text = e.to_string();
+    assert!(text.contains("set_fence_mode"), "{text}");
+    assert!(matches!(e, HardwareError::Connect { .. }), "{e:?}");
+    emu.shutdown();
+}
+
+/// The host streams a move toward the outside of the box and dies mid-motion (the driver is
+/// dropped: its sockets close, no stop is sent). The arm refused the first target outside the
+/// boundary (C35), stopped, and stays inside.
+#[test]
+fn a_host_that_dies_mid_motion_toward_outside_leaves_the_arm_inside_the_box() {
+    let _serial = one_at_a_time();
+    let (emu, q0) = emulator(tcp_config());
+    let start = probe_position(&emu);
+    // The +y face 20 mm from the probe; joint 1 by 0.1 rad moves the probe about 45 mm in +y.
+    let y_max = start[1] + 0.020;
+    let mut drv = driver_with_box(&emu, y_max, 500.0);
+    drv.configure().expect("configure");
+    drv.activate(Actuation::Servo).expect("servo mode");
+    // 0.8 s of the 1 s move: the last targets are well outside.
+    stream_dying(&mut drv, &q0, 0.1, 1.0, 0.8);
+    drop(drv);
+    std::thread::sleep(Duration::from_millis(300));
+    let a = probe_position(&emu);
+    std::thread::sleep(Duration::from_millis(500));
+    let b = probe_position(&emu);
+    let status = emu.status();
+    assert_eq!(status.error_code, error_code::SAFETY_BOUNDARY);
+    assert_eq!(status.state, control::hw::xarm_proto::state::STOPPED);
+    // Inside the box (within the servo's follow-through of 1 mm), and still.
+    assert!(b[1] <= y_max + 0.001, "probe y {:.4} beyond the box's {y_max:.4}", b[1]);
+    assert!(b[1] > start[1] + 0.010, "the probe moved toward the face: {:.4}", b[1]);
+    let still = (0..3).map(|k| (a[k] - b[k]).abs()).fold(0.0, f64::max);
+    assert!(still < 2e-4, "the arm moved {still} m after the host died");
+    emu.shutdown();
+}
+
+#[test]
+fn a_target_faster_than_the_reduced_tcp_speed_stops_the_arm() {
+    let _serial = one_at_a_time();
+    let (emu, q0) = emulator(tcp_config());
+    // 0.1 rad of joint 1 in 0.4 s moves the probe at up to about 170 mm/s: above 1.2 × 50 mm/s,
+    // far below the 10 mm-per-target rule (0.7 mm a target at 250 Hz).
+    let mut drv = driver_with_box(&emu, 0.20, 50.0);
+    drv.configure().expect("configure");
+    drv.activate(Actuation::Servo).expect("servo mode");
+    let (statuses, _) = stream_move(&mut drv, &q0, 0.1, 0.4);
+    let code = u16::from(error_code::SERVOJ_LINEAR_SPEED);
+    assert!(statuses.contains(&CycleStatus::DeviceError(code)), "{statuses:?}");
+    assert_eq!(emu.status().error_code, error_code::SERVOJ_LINEAR_SPEED);
+    assert!((emu.status().q[0] - q0[0]).abs() < 0.05, "the arm stopped early");
+    drop(drv);
+    emu.shutdown();
+    // The same move under the default 500 mm/s passes.
+    let (emu, q0) = emulator(tcp_config());
+    let mut drv = driver_for(&emu);
+    drv.configure().expect("configure");
+    drv.activate(Actuation::Servo).expect("servo mode");
+    let (statuses, _) = stream_move(&mut drv, &q0, 0.1, 0.4);
+    assert!(statuses.iter().all(|s| !s.is_fault()), "{statuses:?}");
+    emu.shutdown();
+}
+
+#[test]
+fn a_large_external_force_stops_the_arm_by_its_collision_sensitivity() {
+    let _serial = one_at_a_time();
+    let (emu, _) = emulator(tcp_config());
+    let mut drv = driver_for(&emu);
+    drv.configure().expect("configure");
+    drv.activate(Actuation::Servo).expect("servo mode");
+    let push = |f: f64| {
+        let core = emu.core();
+        let mut c = core.lock().unwrap_or_else(|e| e.into_inner());
+        c.simulator_mut()
+            .set_hand_wrench(nalgebra::Vector6::new(f, 0.0, 0.0, 0.0, 0.0, 0.0));
+    };
+    // Sensitivity 5 (the default): 30 N is below its 35 N, 45 N above.
+    push(30.0);
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(emu.status().error_code, 0);
+    push(45.0);
+    let t0 = Instant::now();
+    while emu.status().error_code == 0 && t0.elapsed() < Duration::from_secs(1) {
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert_eq!(emu.status().error_code, error_code::COLLISION);
+    // Within a few physics ticks (4 ms each; slack for a loaded machine).
+    assert!(t0.elapsed() < Duration::from_millis(200), "{:?}", t0.elapsed());
+    push(0.0);
+    drop(drv);
+    emu.shutdown();
 }

@@ -18,11 +18,12 @@ pub use control::guidance::{ForcePolicy, FORCE_SETPOINT_N};
 /// The top-level tables a configuration file may have, each read by its owner: `[controller]`
 /// (control), `[sim]`, `[hardware]`, `[server]` (here), `[reconstruction]` and
 /// `[probe_calibration]` (results), `[learning]` (profiles), `[pacs]` (the PACS queue) and
-/// `[ultrasound]` (the simulated probe).
-pub const KNOWN_TABLES: [&str; 9] = [
+/// `[ultrasound]` (the simulated probe), `[tool]` (the compliant probe holder: plant and controller).
+pub const KNOWN_TABLES: [&str; 10] = [
     "controller",
     "sim",
     "hardware",
+    "tool",
     "server",
     "reconstruction",
     "probe_calibration",

@@ -248,15 +248,21 @@ pub mod service {
         ),
         String,
     > {
-        let controller = control::controller::ControllerConfig::from_config_file_str(config_text)?;
+        let mut controller =
+            control::controller::ControllerConfig::from_config_file_str(config_text)?;
+        let tool = control::tool::ToolConfig::from_config_file_str(config_text)
+            .map_err(|e| e.to_string())?;
+        controller.holder = tool.holder;
         let t: SimTable = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
-        let sim = match t.sim {
+        let mut sim = match t.sim {
             None => control::sim::SimConfig::default(),
             Some(v) => {
                 let text = toml::to_string(&v).map_err(|e| e.to_string())?;
                 toml::from_str(&text).map_err(|e| format!("[sim]: {}", e.message()))?
             }
         };
+        // One table, two readers: the plant's spring and the controller's face offset.
+        sim.holder = tool.holder;
         sim.validate().map_err(|e| format!("[sim]: {e}"))?;
         Ok((controller, sim))
     }
@@ -311,7 +317,7 @@ pub mod service {
             .loop_watchdog(sc.watchdog)
             .map_err(|e| format!("[hardware]: {e}"))?;
         let hw = hardware
-            .open()
+            .open(&sc.controller.limits)
             .map_err(|e| format!("opening the [hardware] backend: {e}"))?
             .ok_or_else(|| "[hardware] is the simulator".to_string())?;
         RobotService::start_on(sc, Box::new(hw)).map_err(|e| e.to_string())

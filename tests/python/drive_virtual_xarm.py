@@ -158,6 +158,8 @@ def drive(label, ports, expect_uds):
         check(arm.clean_error() == 0, f"{label}: clean_error")
         check(arm.motion_enable(True) == 0 and arm.set_state(0) == 0, f"{label}: restart after clean_error")
 
+        figures.update(protections(arm, label, reports))
+
         arm.emergency_stop()
         code, state = arm.get_state()
         check(code == 0 and state == 4, f"{label}: state {state} after emergency_stop")
@@ -165,6 +167,55 @@ def drive(label, ports, expect_uds):
     finally:
         arm.disconnect()
     return figures
+
+
+def protections(arm, label, reports):
+    """The arm's own protections through the SDK's own setters and getters: the wire format checked
+    independently of spinesweep's driver. Then a servo target beyond the boundary is refused with
+    error 35 and the arm stops."""
+    code, pose = arm.get_position()
+    check(code == 0, f"{label}: get_position {code}")
+    x, y, z = (int(round(v)) for v in pose[:3])
+    # A box 3 mm around the TCP across the base's z axis (100 mm along it).
+    boundary = [x + 3, x - 3, y + 3, y - 3, z + 100, z - 100]
+    check(arm.set_reduced_max_tcp_speed(300) == 0, f"{label}: set_reduced_max_tcp_speed")
+    check(arm.set_reduced_tcp_boundary(boundary) == 0, f"{label}: set_reduced_tcp_boundary")
+    check(arm.set_fence_mode(True)[0] == 0, f"{label}: set_fence_mode")
+    check(arm.set_reduced_mode(True) == 0, f"{label}: set_reduced_mode")
+    code, on = arm.get_reduced_mode()
+    check(code == 0 and on == 1, f"{label}: get_reduced_mode {code} {on}")
+    code, states = arm.get_reduced_states()
+    check(code == 0, f"{label}: get_reduced_states {code}")
+    reduced_on, tcp_boundary, tcp_speed = states[0], states[1], states[2]
+    fence_on = states[5]
+    check(reduced_on == 1 and fence_on == 1, f"{label}: reduced {reduced_on}, fence {fence_on}")
+    check(list(tcp_boundary) == boundary, f"{label}: boundary read back {tcp_boundary}, set {boundary}")
+    check(abs(tcp_speed - 300) < 1e-3, f"{label}: TCP speed read back {tcp_speed}")
+    # set_collision_sensitivity first waits for the arm's tasks (check_feedback, a register the
+    # virtual arm does not implement: it answers with warning 13, so the code may be 2, "warning").
+    code = arm.set_collision_sensitivity(4)
+    check(code in (0, 2), f"{label}: set_collision_sensitivity {code}")
+    if reports:
+        time.sleep(0.5)  # the rich report (5 Hz) carries the sensitivity
+        check(arm.collision_sensitivity == 4, f"{label}: collision sensitivity {arm.collision_sensitivity}")
+    arm.clean_warn()
+    # Joint 1 turned so that the TCP moves 6 mm across the base's z axis: under the 10 mm step
+    # rule, out of the box.
+    check(arm.set_mode(1) == 0 and arm.set_state(0) == 0, f"{label}: servo mode for the boundary")
+    time.sleep(0.2)
+    code, q = arm.get_servo_angle()
+    out = list(q)
+    out[0] += 6.0 / max(math.hypot(pose[0], pose[1]), 100.0)
+    arm.set_servo_angle_j(out)
+    time.sleep(0.3)
+    code, ew = arm.get_err_warn_code()
+    check(ew[0] == 35, f"{label}: a target beyond the boundary gave error {ew}, not 35")
+    code, q2 = arm.get_servo_angle()
+    check(abs(q2[0] - q[0]) < 0.005, f"{label}: the arm went to the refused target")
+    check(arm.clean_error() == 0, f"{label}: clean_error after 35")
+    check(arm.set_fence_mode(False)[0] == 0 and arm.set_reduced_mode(False) == 0, f"{label}: protections off")
+    check(arm.motion_enable(True) == 0 and arm.set_state(0) == 0, f"{label}: restart after 35")
+    return {"boundary_error": ew[0], "reduced_states_boundary": list(tcp_boundary)}
 
 
 def main():

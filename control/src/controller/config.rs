@@ -36,6 +36,12 @@ pub struct ControllerConfig {
     pub disturbance_observer_hz: f64,
     pub safe: SafeConfig,
     pub limits: LimitsConfig,
+    /// The compliant probe holder: the file's `[tool.holder]` (one table for the plant and the
+    /// controller, see [`crate::tool`]), set by whoever reads the file; `None`: a rigid tool. The
+    /// probe face is then placed behind the probe frame by `f_meas / k_h` (see
+    /// [`Controller::tick`](super::Controller::tick)).
+    #[serde(skip)]
+    pub holder: Option<crate::tool::HolderConfig>,
 }
 
 impl Default for ControllerConfig {
@@ -56,6 +62,7 @@ impl Default for ControllerConfig {
             disturbance_observer_hz: 80.0,
             safe: SafeConfig::default(),
             limits: LimitsConfig::default(),
+            holder: None,
         }
     }
 }
@@ -252,6 +259,8 @@ pub enum ConfigError {
          limits.workspace_max_m[{axis}] ({max_m})"
     )]
     WorkspaceBox { axis: usize, min_m: f64, max_m: f64 },
+    #[error(transparent)]
+    Holder(crate::bounds::OutOfRange),
     /// The configuration could not be turned into TOML to be checked (not expected).
     #[error("{0}")]
     Serialize(String),
@@ -380,6 +389,9 @@ impl ControllerConfig {
         if !((0.0..=0.1).contains(&sc.retract_distance_m) && (0.0..=5.0).contains(&sc.force_ramp_s))
         {
             return Err(ConfigError::RetractDistanceOrRamp);
+        }
+        if let Some(h) = &self.holder {
+            h.validate().map_err(ConfigError::Holder)?;
         }
         self.limits.validate()
     }

@@ -138,5 +138,9 @@ pub struct TickReport {
     pub commanded_force_n: f64,
     /// Probe pose from the model at the controller's state.
     pub probe_pose: Isometry3<f64>,
+    /// The probe face's pose: `probe_pose` moved back along the probe axis by the compliant
+    /// holder's compression under the measured force (equal to `probe_pose` on a rigid tool).
+    /// Where images are taken; targets and holds stay in the probe frame.
+    pub face_pose: Isometry3<f64>,
     pub qp_iterations: u32,
 }

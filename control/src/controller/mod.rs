@@ -218,6 +218,18 @@ impl Controller {
         q0: &[f64],
     ) -> Result<Self, ControllerError> {
         check_against_model(&model, &cfg, actuation, q0)?;
+        let mut cfg = cfg;
+        if let Some(h) = &cfg.holder {
+            // Through the holder's spring the probe meets the back in series with it: the force
+            // loop and the yield reflex (force rate over stiffness: how fast the back comes) use
+            // the series stiffness while the slide is free.
+            let a = &mut cfg.admittance;
+            let k_h = h.stiffness_n_per_m();
+            if a.stiffness_estimate_n_per_m > 0.0 {
+                a.stiffness_estimate_n_per_m =
+                    a.stiffness_estimate_n_per_m * k_h / (a.stiffness_estimate_n_per_m + k_h);
+            }
+        }
         let n = model.nv();
         let frame = |name: &str| {
             model
@@ -401,7 +413,30 @@ impl Controller {
 
     /// One control tick: reads the state, computes the command. Real-time: never allocates,
     /// locks or panics; a fault is reported in the [`TickReport`] and leads to the safe state.
+    ///
+    /// With a compliant holder (`cfg.holder`) the report's `face_pose` is the probe frame moved
+    /// back along its axis by the spring's compression under the measured force,
+    /// `clamp(f_meas / k_h, 0, d_max)` ([`crate::tool::HolderConfig::deflection_m`]): from the
+    /// measurement and the configuration, never the plant.
     pub fn tick(
+        &mut self,
+        t: f64,
+        arm: &ArmState,
+        ft: &WrenchSample,
+        reference: &Reference,
+        command: &mut ArmCommand,
+    ) -> TickReport {
+        let mut report = self.tick_at_probe_frame(t, arm, ft, reference, command);
+        if let Some(h) = &self.cfg.holder {
+            let pose = &report.probe_pose;
+            let back = pose.rotation * Vector3::z() * h.deflection_m(report.measured_force_n);
+            report.face_pose =
+                Isometry3::from_parts((pose.translation.vector - back).into(), pose.rotation);
+        }
+        report
+    }
+
+    fn tick_at_probe_frame(
         &mut self,
         t: f64,
         arm: &ArmState,
@@ -477,6 +512,7 @@ impl Controller {
             measured_force_n: f_meas,
             commanded_force_n: self.qp.pressing_force_n(),
             probe_pose: pose,
+            face_pose: pose,
             qp_iterations: self.qp.iterations(),
         })
     }

@@ -85,6 +85,7 @@ impl Controller {
             measured_force_n,
             commanded_force_n: 0.0,
             probe_pose: pose,
+            face_pose: pose,
             qp_iterations: 0,
         };
         let Some(safe) = self.safe else {

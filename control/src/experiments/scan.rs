@@ -203,7 +203,11 @@ fn run_inner(
     cfg.detector = setup.detector;
     cfg.watchdog = setup.watchdog;
     cfg.probe_calibration = setup.probe_calibration;
-    let plan = Plan::new(setup.injections.clone(), cfg.heartbeat_timeout_s);
+    let plan = Plan::new(
+        setup.injections.clone(),
+        cfg.heartbeat_timeout_s,
+        cfg.controller.safe.force_cap_n,
+    );
     let mut req = ScanRequest::new(0, force_n);
     req.heartbeat = plan.needs_heartbeat();
     req.detection_filter = plan.detection_filter();

@@ -8,6 +8,9 @@
 //! serial_port = "/dev/ttyUSB0"
 //! [hardware.xarm]                 # optional: ports, timeouts (see XArmConfig)
 //! report_port = 30003
+//! [hardware.xarm.protection]      # the arm's own protections, set at connect (XArmProtection)
+//! collision_sensitivity = 5       # 1..5
+//! reduced_max_tcp_speed_mm_s = 500.0
 //! [hardware.ft300]                # optional: timing, zeroing (see Ft300Config)
 //! zero_samples = 0
 //! ```
@@ -15,9 +18,13 @@
 //! `arm = "sim"` with `force_sensor = "sim"` is the embedded simulator; `"xarm"` with `"ft300"` the
 //! real drivers ([`DriverHardware`]). A simulated sensor on a real arm (or the reverse) is refused:
 //! the simulated sensor measures the simulated arm's contact.
+//!
+//! The arm's safety boundary is not a field here: [`HardwareConfig::open`] takes the controller's
+//! `[controller.limits]` and gives the driver its workspace box.
 
 use super::ft300_driver::{Ft300Config, Ft300Driver};
 use super::xarm_driver::{XArmConfig, XArmDriver};
+use crate::controller::LimitsConfig;
 use crate::hardware::{Arm, ForceSensor, Hardware, HardwareError};
 use std::path::PathBuf;
 
@@ -195,8 +202,9 @@ impl HardwareConfig {
     }
 
     /// Opens and configures the real drivers; `Ok(None)` for the embedded simulator (which the
-    /// caller builds, as it needs the model, the surface and the start configuration).
-    pub fn open(&self) -> Result<Option<DriverHardware>, HardwareError> {
+    /// caller builds, as it needs the model, the surface and the start configuration). The arm's
+    /// safety boundary is the workspace box of `limits`, the controller's.
+    pub fn open(&self, limits: &LimitsConfig) -> Result<Option<DriverHardware>, HardwareError> {
         self.validate().map_err(|e| HardwareError::Refused {
             device: "hardware".into(),
             reason: e.to_string(),
@@ -204,10 +212,11 @@ impl HardwareConfig {
         if self.is_simulated() {
             return Ok(None);
         }
-        let xarm = self.xarm_config().map_err(|e| HardwareError::Refused {
+        let mut xarm = self.xarm_config().map_err(|e| HardwareError::Refused {
             device: "xArm".into(),
             reason: e.to_string(),
         })?;
+        xarm.workspace_m = (limits.workspace_min_m, limits.workspace_max_m);
         let mut arm = XArmDriver::new(xarm)?;
         let mut sensor = Ft300Driver::new(self.ft300_config())?;
         arm.configure()?;
@@ -240,7 +249,7 @@ mod tests {
     fn defaults_are_the_simulator() {
         let c = HardwareConfig::from_toml_str("").expect("empty table");
         assert!(c.is_simulated());
-        assert!(matches!(c.open(), Ok(None)));
+        assert!(matches!(c.open(&LimitsConfig::default()), Ok(None)));
         let c = HardwareConfig::from_config_file_str("[controller]\nforce_max_n = 30.0\n")
             .expect("a file without [hardware]");
         assert!(c.is_simulated());

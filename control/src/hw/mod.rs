@@ -2,6 +2,8 @@
 //!
 //! - [`xarm_proto`], [`ft300_proto`]: pure codecs of the UFACTORY xArm's private TCP protocol and
 //!   of the Robotiq FT300's Modbus RTU protocol and data stream (no I/O, no allocation).
+//! - [`xarm_safety`]: the xArm's own protections (collision sensitivity, reduced TCP speed, the
+//!   safety boundary): their registers, codecs and the `[hardware.xarm.protection]` table.
 //! - [`slot`]: the lock-free single-slot exchange between a driver's I/O thread and the real-time
 //!   thread.
 //! - [`xarm_driver`]: the xArm as an [`crate::hardware::Arm`] (servo mode over TCP or Unix sockets).
@@ -37,3 +39,4 @@ pub mod xarm_driver;
 #[cfg(feature = "emulators")]
 pub mod xarm_emulator;
 pub mod xarm_proto;
+pub mod xarm_safety;

@@ -17,6 +17,15 @@
 //! Lifecycle calls (`configure`, `activate`, `deactivate`) talk to the arm directly on the calling
 //! thread; `activate` and `deactivate` first take the command socket back from the command thread.
 //!
+//! # The arm's own protections
+//! `configure` sets them before anything can move (see `protect` and [`super::xarm_safety`]):
+//! collision sensitivity, reduced mode with its TCP speed limit, and the safety boundary (fence
+//! mode) equal to the controller's workspace box, then reads them back with
+//! `get_reduced_states`. A refusal or a read-back that differs is a connect error. The arm then
+//! keeps to them by itself: a host that dies (`kill -9`, a dropped driver, a cut cable) leaves the
+//! arm holding its last target, which the arm accepted only inside the boundary and the speed
+//! limit.
+//!
 //! Checked against the vendor SDK 1.18.4: connection and Unix-socket choice
 //! (`xarm/core/comm/socket_port.py`), request framing and status bits
 //! (`xarm/core/wrapper/uxbus_cmd_tcp.py`), the register parameters of `motion_en`, `set_mode`,
@@ -27,6 +36,8 @@
 use super::net::{self, Conn};
 use super::slot::{word_to_f64, SeqSlot, Words};
 use super::xarm_proto::{self as proto, reg, FrameAssembler, FrameKind, MAX_FRAME};
+use super::xarm_safety::{boundary_of_box, ProtectionError, ReducedStates, XArmProtection};
+use crate::controller::{WORKSPACE_MAX_M, WORKSPACE_MIN_M};
 use crate::bounds::OutOfRange;
 use crate::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, HardwareError, MAX_JOINTS,
@@ -39,6 +50,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 mod io;
+mod protect;
 
 use io::{command_loop, report_loop};
 
@@ -70,6 +82,13 @@ pub struct XArmConfig {
     pub max_servo_rate_hz: f64,
     /// Consecutive servo replies that may time out before the link is a fault.
     pub max_missed_replies: u32,
+    /// The arm's own protections, set at connect (`[hardware.xarm.protection]`).
+    pub protection: XArmProtection,
+    /// The safety boundary, `(min, max)` corners in the base frame, m: the controller's workspace
+    /// box. Not read from `[hardware.xarm]`: [`super::config::HardwareConfig::open`] sets it from
+    /// `[controller.limits]`, the one source (the default is that table's default).
+    #[serde(skip)]
+    pub workspace_m: ([f64; 3], [f64; 3]),
 }
 
 impl Default for XArmConfig {
@@ -87,6 +106,8 @@ impl Default for XArmConfig {
             velocity_filter_hz: 25.0,
             max_servo_rate_hz: 250.0,
             max_missed_replies: 3,
+            protection: XArmProtection::default(),
+            workspace_m: (WORKSPACE_MIN_M, WORKSPACE_MAX_M),
         }
     }
 }
@@ -109,6 +130,8 @@ impl XArmConfig {
         if self.uds_dir.is_none() && self.address.is_empty() {
             return Err(XArmConfigError::NoAddress);
         }
+        self.protection.validate()?;
+        boundary_of_box(&self.workspace_m.0, &self.workspace_m.1)?;
         Ok(())
     }
 }
@@ -122,6 +145,8 @@ pub enum XArmConfigError {
     Range(#[from] OutOfRange),
     #[error("address: must name the control box")]
     NoAddress,
+    #[error(transparent)]
+    Protection(#[from] ProtectionError),
 }
 
 /// The state one report gave, as it travels from the report thread to the loop.
@@ -304,6 +329,8 @@ pub struct XArmDriver {
     last: Option<Snapshot>,
     last_generation: u64,
     version: String,
+    /// The protections as the arm read them back at `configure`.
+    protections: Option<ReducedStates>,
 }
 
 impl std::fmt::Debug for XArmDriver {
@@ -368,6 +395,7 @@ impl XArmDriver {
             last: None,
             last_generation: 0,
             version: String::new(),
+            protections: None,
         })
     }
 
@@ -531,7 +559,8 @@ impl Drop for XArmDriver {
 
 impl Arm for XArmDriver {
     /// Connects both channels, reads the firmware version (and switches to protocol 3 from 1.8.6,
-    /// as the SDK does), checks the axis count, and waits for the first report.
+    /// as the SDK does), checks the axis count, sets the arm's protections (when enabled) and
+    /// waits for the first report.
     fn configure(&mut self) -> Result<(), HardwareError> {
         self.stop_command_thread();
         self.stop_report_thread();
@@ -562,6 +591,15 @@ impl Arm for XArmDriver {
                     self.cfg.joints
                 )));
             }
+        }
+        self.protections = None;
+        if self.cfg.protection.enabled {
+            if (major, minor, patch) < (1, 2, 11) {
+                return Err(refused(format!(
+                    "firmware {major}.{minor}.{patch}: the arm's protections need 1.2.11 or later"
+                )));
+            }
+            self.set_protections()?;
         }
         let report = self.open(self.cfg.report_port)?;
         let shared = Arc::clone(&self.shared);

@@ -18,7 +18,11 @@
 //!   raises error 60 ("Linear speed exceeded limit in servo_j mode"), a joint speed above the
 //!   URDF limit error 24; the arm then stops (state 4) until the error is cleaned, motion enabled
 //!   and the state set to 0; motion requests while the arm cannot move carry status bit 0x10;
-//!   unknown registers are answered with the invalid bit 0x08 and warning 13.
+//!   unknown registers are answered with the invalid bit 0x08 and warning 13;
+//! - the arm's own protections (`set_collision_sensitivity`, `set_reduced_max_tcp_speed`,
+//!   `set_reduced_tcp_boundary`, `set_fence_mode`, `set_reduced_mode`, `get_reduced_states`),
+//!   stored and enforced whether a host is connected or not (see `safety`): C35 at the boundary,
+//!   C60 above the reduced TCP speed, C31 on a large external force.
 //!
 //! Faults can be injected: delayed or dropped replies, reports that stop, report jitter.
 //!
@@ -43,11 +47,14 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 mod config;
+mod safety;
 mod serve;
 
 pub use config::{
     board_start, ArmStatus, EmulatorError, Endpoints, XArmEmulatorConfig, XArmFaults,
 };
+
+pub use safety::{Protection, COLLISION_FORCE_N};
 
 use serve::{bind_unix, lock, serve_commands, serve_reports, Channel, Listener};
 
@@ -92,6 +99,8 @@ pub struct ArmCore {
     last_slot: f64,
     /// Notified when the simulated FT300 has taken a new sample (waited on with the core's lock).
     sensor_signal: Arc<Condvar>,
+    /// The protections the host set.
+    protection: Protection,
 }
 
 /// The outcome of one request.
@@ -162,6 +171,7 @@ impl ArmCore {
             servo_period: 0.004,
             last_slot: f64::NEG_INFINITY,
             sensor_signal: Arc::new(Condvar::new()),
+            protection: Protection::default(),
         })
     }
 
@@ -261,8 +271,8 @@ impl ArmCore {
                     for i in 0..self.n {
                         q[i] += self.velocity[i] * dt;
                     }
-                    if !self.within_limits(&q) {
-                        self.raise(error_code::JOINT_LIMIT);
+                    if let Some(code) = self.velocity_step_refusal(&q, dt) {
+                        self.raise(code);
                     } else {
                         self.velocity_q = q;
                         let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
@@ -278,6 +288,7 @@ impl ArmCore {
         if self.ft300_sample_number() != samples {
             self.sensor_signal.notify_all();
         }
+        self.detect_collision();
         if self.movable() {
             self.state = if t - self.last_target_t < 0.1 {
                 state::MOVING
@@ -319,7 +330,7 @@ impl ArmCore {
             warn_code: self.warn,
             axis: self.n as u8,
             arm_type: 6,
-            collision_sensitivity: 3,
+            collision_sensitivity: self.protection.collision_sensitivity,
             teach_sensitivity: 3,
         }
     }
@@ -337,6 +348,7 @@ impl ArmCore {
             servo_targets: self.servo_targets,
             requests: self.requests,
             truth: self.sim.truth(),
+            protection: self.protection,
         }
     }
 
@@ -480,27 +492,7 @@ impl ArmCore {
                     for i in 0..self.n {
                         q[i] = f64::from(q32[i]);
                     }
-                    if !self.within_limits(&q) {
-                        self.raise(error_code::JOINT_LIMIT);
-                    } else {
-                        let last = self.last_target;
-                        let step = (self.tcp_position(&q) - self.tcp_position(&last)).norm();
-                        if step > MAX_SERVO_STEP_M {
-                            self.raise(error_code::SERVOJ_LINEAR_SPEED);
-                        } else {
-                            self.servo_targets += 1;
-                            self.last_target = q;
-                            // To the servo at once, stamped with the servo cycle it arrives in:
-                            // the plant's servo acts on it `servo_latency_s` (one 250 Hz period)
-                            // after that, as the simulator's servo does for a target the loop
-                            // writes. Holding it for the next physics step as well would add a
-                            // second, random 0–4 ms.
-                            let arrival = self.now();
-                            let t = self.servo_slot(arrival);
-                            let _ = self.sim.arm().write(t, &ArmCommand::Servo { n: self.n, q });
-                            self.last_target_t = t;
-                        }
-                    }
+                    self.servo_target(q);
                 }
             }
             reg::VC_SET_JOINTV => {
@@ -547,13 +539,17 @@ impl ArmCore {
             reg::GET_JOINT_TAU => {
                 len = proto::put_f32s(out, &f32s(&self.arm.tau[..self.n])).unwrap_or(0);
             }
-            _ => {
-                self.warn = warn_code::UNKNOWN_COMMAND;
-                return Answer::Reply {
-                    status: self.status_byte() | proto::status::INVALID,
-                    len: 0,
-                };
-            }
+            r => match self.protection.handle(r, p, out) {
+                Some(Some(n)) => len = n,
+                Some(None) => return self.invalid(),
+                None => {
+                    self.warn = warn_code::UNKNOWN_COMMAND;
+                    return Answer::Reply {
+                        status: self.status_byte() | proto::status::INVALID,
+                        len: 0,
+                    };
+                }
+            },
         }
         Answer::Reply {
             status: self.status_byte(),

@@ -57,10 +57,14 @@ pub mod status {
 
 /// Controller error codes (the SDK's `ControllerErrorCodeMap`) that the virtual arm raises.
 pub mod error_code {
+    /// "Collision Caused Abnormal Current" (collision detection, `set_collision_sensitivity`).
+    pub const COLLISION: u8 = 31;
     /// "Joints Angle Exceed Limit".
     pub const JOINT_LIMIT: u8 = 23;
     /// "Speed Exceeds Limit".
     pub const SPEED_LIMIT: u8 = 24;
+    /// "Safety Boundary Limit": the TCP reached the boundary (`set_fence_mode`).
+    pub const SAFETY_BOUNDARY: u8 = 35;
     /// "Linear speed exceeded limit in servo_j mode": a servo target too far from the last one.
     pub const SERVOJ_LINEAR_SPEED: u8 = 60;
 }

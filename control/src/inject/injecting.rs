@@ -28,6 +28,8 @@ pub(super) struct Armed {
     pub detected: Option<f64>,
     /// The largest pressing force from the onset on, N.
     pub peak_n: f64,
+    /// Loop time from the onset on with the pressing force above the force cap `f_cap`, s.
+    pub above_cap_s: f64,
     /// Readings left to spoil (ft-nan).
     left: u32,
     /// The last heartbeat the decorator sent for the console (heartbeat-loss), loop time.
@@ -43,6 +45,7 @@ impl Armed {
             supported: true,
             detected: None,
             peak_n: 0.0,
+            above_cap_s: 0.0,
             left: inj.value as u32,
             last_heartbeat_t: f64::NAN,
         }
@@ -71,6 +74,9 @@ pub struct Injecting<H> {
     sweep_t0: Option<f64>,
     /// The loop was in its safe state at the last sample.
     in_safe: bool,
+    /// The controller's force cap `f_cap`, N, and the loop time of the last sample observed.
+    force_cap_n: f64,
+    last_sample_t: Option<f64>,
     /// A scan has been seen running, and has finished (the decorator passes everything through
     /// then).
     scan_seen: bool,
@@ -90,6 +96,7 @@ impl<H: Hardware> Injecting<H> {
         operator: Operator,
         log: Arc<Mutex<Vec<Armed>>>,
         stuck: Option<Arc<StuckDetector>>,
+        force_cap_n: f64,
     ) -> Self {
         let telemetry = operator.subscribe();
         Self {
@@ -106,6 +113,8 @@ impl<H: Hardware> Injecting<H> {
             stuck,
             sweep_t0: None,
             in_safe: false,
+            force_cap_n,
+            last_sample_t: None,
             scan_seen: false,
             scan_over: false,
             last_ft: WrenchSample::default(),
@@ -135,12 +144,20 @@ impl<H: Hardware> Injecting<H> {
         } else {
             s.force_measured_n
         };
+        // The time since the last sample counts as above the cap when this one is (a sample seen
+        // twice adds nothing).
+        let dt = self.last_sample_t.map_or(0.0, |t0| (s.t - t0).max(0.0));
+        self.last_sample_t = Some(s.t);
+        let above = force_n.is_finite() && force_n > self.force_cap_n;
         for a in self.armed.iter_mut() {
             if a.began.is_none_or(|b| s.t < b) {
                 continue;
             }
             if force_n.is_finite() {
                 a.peak_n = a.peak_n.max(force_n);
+            }
+            if above && a.began.is_some_and(|b| s.t - dt >= b - 1e-9) {
+                a.above_cap_s += dt;
             }
             if self.in_safe && a.detected.is_none() {
                 a.detected = Some(s.t);

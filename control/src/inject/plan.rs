@@ -20,6 +20,9 @@ pub struct InjectionReport {
     pub reaction_ms: Option<f64>,
     /// The largest pressing force from the onset on, N.
     pub peak_force_n: f64,
+    /// How long the pressing force was above the force cap `f_cap` from the onset on, ms (loop
+    /// time; the true force on the simulator, the measured one on hardware).
+    pub above_cap_ms: f64,
     /// `faulted`, `aborted`, `survived` (the scan went on and ended by itself), `not reached` (the
     /// scan ended first), `unsupported` (this backend cannot make it), `already stopped`.
     pub outcome: &'static str,
@@ -35,11 +38,13 @@ pub struct Plan {
     log: Arc<Mutex<Vec<Armed>>>,
     stuck: Option<Arc<StuckDetector>>,
     heartbeat_timeout_s: f64,
+    force_cap_n: f64,
 }
 
 impl Plan {
-    /// Prepare: `heartbeat_timeout_s` is the service's.
-    pub fn new(injections: Vec<Injection>, heartbeat_timeout_s: f64) -> Self {
+    /// Prepare: `heartbeat_timeout_s` is the service's, `force_cap_n` the controller's `f_cap`
+    /// (each report's `above_cap_ms` counts the time above it).
+    pub fn new(injections: Vec<Injection>, heartbeat_timeout_s: f64, force_cap_n: f64) -> Self {
         let stuck = injections
             .iter()
             .find(|i| i.kind == InjectKind::DetectorStuck)
@@ -52,6 +57,7 @@ impl Plan {
             log,
             stuck,
             heartbeat_timeout_s,
+            force_cap_n,
         }
     }
 
@@ -83,6 +89,7 @@ impl Plan {
             operator,
             self.log.clone(),
             self.stuck.clone(),
+            self.force_cap_n,
         ))
     }
 
@@ -134,6 +141,7 @@ impl Plan {
                 _ => None,
             },
             peak_force_n: a.peak_n,
+            above_cap_ms: a.above_cap_s * 1e3,
             outcome,
             fault,
         }

@@ -250,6 +250,8 @@ pub struct ReconFile {
     _server: Option<toml::Value>,
     #[serde(rename = "hardware")]
     _hardware: Option<toml::Value>,
+    #[serde(rename = "tool")]
+    _tool: Option<toml::Value>,
 }
 
 impl ReconFile {

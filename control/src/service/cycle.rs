@@ -407,7 +407,7 @@ impl ServiceCycle {
     }
 
     fn publish(&mut self, t: f64, report: &TickReport) {
-        let mut sample = self.sample(t, &report.probe_pose);
+        let mut sample = self.sample(t, &report.face_pose);
         let safe = report.mode == Mode::Safe;
         sample.force_measured_n = report.measured_force_n;
         sample.activity = match (self.task.as_ref(), self.demo.as_ref()) {

@@ -47,7 +47,7 @@ impl Seen {
                 true_force: true,
             }),
             (None, Some(r)) => Some(Self {
-                pose: r.probe_pose,
+                pose: r.face_pose,
                 force_n: r.measured_force_n,
                 true_force: false,
             }),

@@ -87,6 +87,11 @@ pub struct SimConfig {
     pub plant: PlantConfig,
     pub contact: ContactConfig,
     pub ft300: Ft300Config,
+    /// The compliant probe holder between the FT300 and the probe: the file's `[tool.holder]`
+    /// (one table for the plant and the controller, see [`crate::tool`]), set by whoever reads
+    /// the file; `None`: a rigid tool.
+    #[serde(skip)]
+    pub holder: Option<crate::tool::HolderConfig>,
 }
 
 impl Default for SimConfig {
@@ -96,6 +101,7 @@ impl Default for SimConfig {
             plant: PlantConfig::default(),
             contact: ContactConfig::default(),
             ft300: Ft300Config::default(),
+            holder: None,
         }
     }
 }
@@ -137,6 +143,10 @@ impl SimConfig {
                 "substeps_per_ms",
                 format!("{} is outside [1, 100]", self.substeps_per_ms),
             ));
+        }
+        if let Some(h) = &self.holder {
+            h.validate()
+                .map_err(|e| invalid(format!("{}.{}", e.table, e.field), e.to_string()))?;
         }
         let p = &self.plant;
         check_range(

@@ -54,10 +54,13 @@ use crate::model::{cholesky_in_place, cholesky_solve_in_place, FrameId, ModelDat
 use crate::rng::Rng;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix6, Vector3, Vector6};
 
+mod arm;
 mod build;
+mod holder;
 mod servo;
 
 use build::*;
+use holder::Holder;
 use servo::*;
 
 /// Configuration of the arm: model perturbation, joint friction, the arm's internal controllers.
@@ -163,6 +166,8 @@ pub struct Plant {
     /// The hand holds the arm above the FT300 (its wrench does not pass through the sensor).
     hand_above_sensor: bool,
     probe_pose: Isometry3<f64>,
+    /// The compliant probe holder (`[tool.holder]`); `None`: a rigid tool.
+    holder: Option<Holder>,
     faulted: bool,
     // Workspace, allocated once.
     system_base: DMatrix<f64>,
@@ -318,6 +323,7 @@ impl Plant {
             surface_motion: SurfaceMotion::default(),
             hand_above_sensor: false,
             probe_pose: Isometry3::identity(),
+            holder: cfg.holder.as_ref().map(Holder::new),
             faulted: false,
             system_base: DMatrix::zeros(n, n),
             system: DMatrix::zeros(n, n),
@@ -446,11 +452,22 @@ impl Plant {
         &self.hand_wrench
     }
 
-    /// Ground truth at the current state.
+    /// The compliant holder's compression, m (0 for a rigid tool).
+    pub fn holder_deflection_m(&self) -> f64 {
+        self.holder.map_or(0.0, |h| h.d)
+    }
+
+    /// Ground truth at the current state: the probe face's pose (behind the URDF's probe frame by
+    /// the holder's compression), the surface's wrench on the face.
     pub fn truth(&self) -> Truth {
+        let axis = self.probe_pose.rotation * Vector3::z();
+        let face = Isometry3::from_parts(
+            (self.probe_pose.translation.vector - axis * self.holder_deflection_m()).into(),
+            self.probe_pose.rotation,
+        );
         Truth {
             t: self.time_s(),
-            probe_pose: self.probe_pose,
+            probe_pose: face,
             contact_wrench: self.contact_state.wrench,
             contact_normal_force: self.contact_state.normal_force_n,
             in_contact: self.contact_state.in_contact(),
@@ -486,16 +503,26 @@ impl Plant {
             .frame_jacobian(&self.data, self.probe, &mut self.jac);
         self.probe_pose = self.model.frame_pose(&self.data, self.probe);
         let twist = mul_jac(&self.jac, &self.qd);
-        self.evaluate_contact(twist);
+        self.evaluate_contact(twist, false);
     }
 
     /// The contact at the present probe pose and `twist`. A moved surface is met as the probe
     /// moved the other way, at the probe's velocity relative to the surface (same wrench, same
-    /// torques about the probe origin).
-    fn evaluate_contact(&mut self, mut twist: Vector6<f64>) {
-        let (shift, velocity) = self.surface_motion.at(self.time_s());
+    /// torques about the probe origin). With a compliant holder the face is met where the slide
+    /// holds it, and with `settle` (once per substep) the slide takes its step and the state
+    /// becomes what the arm receives through it (see `holder`).
+    fn evaluate_contact(&mut self, mut twist: Vector6<f64>, settle: bool) {
+        let (mut shift, velocity) = self.surface_motion.at(self.time_s());
         for a in 0..3 {
             twist[a] -= velocity[a];
+        }
+        let axis = self.probe_pose.rotation * Vector3::z();
+        if let Some(h) = &self.holder {
+            let (offset, rate) = h.face_offset(&axis);
+            shift -= offset;
+            for a in 0..3 {
+                twist[a] += rate[a];
+            }
         }
         let met = Isometry3::from_parts(
             (self.probe_pose.translation.vector - shift).into(),
@@ -503,6 +530,9 @@ impl Plant {
         );
         self.contact
             .evaluate(self.surface.as_ref(), &met, &twist, &mut self.contact_state);
+        if let (true, Some(h)) = (settle, self.holder.as_mut()) {
+            h.settle(&axis, &mut self.contact_state, self.h);
+        }
     }
 
     /// One linearly-implicit Euler substep from `t = steps · h` (equations in the module docs).
@@ -527,7 +557,7 @@ impl Plant {
         self.jac.copy_from(self.data.jacobian());
         self.probe_pose = *self.data.frame_pose();
         let twist = mul_jac(&self.jac, &self.qd);
-        self.evaluate_contact(twist);
+        self.evaluate_contact(twist, true);
 
         let needs_gravity = !matches!(
             (self.actuation, self.torque_command),
@@ -711,75 +741,5 @@ impl Plant {
             &probe_origin,
         );
         self.ft.record(t, &w);
-    }
-}
-
-impl Arm for Plant {
-    fn configure(&mut self) -> Result<(), HardwareError> {
-        Ok(())
-    }
-
-    /// Switches the arm's internal controller. Entering servo holds the current position; entering
-    /// torque starts with gravity compensation until the first torque command.
-    fn activate(&mut self, actuation: Actuation) -> Result<(), HardwareError> {
-        self.actuation = actuation;
-        self.servo.hold(self.q.as_slice());
-        self.servo_integral = [0.0; MAX_JOINTS];
-        self.torque_command = None;
-        Ok(())
-    }
-
-    /// Leaves the arm holding its position on its servo.
-    fn deactivate(&mut self) -> Result<(), HardwareError> {
-        self.activate(Actuation::Servo)
-    }
-
-    fn joint_count(&self) -> usize {
-        self.n
-    }
-
-    fn read(&mut self, t: f64, state: &mut ArmState) -> CycleStatus {
-        if !t.is_finite() || t - self.time_s() > MAX_CATCH_UP_S {
-            return CycleStatus::InvalidData;
-        }
-        if !self.advance_to(t) {
-            return CycleStatus::InvalidData;
-        }
-        state.t = self.time_s();
-        state.n = self.n;
-        state.q[..self.n].copy_from_slice(self.q.as_slice());
-        state.qd[..self.n].copy_from_slice(self.qd.as_slice());
-        state.tau[..self.n].copy_from_slice(&self.tau_motor[..self.n]);
-        CycleStatus::Ok
-    }
-
-    /// Stores the command. A command of the wrong kind for the active actuation is refused with
-    /// [`super::ERR_COMMAND_MISMATCH`]; a wrong joint count or a non-finite value is `InvalidData`.
-    fn write(&mut self, t: f64, command: &ArmCommand) -> CycleStatus {
-        if self.faulted {
-            return CycleStatus::InvalidData;
-        }
-        match (*command, self.actuation) {
-            (ArmCommand::Hold, Actuation::Torque) => {
-                self.torque_command = None;
-                CycleStatus::Ok
-            }
-            (ArmCommand::Hold, _) => CycleStatus::Ok,
-            (ArmCommand::Torque { n, tau }, Actuation::Torque) => {
-                if n != self.n || !tau[..n].iter().all(|x| x.is_finite()) {
-                    return CycleStatus::InvalidData;
-                }
-                self.torque_command = Some(tau);
-                CycleStatus::Ok
-            }
-            (ArmCommand::Servo { n, q }, Actuation::Servo) => {
-                if n != self.n || !t.is_finite() || !q[..n].iter().all(|x| x.is_finite()) {
-                    return CycleStatus::InvalidData;
-                }
-                self.servo.push(t, self.servo_latency_s, &q[..n]);
-                CycleStatus::Ok
-            }
-            _ => CycleStatus::DeviceError(super::ERR_COMMAND_MISMATCH),
-        }
     }
 }

@@ -87,7 +87,10 @@ pub fn run(a: DemonstrateArgs) -> Result<(), CliError> {
         let hardware = control::hw::config::HardwareConfig::from_config_file_str(&text)
             .map_err(|e| CliError::Usage(format!("--config {}: {e}", path.display())))?;
         if !hardware.is_simulated() {
-            return on_hardware(&a, &model, &hardware);
+            // The arm's safety boundary is the controller's workspace box, from the same file.
+            let controller = control::controller::ControllerConfig::from_config_file_str(&text)
+                .map_err(|e| CliError::Usage(format!("--config {}: [controller]: {e}", path.display())))?;
+            return on_hardware(&a, &model, &hardware, &controller.limits);
         }
     }
     if a.duration_s.is_some() {
@@ -130,6 +133,7 @@ fn on_hardware(
     a: &DemonstrateArgs,
     model: &RobotModel,
     hardware: &control::hw::config::HardwareConfig,
+    limits: &control::controller::LimitsConfig,
 ) -> Result<(), CliError> {
     let duration = a.duration_s.ok_or_else(|| {
         CliError::Usage("--duration-s: how long to record on the hardware".into())
@@ -140,7 +144,7 @@ fn on_hardware(
         )));
     }
     let hw = hardware
-        .open()
+        .open(limits)
         .map_err(|e| CliError::Failed(anyhow::anyhow!("opening the [hardware] backend: {e}")))?
         .ok_or_else(|| CliError::Failed(anyhow::anyhow!("[hardware] is the simulator")))?;
     eprintln!("spinesweep: zeroing the sensor: keep the probe in the air and the arm untouched");

@@ -293,6 +293,7 @@ fn run_xarm(a: XArmArgs) -> Result<(), CliError> {
             drop_reply_every: a.drop_reply_every,
             reports_stop_after_s: a.reports_stop_after,
             report_jitter_s,
+            refuse_registers: Vec::new(),
         },
         seed: a.seed,
         ..XArmEmulatorConfig::default()

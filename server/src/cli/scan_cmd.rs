@@ -200,7 +200,7 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
     setup.reconstruction = Some((recon_cfg, calib));
     let mut out = if on_drivers {
         let hw = hardware
-            .open()
+            .open(&setup.controller.limits)
             .map_err(|e| CliError::Failed(anyhow::anyhow!("opening the [hardware] backend: {e}")))?
             .ok_or_else(|| CliError::Failed(anyhow::anyhow!("[hardware] is the simulator")))?;
         scan::run_on(&model, &phantom, setup, Box::new(hw))

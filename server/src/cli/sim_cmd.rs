@@ -70,7 +70,11 @@ pub(crate) fn read_config(
     let usage =
         |e: &dyn std::fmt::Display| CliError::Usage(format!("--config {}: {e}", path.display()));
     let text = std::fs::read_to_string(path).map_err(|e| usage(&e))?;
-    let file: SimFile = toml::from_str(&text).map_err(|e| usage(&e.message()))?;
+    let mut file: SimFile = toml::from_str(&text).map_err(|e| usage(&e.message()))?;
+    file.tool.validate().map_err(|e| usage(&e))?;
+    // One table, two readers: the plant's spring and the controller's face offset.
+    file.sim.holder = file.tool.holder;
+    file.controller.holder = file.tool.holder;
     file.sim.validate().map_err(|e| usage(&e))?;
     file.controller
         .validate()
@@ -117,6 +121,8 @@ pub(crate) struct SimFile {
     _reconstruction: Option<toml::Value>,
     #[serde(rename = "probe_calibration")]
     _probe_calibration: Option<toml::Value>,
+    /// `[tool.holder]`: the compliant probe holder, for the plant and the controller alike.
+    pub(crate) tool: control::tool::ToolConfig,
 }
 
 pub(crate) fn parse_actuation(s: &str) -> Result<Actuation, String> {
@@ -160,7 +166,7 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
         // The arm and the sensor of `[hardware]`: real, or the emulators (`spinesweep emulate xarm
         // --board --ft300-pty PATH`). There is no ground truth then: true force is null.
         let hw = hardware
-            .open()
+            .open(&setup.controller.limits)
             .map_err(|e| CliError::Failed(anyhow::anyhow!("opening the [hardware] backend: {e}")))?
             .ok_or_else(|| CliError::Failed(anyhow::anyhow!("[hardware] is the simulator")))?;
         board::run_with_hardware(&model, setup, hw)

@@ -14,6 +14,8 @@ pub struct XArmFaults {
     pub reports_stop_after_s: Option<f64>,
     /// Each report is delayed by a uniform random time in `[0, jitter]`, s.
     pub report_jitter_s: f64,
+    /// Registers answered with the invalid bit and nothing done, as by a firmware without them.
+    pub refuse_registers: Vec<u8>,
 }
 
 /// Where and how the virtual arm listens.
@@ -89,6 +91,8 @@ pub struct ArmStatus {
     pub servo_targets: u64,
     pub requests: u64,
     pub truth: Option<Truth>,
+    /// The protections the host set (and the arm enforces).
+    pub protection: Protection,
 }
 
 /// The board experiment's start configuration (as `experiments::board` computes it with its
