@@ -357,6 +357,15 @@ fn report_jitter_below_the_staleness_bound_is_tolerated_and_above_it_is_a_fault(
 /// A driver whose workspace box has its `+y` face `margin_m` beside the probe's start (the
 /// virtual arm's TCP is the probe frame), so that a short move of joint 1 heads out of it.
 fn driver_with_box(emu: &XArmEmulator, y_max_m: f64, speed_mm_s: f64) -> XArmDriver {
+    driver_protected(emu, y_max_m, speed_mm_s, true)
+}
+
+fn driver_protected(
+    emu: &XArmEmulator,
+    y_max_m: f64,
+    speed_mm_s: f64,
+    protect: bool,
+) -> XArmDriver {
     let e = emu.endpoints();
     let mut cfg = XArmConfig {
         address: "127.0.0.1".into(),
@@ -367,11 +376,18 @@ fn driver_with_box(emu: &XArmEmulator, y_max_m: f64, speed_mm_s: f64) -> XArmDri
     };
     cfg.workspace_m.1[1] = y_max_m;
     cfg.protection.reduced_max_tcp_speed_mm_s = speed_mm_s;
+    cfg.protection.enabled = protect;
     XArmDriver::new(cfg).expect("driver")
 }
 
 fn probe_position(emu: &XArmEmulator) -> [f64; 3] {
-    let p = emu.status().truth.expect("truth").probe_pose.translation.vector;
+    let p = emu
+        .status()
+        .truth
+        .expect("truth")
+        .probe_pose
+        .translation
+        .vector;
     [p.x, p.y, p.z]
 }
 
@@ -421,10 +437,26 @@ fn a_refused_protection_is_a_connect_error() {
 #[test]
 fn a_host_that_dies_mid_motion_toward_outside_leaves_the_arm_inside_the_box() {
     let _serial = one_at_a_time();
+    // The +y face 20 mm from the probe; joint 1 by 0.1 rad moves the probe about 45 mm in +y.
+    // Without the protections (as before issue 20) the same host leaves the arm outside.
     let (emu, q0) = emulator(tcp_config());
     let start = probe_position(&emu);
-    // The +y face 20 mm from the probe; joint 1 by 0.1 rad moves the probe about 45 mm in +y.
     let y_max = start[1] + 0.020;
+    let mut drv = driver_protected(&emu, y_max, 500.0, false);
+    drv.configure().expect("configure");
+    drv.activate(Actuation::Servo).expect("servo mode");
+    stream_dying(&mut drv, &q0, 0.1, 1.0, 0.8);
+    drop(drv);
+    std::thread::sleep(Duration::from_millis(300));
+    let unprotected = probe_position(&emu);
+    assert!(
+        unprotected[1] > y_max + 0.010,
+        "unprotected: y {:.4}",
+        unprotected[1]
+    );
+    emu.shutdown();
+
+    let (emu, q0) = emulator(tcp_config());
     let mut drv = driver_with_box(&emu, y_max, 500.0);
     drv.configure().expect("configure");
     drv.activate(Actuation::Servo).expect("servo mode");
@@ -439,8 +471,16 @@ fn a_host_that_dies_mid_motion_toward_outside_leaves_the_arm_inside_the_box() {
     assert_eq!(status.error_code, error_code::SAFETY_BOUNDARY);
     assert_eq!(status.state, control::hw::xarm_proto::state::STOPPED);
     // Inside the box (within the servo's follow-through of 1 mm), and still.
-    assert!(b[1] <= y_max + 0.001, "probe y {:.4} beyond the box's {y_max:.4}", b[1]);
-    assert!(b[1] > start[1] + 0.010, "the probe moved toward the face: {:.4}", b[1]);
+    assert!(
+        b[1] <= y_max + 0.001,
+        "probe y {:.4} beyond the box's {y_max:.4}",
+        b[1]
+    );
+    assert!(
+        b[1] > start[1] + 0.010,
+        "the probe moved toward the face: {:.4}",
+        b[1]
+    );
     let still = (0..3).map(|k| (a[k] - b[k]).abs()).fold(0.0, f64::max);
     assert!(still < 2e-4, "the arm moved {still} m after the host died");
     emu.shutdown();
@@ -457,9 +497,15 @@ fn a_target_faster_than_the_reduced_tcp_speed_stops_the_arm() {
     drv.activate(Actuation::Servo).expect("servo mode");
     let (statuses, _) = stream_move(&mut drv, &q0, 0.1, 0.4);
     let code = u16::from(error_code::SERVOJ_LINEAR_SPEED);
-    assert!(statuses.contains(&CycleStatus::DeviceError(code)), "{statuses:?}");
+    assert!(
+        statuses.contains(&CycleStatus::DeviceError(code)),
+        "{statuses:?}"
+    );
     assert_eq!(emu.status().error_code, error_code::SERVOJ_LINEAR_SPEED);
-    assert!((emu.status().q[0] - q0[0]).abs() < 0.05, "the arm stopped early");
+    assert!(
+        (emu.status().q[0] - q0[0]).abs() < 0.05,
+        "the arm stopped early"
+    );
     drop(drv);
     emu.shutdown();
     // The same move under the default 500 mm/s passes.
@@ -496,7 +542,11 @@ fn a_large_external_force_stops_the_arm_by_its_collision_sensitivity() {
     }
     assert_eq!(emu.status().error_code, error_code::COLLISION);
     // Within a few physics ticks (4 ms each; slack for a loaded machine).
-    assert!(t0.elapsed() < Duration::from_millis(200), "{:?}", t0.elapsed());
+    assert!(
+        t0.elapsed() < Duration::from_millis(200),
+        "{:?}",
+        t0.elapsed()
+    );
     push(0.0);
     drop(drv);
     emu.shutdown();

@@ -37,8 +37,8 @@ use super::net::{self, Conn};
 use super::slot::{word_to_f64, SeqSlot, Words};
 use super::xarm_proto::{self as proto, reg, FrameAssembler, FrameKind, MAX_FRAME};
 use super::xarm_safety::{boundary_of_box, ProtectionError, ReducedStates, XArmProtection};
-use crate::controller::{WORKSPACE_MAX_M, WORKSPACE_MIN_M};
 use crate::bounds::OutOfRange;
+use crate::controller::{WORKSPACE_MAX_M, WORKSPACE_MIN_M};
 use crate::hardware::{
     Actuation, Arm, ArmCommand, ArmState, CycleStatus, HardwareError, MAX_JOINTS,
 };

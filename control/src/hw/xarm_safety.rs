@@ -85,7 +85,8 @@ impl TcpBoundaryMm {
                 got: p.len(),
             });
         }
-        let at = |i: usize| i32::from_le_bytes([p[4 * i], p[4 * i + 1], p[4 * i + 2], p[4 * i + 3]]);
+        let at =
+            |i: usize| i32::from_le_bytes([p[4 * i], p[4 * i + 1], p[4 * i + 2], p[4 * i + 3]]);
         Ok(Self {
             max: [at(0), at(2), at(4)],
             min: [at(1), at(3), at(5)],
@@ -130,7 +131,10 @@ impl ReducedStates {
             let v16 = (*v).clamp(i32::from(i16::MIN), i32::from(i16::MAX)) as i16;
             out[1 + 2 * i..3 + 2 * i].copy_from_slice(&v16.to_be_bytes());
         }
-        let _ = put_f32s(&mut out[13..21], &[self.tcp_speed_mm_s, self.joint_speed_rad_s]);
+        let _ = put_f32s(
+            &mut out[13..21],
+            &[self.tcp_speed_mm_s, self.joint_speed_rad_s],
+        );
         let _ = put_f32s(&mut out[21..77], &self.joint_range_rad);
         out[77] = u8::from(self.fence_mode);
         out[78] = u8::from(self.collision_rebound);
@@ -227,7 +231,10 @@ pub fn boundary_of_box(
     max_m: &[f64; 3],
 ) -> Result<TcpBoundaryMm, ProtectionError> {
     let b = TcpBoundaryMm::inside_box_m(min_m, max_m);
-    let finite = min_m.iter().chain(max_m).all(|x| x.is_finite() && x.abs() < 30.0);
+    let finite = min_m
+        .iter()
+        .chain(max_m)
+        .all(|x| x.is_finite() && x.abs() < 30.0);
     if !finite || (0..3).any(|k| b.max[k] <= b.min[k]) {
         return Err(ProtectionError::EmptyBox {
             min_m: *min_m,

@@ -89,7 +89,9 @@ pub fn run(a: DemonstrateArgs) -> Result<(), CliError> {
         if !hardware.is_simulated() {
             // The arm's safety boundary is the controller's workspace box, from the same file.
             let controller = control::controller::ControllerConfig::from_config_file_str(&text)
-                .map_err(|e| CliError::Usage(format!("--config {}: [controller]: {e}", path.display())))?;
+                .map_err(|e| {
+                    CliError::Usage(format!("--config {}: [controller]: {e}", path.display()))
+                })?;
             return on_hardware(&a, &model, &hardware, &controller.limits);
         }
     }

@@ -62,19 +62,13 @@ impl XArmDriver {
         self.protections.as_ref()
     }
 
+    /// One setter; a refusal (the invalid bit) or a lost reply is a connect error naming it.
     fn protect(&mut self, name: &str, register: u8, params: &[u8]) -> Result<(), HardwareError> {
-        let timeout = Duration::from_secs_f64(self.cfg.reply_timeout_s);
-        let client = self.client()?;
-        let info = client
-            .call(register, params, timeout)
-            .map_err(|e| connect_err(format!("{name} (register {register}): {e}")))?;
-        if info.status & proto::status::INVALID != 0 {
-            return Err(connect_err(format!(
-                "the arm refused {name} (register {register}) as invalid: its protections are \
-                 not set, so the driver does not connect"
-            )));
-        }
-        Ok(())
+        self.request(register, params).map(|_| ()).map_err(|e| {
+            connect_err(format!(
+                "{name}: {e}: the arm's protections are not set, so the driver does not connect"
+            ))
+        })
     }
 }
 

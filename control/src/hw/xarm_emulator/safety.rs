@@ -14,10 +14,10 @@
 //!   controller's largest force cap (25 N) and the rigid surface jump's peak (28 N).
 
 use super::*;
-use nalgebra::Vector3;
 use crate::hw::xarm_safety::{
     reg as sreg, ReducedStates, TcpBoundaryMm, REDUCED_STATES_LEN, SERVOJ_SPEED_LIMIT_FACTOR,
 };
+use nalgebra::Vector3;
 
 /// External force above which collision detection stops the arm, N, by sensitivity 0–5
 /// (0: off).
@@ -157,7 +157,10 @@ impl ArmCore {
         // on it `servo_latency_s` (one 250 Hz period) after that, as the simulator's servo does
         // for a target the loop writes. Holding it for the next physics step as well would add a
         // second, random 0–4 ms.
-        let _ = self.sim.arm().write(slot, &ArmCommand::Servo { n: self.n, q });
+        let _ = self
+            .sim
+            .arm()
+            .write(slot, &ArmCommand::Servo { n: self.n, q });
         self.last_target_t = slot;
     }
 
@@ -182,11 +185,15 @@ impl ArmCore {
         if !limit.is_finite() {
             return;
         }
-        let contact = self
+        let contact = self.sim.truth().map_or(Vector3::zeros(), |t| {
+            t.contact_wrench.fixed_rows::<3>(0).into_owned()
+        });
+        let hand = self
             .sim
-            .truth()
-            .map_or(Vector3::zeros(), |t| t.contact_wrench.fixed_rows::<3>(0).into_owned());
-        let hand = self.sim.plant().hand_wrench().fixed_rows::<3>(0).into_owned();
+            .plant()
+            .hand_wrench()
+            .fixed_rows::<3>(0)
+            .into_owned();
         if (contact + hand).norm() > limit {
             self.raise(error_code::COLLISION);
         }

@@ -89,22 +89,14 @@ pub(super) fn serve_commands(
             let len = if req.prot_id == proto::PROTOCOL_HEARTBEAT {
                 out[..n].copy_from_slice(&frame[..n]);
                 n
-            } else if faults.refuse_registers.contains(&req.register) {
-                let status = proto::status::INVALID | proto::status::WARNING;
-                match proto::encode_reply(
-                    &mut out,
-                    req.trans_id,
-                    req.prot_id,
-                    req.register,
-                    status,
-                    &[],
-                ) {
-                    Ok(l) => l,
-                    Err(_) => return,
-                }
             } else {
-                let Answer::Reply { status, len } =
-                    lock(core).handle(req.register, req.params, &mut data);
+                let (status, len) = if faults.refuse_registers.contains(&req.register) {
+                    (proto::status::INVALID | proto::status::WARNING, 0)
+                } else {
+                    let Answer::Reply { status, len } =
+                        lock(core).handle(req.register, req.params, &mut data);
+                    (status, len)
+                };
                 match proto::encode_reply(
                     &mut out,
                     req.trans_id,

@@ -111,7 +111,11 @@ mod tests {
             assert!((cs.wrench[0] + 1500.0 * h.d).abs() < 1e-9);
         }
         let series = 1500.0 * k_c / (1500.0 + k_c);
-        assert!((1500.0 * h.d - series * rest_penetration).abs() < 1e-6, "{}", h.d);
+        assert!(
+            (1500.0 * h.d - series * rest_penetration).abs() < 1e-6,
+            "{}",
+            h.d
+        );
         // On its stop, the surface's force passes as it is.
         let mut cs = ContactState {
             wrench: Vector6::new(-40.0, 0.0, 0.0, 0.0, 0.0, 0.0),
