@@ -273,7 +273,7 @@ mod tests {
             reduced_mode: true,
             boundary: TcpBoundaryMm::inside_box_m(&[0.30, -0.20, -0.05], &[0.70, 0.20, 0.55]),
             tcp_speed_mm_s: 500.0,
-            joint_speed_rad_s: 3.14,
+            joint_speed_rad_s: 2.5,
             joint_range_rad: [0.5; 14],
             fence_mode: true,
             collision_rebound: false,
