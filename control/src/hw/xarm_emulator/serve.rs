@@ -90,8 +90,13 @@ pub(super) fn serve_commands(
                 out[..n].copy_from_slice(&frame[..n]);
                 n
             } else {
-                let Answer::Reply { status, len } =
-                    lock(core).handle(req.register, req.params, &mut data);
+                let (status, len) = if faults.refuse_registers.contains(&req.register) {
+                    (proto::status::INVALID | proto::status::WARNING, 0)
+                } else {
+                    let Answer::Reply { status, len } =
+                        lock(core).handle(req.register, req.params, &mut data);
+                    (status, len)
+                };
                 match proto::encode_reply(
                     &mut out,
                     req.trans_id,
