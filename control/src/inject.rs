@@ -16,13 +16,14 @@
 //! | `qp-infeasible` | — | the next QP is given crossing force bounds |
 //! | `abort` | — | the operator aborts |
 //! | `heartbeat-loss` | — | the operator's console stops sending heartbeats |
+//! | `loop-panic` | — | the loop's update panics (as a bug would): the controller is not used again, a fallback without the QP backs the probe off |
 //! | `detector-stuck` | mm (15) | from then on the detector reports the spinous process that far to the probe's side, confidently (locked onto a wrong structure): guidance steers the probe sideways until the loop's back-region check stops it |
 //!
 //! Nothing of this is inside the loop. [`Injecting`] wraps the hardware, as openrr wraps a client
 //! in `JointPositionLimiter<C>`: it corrupts what the arm's and the sensor's reads return (or, for
 //! a surface jump, moves the simulated world), and acts through the operator's command path
-//! ([`crate::service::Operator`]: the abort, the heartbeat it stops sending, and the solver-failure
-//! hook). A stuck detector is a [`crate::service::DetectionFilter`] on the ultrasound machine's
+//! ([`crate::service::Operator`]: the abort, the heartbeat it stops sending, the solver-failure
+//! hook, and the loop's panic). A stuck detector is a [`crate::service::DetectionFilter`] on the ultrasound machine's
 //! output. The injector learns when the sweep began, and what the loop did, from the telemetry a
 //! console reads. [`Plan`] prepares all of it for one scan and reports what each fault did.
 use std::fmt;
@@ -51,9 +52,10 @@ pub enum InjectKind {
     Abort,
     HeartbeatLoss,
     DetectorStuck,
+    LoopPanic,
 }
 
-const KINDS: [InjectKind; 11] = [
+const KINDS: [InjectKind; 12] = [
     InjectKind::SurfaceJump,
     InjectKind::FtSilent,
     InjectKind::FtCrcBurst,
@@ -65,6 +67,7 @@ const KINDS: [InjectKind; 11] = [
     InjectKind::Abort,
     InjectKind::HeartbeatLoss,
     InjectKind::DetectorStuck,
+    InjectKind::LoopPanic,
 ];
 
 impl InjectKind {
@@ -81,6 +84,7 @@ impl InjectKind {
             InjectKind::Abort => "abort",
             InjectKind::HeartbeatLoss => "heartbeat-loss",
             InjectKind::DetectorStuck => "detector-stuck",
+            InjectKind::LoopPanic => "loop-panic",
         }
     }
 
@@ -95,7 +99,10 @@ impl InjectKind {
             InjectKind::ArmReportStale => Some(("ms", 50.0, 1.0, 10_000.0)),
             InjectKind::ArmError => Some(("code", 22.0, 1.0, 255.0)),
             InjectKind::DetectorStuck => Some(("mm", 15.0, -30.0, 30.0)),
-            InjectKind::QpInfeasible | InjectKind::Abort | InjectKind::HeartbeatLoss => None,
+            InjectKind::QpInfeasible
+            | InjectKind::Abort
+            | InjectKind::HeartbeatLoss
+            | InjectKind::LoopPanic => None,
         }
     }
 

@@ -11,7 +11,11 @@
 //! (d) the configuration: the force cap `f_cap` (default 20 N, at most 25 N), the limits' shapes,
 //!     non-finite numbers, unknown fields — each refused at load, naming the field;
 //! (e) the default box holds every shipped phantom's scan poses (park, the line ±20 mm, pressed)
-//!     and the board stroke with 2 cm to spare, so normal runs never meet it.
+//!     and the board stroke with 2 cm to spare, so normal runs never meet it;
+//! (f) servo (issue 20, requirement 7): a reference that jumps 10 cm would need joint
+//!     accelerations far beyond `joint_accel_max_rad_s2`: the QP's output faults
+//!     (`Fault::JointAccel`) instead of being sent, and the safe state's own targets, from the
+//!     motion the fault caught, stay within every joint's velocity and acceleration limits.
 use control::controller::{
     Controller, ControllerConfig, Fault, LimitsConfig, Mode, Reference, FORCE_CAP_MAX_N,
 };
@@ -20,6 +24,8 @@ use control::hardware::{Actuation, ArmCommand, ArmState, Hardware, WrenchSample}
 use control::model::{ModelData, RobotModel};
 use control::sim::{NoSurface, SimConfig, Simulator};
 use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+mod common;
 
 const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/robots/xarm6.urdf");
 
@@ -263,6 +269,67 @@ fn servo_a_joint_driven_to_its_limit_faults_and_the_back_off_stops_short() {
         rig.faults[1].1,
         Fault::JointLimit { joint: 0, .. }
     ));
+}
+
+#[test]
+fn servo_a_reference_jump_that_demands_too_much_faults_and_every_target_keeps_the_rates() {
+    let m = model();
+    let start = start_pose(0.30);
+    let q0 = ik(&m, &start);
+    let cfg = ControllerConfig::default();
+    let limits = cfg.limits.clone();
+    assert_eq!(limits.joint_accel_max_rad_s2, 20.0);
+    let mut rig = Rig::new(&m, &q0, Actuation::Servo, cfg);
+    // Moving up at 2 cm/s (the safe state then starts from a moving arm) ...
+    let v = Vector3::new(0.0, 0.0, 0.02);
+    while rig.t() < 0.8 {
+        let r = moving(&start, v, rig.t());
+        rig.step(&r);
+    }
+    assert!(rig.faults.is_empty(), "{:?}", rig.faults);
+    // ... then the reference jumps 10 cm further up: K_P·e alone asks 90 m/s² of the probe.
+    let t_jump = rig.t();
+    let mut jumped = moving(&start, v, t_jump);
+    jumped.position.z += 0.10;
+    while rig.t() < 3.0 {
+        rig.step(&jumped);
+    }
+    let (t_fault, fault) = *rig.faults.first().expect("the jump faults");
+    match fault {
+        Fault::JointAccel {
+            qdd_rad_s2,
+            limit_rad_s2,
+            ..
+        } => {
+            assert_eq!(limit_rad_s2, 20.0);
+            assert!(qdd_rad_s2.abs() > 20.0, "{fault:?}");
+        }
+        other => panic!("not a joint acceleration fault: {other:?}"),
+    }
+    assert!(
+        (t_fault - t_jump).abs() < 1e-9,
+        "faulted at {t_fault} s, the jump came at {t_jump} s"
+    );
+    assert_eq!(rig.ctrl.mode(), Mode::Safe);
+    assert!(rig.faults.len() == 1, "{:?}", rig.faults);
+    check_every_target(&m, &limits, &rig.written);
+    let targets: Vec<_> = rig
+        .written
+        .iter()
+        .map(|c| match c {
+            ArmCommand::Servo { q, .. } => Some(*q),
+            _ => None,
+        })
+        .collect();
+    let (v_frac, a_frac) = common::rates::check_rates(
+        &m,
+        limits.joint_accel_max_rad_s2,
+        &targets,
+        Actuation::Servo.period_s(),
+    );
+    assert!(v_frac < 1.0 && a_frac <= 1.0 + 1e-6, "{v_frac} {a_frac}");
+    // The safe state backed off (it did not just hold at the fault).
+    assert!(targets.iter().rev().take(100).all(|q| q.is_some()));
 }
 
 #[test]

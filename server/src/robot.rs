@@ -490,6 +490,9 @@ pub mod service {
                         "faults": r.faults,
                         "rows": r.rows.len(),
                         "frames": r.frames.len(),
+                        // Where the scan left the patient (true force: the simulator's, null on
+                        // the drivers; the probe face's distance off the skin).
+                        "final": r.final_state,
                     });
                     Some(RobotEvent::Ended(ScanEnded {
                         scan_id: r.scan_id,

@@ -17,8 +17,7 @@ pub const REASON: &str = "server shutdown";
 /// The safe state's duration from the controller's configuration: the force ramp, then the
 /// back-off at the retract speed.
 pub fn safe_state_duration(safe: &control::controller::SafeConfig) -> Duration {
-    let retract_s = safe.retract_distance_m / safe.retract_speed_m_per_s.max(1e-6);
-    Duration::from_secs_f64((safe.force_ramp_s + retract_s).max(0.0))
+    Duration::from_secs_f64(safe.back_off_s())
 }
 
 /// What the shutdown stopped, and whether the ends were recorded within the bound.

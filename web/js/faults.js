@@ -3,7 +3,9 @@
 // a non-finite measurement, 0xF2 the QP, 0xF3 the force limit, 0xF4–0xF8 the loop's watchdog
 // (sensor silent, sensor saturated, arm state stale, operator heartbeat, overruns), 0xF9 a target
 // beyond a joint limit's margin or the workspace box (not sent), 0xFA the probe off the scan's
-// back region, 0xFB the sensor not zeroed before contact, 0xD1/0xD2 a
+// back region, 0xFB the sensor not zeroed before contact, 0xFC a target beyond a joint's velocity or
+// acceleration limit (not sent), 0xFD a panic in the control loop (the fallback backed the probe
+// off), 0xFE the control thread stopped (shutdown; the probe backed off first), 0xD1/0xD2 a
 // hardware link lost or invalid data, anything else the arm's own error code. The scan's
 // transitions carry the values that triggered it.
 
@@ -27,6 +29,9 @@ export function faultText(code) {
     case 0xf9: return 'A motion target was beyond a joint limit\u2019s margin or outside the workspace box; it was not sent.';
     case 0xfa: return 'The probe left the scan\u2019s region of the back (more than 60 mm across the spine\u2019s axis, or past the range).';
     case 0xfb: return 'The force sensor could not be zeroed in the air before contact (too few samples, or readings spread as if something touched the probe); the scan stopped before touching the back.';
+    case 0xfc: return 'A motion target would have moved a joint faster than its velocity limit or accelerated it beyond the configured limit; it was not sent.';
+    case 0xfd: return 'The control loop failed (a software panic). Its controller is no longer used: a fallback backed the probe off from the last measured pose and holds it there. Restart the service.';
+    case 0xfe: return 'The control thread was stopped (server shutdown): the probe was backed off before it ended.';
     case 0xd1: return 'A hardware link (arm or force sensor) broke or timed out.';
     case 0xd2: return 'A device sent invalid data.';
     default: return `The arm reported error code ${code} (0x${code.toString(16)}).`;

@@ -178,6 +178,16 @@ pub struct SafeConfig {
     pub joint_damping_nm_s_per_rad: f64,
 }
 
+impl SafeConfig {
+    /// How long the safe state takes to run its course: the force ramp, then the back-off at the
+    /// retract speed, s. The one source of this figure (the loop's end of a stopped scan, the
+    /// shutdown's bound).
+    pub fn back_off_s(&self) -> f64 {
+        (self.force_ramp_s + self.retract_distance_m / self.retract_speed_m_per_s.max(1e-6))
+            .max(0.0)
+    }
+}
+
 impl Default for SafeConfig {
     fn default() -> Self {
         Self {
@@ -209,6 +219,13 @@ pub struct LimitsConfig {
     pub workspace_min_m: [f64; 3],
     /// Upper corner of that box, m.
     pub workspace_max_m: [f64; 3],
+    /// The largest joint acceleration a streamed servo target may ask for, rad/s² (every joint).
+    /// A QP output beyond it, or beyond a joint's URDF velocity limit, faults
+    /// ([`Fault::JointAccel`](super::Fault::JointAccel),
+    /// [`Fault::JointSpeed`](super::Fault::JointSpeed)); the safe state's own targets are ramped
+    /// within both. Default 20 rad/s²: the xArm's own ceiling for joint acceleration (the vendor
+    /// SDK's `_max_joint_acc`, `xarm/x3/base.py`), far above what a scan needs.
+    pub joint_accel_max_rad_s2: f64,
 }
 
 impl Default for LimitsConfig {
@@ -217,9 +234,13 @@ impl Default for LimitsConfig {
             joint_margin_rad: 0.05,
             workspace_min_m: WORKSPACE_MIN_M,
             workspace_max_m: WORKSPACE_MAX_M,
+            joint_accel_max_rad_s2: JOINT_ACCEL_MAX_RAD_S2,
         }
     }
 }
+
+/// The default `limits.joint_accel_max_rad_s2`: the xArm's largest joint acceleration, rad/s².
+pub const JOINT_ACCEL_MAX_RAD_S2: f64 = 20.0;
 
 /// The default workspace box: in front of the arm, around the shipped phantoms' backs (skin near
 /// `x = 0.55 m`, L5 at `z = 0.05 m` to T1 at `z = 0.45 m`, the probe parked 80 mm off the skin)
@@ -247,6 +268,8 @@ pub enum ConfigError {
     RetractDistanceOrRamp,
     #[error("limits.joint_margin_rad: {0} is outside [0, 0.5] rad")]
     JointMargin(f64),
+    #[error("limits.joint_accel_max_rad_s2: {0} is outside (0, {JOINT_ACCEL_MAX_RAD_S2}] rad/s²")]
+    JointAccel(f64),
     #[error(
         "limits.workspace_min_m[{axis}] ({min_m}) must be finite and below \
          limits.workspace_max_m[{axis}] ({max_m})"
@@ -282,6 +305,10 @@ impl LimitsConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         if !(0.0..=0.5).contains(&self.joint_margin_rad) {
             return Err(ConfigError::JointMargin(self.joint_margin_rad));
+        }
+        let a = self.joint_accel_max_rad_s2;
+        if !(a > 0.0 && a <= JOINT_ACCEL_MAX_RAD_S2) {
+            return Err(ConfigError::JointAccel(a));
         }
         for axis in 0..3 {
             let (min_m, max_m) = (self.workspace_min_m[axis], self.workspace_max_m[axis]);

@@ -49,6 +49,26 @@ pub enum Fault {
     /// The sensor could not be zeroed before contact: too few samples, or readings spread too far
     /// for a probe held still in the air (something touching it, or a failing sensor).
     ZeroFailed { samples: u32, force_std_n: f64 },
+    /// A servo target would move `joint` (0-based) at `qd_rad_s`, beyond its URDF velocity limit
+    /// `limit_rad_s`. Not sent.
+    JointSpeed {
+        joint: u8,
+        qd_rad_s: f64,
+        limit_rad_s: f64,
+    },
+    /// A servo target would accelerate `joint` (0-based) at `qdd_rad_s2`, beyond
+    /// `limits.joint_accel_max_rad_s2` (`limit_rad_s2`). Not sent.
+    JointAccel {
+        joint: u8,
+        qdd_rad_s2: f64,
+        limit_rad_s2: f64,
+    },
+    /// The control loop's update panicked: the controller is not used again, and a fallback
+    /// without the QP backs the probe off from the last measured pose.
+    LoopPanic,
+    /// The control thread was asked to stop (its handle's shutdown or drop, or the command channel
+    /// disconnected): the scan is aborted through the safe state before the thread ends.
+    Shutdown,
 }
 
 impl std::fmt::Display for Fault {
@@ -112,6 +132,30 @@ impl std::fmt::Display for Fault {
             } => write!(
                 f,
                 "the force sensor could not be zeroed: {samples} samples with a spread of {force_std_n:.2} N (the probe must be still in the air)"
+            ),
+            Fault::JointSpeed {
+                joint,
+                qd_rad_s,
+                limit_rad_s,
+            } => write!(
+                f,
+                "joint {} target moves at {qd_rad_s:.2} rad/s, beyond its velocity limit ({limit_rad_s:.2} rad/s); not sent",
+                joint + 1
+            ),
+            Fault::JointAccel {
+                joint,
+                qdd_rad_s2,
+                limit_rad_s2,
+            } => write!(
+                f,
+                "joint {} target accelerates at {qdd_rad_s2:.1} rad/s², beyond the limit ({limit_rad_s2:.1} rad/s²); not sent",
+                joint + 1
+            ),
+            Fault::LoopPanic => f.write_str(
+                "control loop panic: the controller was stopped and a fallback without the QP backed the probe off",
+            ),
+            Fault::Shutdown => f.write_str(
+                "the control thread was stopped (shutdown): the probe was backed off first",
             ),
         }
     }

@@ -1,5 +1,8 @@
 //! Where targets may be sent: every joint inside its position limits less `joint_margin_rad`, and
-//! the probe origin inside the workspace box (base frame). A servo target is checked before it is
+//! the probe origin inside the workspace box (base frame); and how fast they may move: no servo
+//! target moves a joint faster than its URDF velocity limit or accelerates it beyond
+//! `joint_accel_max_rad_s2` (a QP output that would is a fault; the safe state ramps its own
+//! targets within both, [`TargetLimits::ramp_velocity`]). A servo target is checked before it is
 //! sent (its forward kinematics in the controller's model data, which the next tick then starts
 //! from); in torque actuation, where there is no
 //! position target, the measured state is held to the same limits. A breach is a [`Fault`], never
@@ -17,6 +20,9 @@ pub struct TargetLimits {
     joint_bounds: [(f64, f64); MAX_JOINTS],
     workspace_min_m: [f64; 3],
     workspace_max_m: [f64; 3],
+    /// Per joint, the URDF velocity limit, rad/s (infinite where the URDF gives none).
+    velocity_max: [f64; MAX_JOINTS],
+    accel_max_rad_s2: f64,
 }
 
 impl TargetLimits {
@@ -35,11 +41,72 @@ impl TargetLimits {
             }
             *b = (lo, hi);
         }
+        let mut velocity_max = [f64::INFINITY; MAX_JOINTS];
+        for (v, j) in velocity_max.iter_mut().zip(model.joints()) {
+            // URDF: a velocity of 0 (or none) means the description sets no limit.
+            if j.velocity.is_finite() && j.velocity > 0.0 {
+                *v = j.velocity;
+            }
+        }
         Ok(Self {
             joint_bounds,
             workspace_min_m: cfg.workspace_min_m,
             workspace_max_m: cfg.workspace_max_m,
+            velocity_max,
+            accel_max_rad_s2: cfg.joint_accel_max_rad_s2,
         })
+    }
+
+    /// Whether a servo target that moves the joints at `qd` (rad/s) after `qd_prev` one period
+    /// `dt` earlier may be sent: every joint within its velocity limit and the acceleration
+    /// `(qd − qd_prev)/dt` within the limit.
+    pub fn check_rate(&self, qd_prev: &[f64], qd: &[f64], dt: f64) -> Result<(), Fault> {
+        for (j, ((&v, &v0), &vmax)) in qd.iter().zip(qd_prev).zip(&self.velocity_max).enumerate() {
+            if !(v.abs() <= vmax) {
+                return Err(Fault::JointSpeed {
+                    joint: j as u8,
+                    qd_rad_s: v,
+                    limit_rad_s: vmax,
+                });
+            }
+            let a = (v - v0) / dt;
+            if !(a.abs() <= self.accel_max_rad_s2) {
+                return Err(Fault::JointAccel {
+                    joint: j as u8,
+                    qdd_rad_s2: a,
+                    limit_rad_s2: self.accel_max_rad_s2,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The safe state's ramp: `qd` brought within `qd_prev ± a_max·dt` and within each joint's
+    /// velocity limit, so that its targets always pass [`Self::check_rate`]. A non-finite entry
+    /// becomes `qd_prev` (then clamped).
+    pub fn ramp_velocity(&self, qd_prev: &[f64], qd: &mut [f64], dt: f64) {
+        let step = self.accel_max_rad_s2 * dt;
+        for ((v, &v0), &vmax) in qd.iter_mut().zip(qd_prev).zip(&self.velocity_max) {
+            let want = if v.is_finite() { *v } else { v0 };
+            let lo = (v0 - step).max(-vmax);
+            let hi = (v0 + step).min(vmax);
+            // When the previous velocity is itself beyond the limit, decelerate toward it.
+            *v = if lo <= hi {
+                want.clamp(lo, hi)
+            } else {
+                v0 - step * v0.signum()
+            };
+        }
+    }
+
+    /// The URDF velocity limit of each joint, rad/s.
+    pub fn velocity_max(&self) -> &[f64; MAX_JOINTS] {
+        &self.velocity_max
+    }
+
+    /// `limits.joint_accel_max_rad_s2`.
+    pub fn accel_max_rad_s2(&self) -> f64 {
+        self.accel_max_rad_s2
     }
 
     /// Whether a servo target may be sent: finite, every joint inside its limits less the margin,

@@ -35,7 +35,7 @@
 pub mod admittance;
 pub mod config;
 pub mod contact;
-mod dls;
+pub mod dls;
 pub mod equality_qp;
 pub mod fault;
 pub mod force;
@@ -51,7 +51,8 @@ pub mod tasks;
 
 pub use config::{
     AdmittanceConfig, ConfigError, ConfigFileError, ControllerConfig, FrictionCompensation, Gains,
-    LimitsConfig, SafeConfig, FORCE_CAP_MAX_N, WORKSPACE_MAX_M, WORKSPACE_MIN_M,
+    LimitsConfig, SafeConfig, FORCE_CAP_MAX_N, JOINT_ACCEL_MAX_RAD_S2, WORKSPACE_MAX_M,
+    WORKSPACE_MIN_M,
 };
 pub use fault::{Fault, Mode, TickReport};
 pub use reference::{NormalReference, Reference, TaskGains};
@@ -627,6 +628,10 @@ impl Controller {
                     qd_out[i] = self.qd_cmd[i] + qdd * dt;
                     q_out[i] = self.q_cmd[i] + qd_out[i] * dt;
                 }
+                // Never a silent clamp: a target the arm could not follow within its velocity
+                // and acceleration limits is a fault (the safe state's ramp then takes over).
+                self.limits
+                    .check_rate(&self.qd_cmd[..n], &qd_out[..n], dt)?;
                 self.limits
                     .check_target(&self.model, &mut self.data, self.probe, &q_out[..n])?;
                 self.q_cmd = q_out;

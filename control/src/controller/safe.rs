@@ -192,6 +192,10 @@ impl Controller {
         if self.safe_dls.factor(jac, SERVO_LAMBDA2) {
             self.safe_dls.joint_velocity(jac, &twist, &mut qd_out[..n]);
         }
+        // The back-off's targets stay within the joints' velocity and acceleration limits: from
+        // the motion the fault caught, the rate is ramped, never stepped.
+        self.limits
+            .ramp_velocity(&self.qd_cmd[..n], &mut qd_out[..n], self.period_s);
         let mut q_out = [0.0; MAX_JOINTS];
         for j in 0..n {
             q_out[j] = self.q_cmd[j] + qd_out[j] * self.period_s;

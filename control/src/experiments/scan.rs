@@ -125,6 +125,9 @@ pub struct ScanOutcome {
     pub peak_force_n: f64,
     /// What each injected fault did.
     pub injections: Vec<crate::inject::InjectionReport>,
+    /// Where the scan left the patient: the true force at the end and the probe's distance off
+    /// the skin.
+    pub final_state: crate::service::FinalState,
     /// Sweep frames the loop recorded that did not reach this thread (the service drops a frame
     /// rather than wait for a slow reader in real time); always 0 at [`Speed::Max`].
     pub frames_dropped: usize,
@@ -332,6 +335,7 @@ fn run_inner(
             ScanEnd::NoContact => "no_contact",
         },
         peak_force_n: result.peak_force_n,
+        final_state: result.final_state,
         injections: plan.reports(&result),
         force_setpoint_n: result.force_setpoint_n,
         stats,

@@ -57,7 +57,8 @@ impl Armed {
 
 /// A backend with faults injected into what it delivers: `read_arm` and `read_sensor` return
 /// corrupted readings while a fault is under way, a surface jump moves the simulated back, and an
-/// abort, a solver failure and a lost heartbeat go through the operator's command path. The
+/// abort, a solver failure, a lost heartbeat and the loop's panic go through the operator's
+/// command path. The
 /// injections' clock (seconds after the sweep began) and what the loop did are read from its
 /// telemetry, as a console would.
 pub struct Injecting<H> {
@@ -174,6 +175,9 @@ impl<H: Hardware> Injecting<H> {
                     }
                     InjectKind::QpInfeasible => {
                         self.operator.fail_next_qp();
+                    }
+                    InjectKind::LoopPanic => {
+                        self.operator.panic_loop();
                     }
                     InjectKind::DetectorStuck => {
                         if let Some(s) = &self.stuck {

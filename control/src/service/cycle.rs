@@ -9,6 +9,8 @@
 //! ([`super::handle`]) and handed back to it.
 
 use super::demo::DemoTask;
+use super::ending::Ending;
+use super::fallback::Fallback;
 use super::imaging::{Imaged, ToImager};
 use super::io::{safe_state_done, HardwareIo};
 use super::record::ScanEnd;
@@ -58,10 +60,34 @@ pub(super) struct ServiceCycle {
     pub last_fault: u16,
     pub last_update_us: f64,
     pub last_tick: Option<TickReport>,
+    /// The back-off after a panic, prepared with the loop ([`super::fallback`]).
+    pub fallback: Box<Fallback>,
+    /// Whether the loop is stopping or has panicked ([`super::ending`]).
+    pub ending: Ending,
 }
 
+/// Each step runs guarded: a panic in it is caught and the fallback takes over
+/// ([`super::ending`]).
 impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
     fn read(&mut self, t: f64, hw: &mut H) {
+        self.guarded_read(t, hw);
+    }
+
+    fn update(&mut self, t: f64) -> Flow {
+        self.guarded_update(t)
+    }
+
+    fn write(&mut self, t: f64, hw: &mut H) {
+        self.guarded_write(t, hw);
+    }
+
+    fn overrun(&mut self, consecutive: u64) {
+        self.supervisor.overrun(consecutive);
+    }
+}
+
+impl ServiceCycle {
+    pub(super) fn read_running<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) {
         self.pace();
         self.io.read(t, hw);
         self.io.watch(t);
@@ -72,10 +98,8 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         }
     }
 
-    fn update(&mut self, t: f64) -> Flow {
-        if self.handle_command(t) == Flow::Stop {
-            return Flow::Stop;
-        }
+    pub(super) fn update_running(&mut self, t: f64) -> Flow {
+        self.handle_command(t);
         self.flush_events();
         let pose = self.controller_pose();
         let fault = self.supervisor.check(
@@ -105,18 +129,29 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
             self.io.command = ArmCommand::Hold;
             let (pose, force) = (demo.pose, demo.force_n);
             self.publish_demo(t, &pose, force);
-            return Flow::Continue;
+            return self.flow(t);
         }
         let report = self.tick(t, &reference);
         let done = self.record(t, &report, &reference);
         self.publish(t, &report);
         if done {
-            self.finish_scan();
+            let seen = Seen::of(self.io.truth.as_ref(), Some(&report));
+            self.finish_scan(seen);
         }
-        Flow::Continue
+        self.flow(t)
     }
 
-    fn write(&mut self, t: f64, hw: &mut H) {
+    /// Whether the loop goes on: it ends only once asked to and once what it was doing has ended
+    /// in the safe state.
+    fn flow(&mut self, t: f64) -> Flow {
+        if self.stop_complete(t) {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+
+    pub(super) fn write_running<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) {
         if let Some(demo) = self.demo.as_mut() {
             if !demo.apply(hw) {
                 demo.fail(t, "the arm refused manual mode, or has no simulated hand");
@@ -128,15 +163,9 @@ impl<H: Hardware + ?Sized> Cycle<H> for ServiceCycle {
         }
     }
 
-    fn overrun(&mut self, consecutive: u64) {
-        self.supervisor.overrun(consecutive);
-    }
-}
-
-impl ServiceCycle {
     /// The one place the loop stops for a fault: the controller enters its safe state (force
     /// ramped to zero, probe backed off along its axis, hold) and the fault is recorded.
-    fn stop(&mut self, t: f64, f: Fault) {
+    pub(super) fn stop(&mut self, t: f64, f: Fault) {
         let f = self.controller.enter_safe_state(t, f);
         self.record_fault(t, f);
     }
@@ -210,12 +239,13 @@ impl ServiceCycle {
         }
     }
 
-    /// The caller's command, if one came, applied at this cycle boundary and acknowledged.
-    fn handle_command(&mut self, t: f64) -> Flow {
+    /// The caller's command, if one came, applied at this cycle boundary and acknowledged. A
+    /// shutdown, or the channel gone, begins the loop's end ([`Self::begin_stop`]).
+    fn handle_command(&mut self, t: f64) {
         let cmd = match self.commands.try_recv() {
             Ok(c) => c,
-            Err(TryRecvError::Empty) => return Flow::Continue,
-            Err(TryRecvError::Disconnected) => return Flow::Stop,
+            Err(TryRecvError::Empty) => return,
+            Err(TryRecvError::Disconnected) => return self.begin_stop(t),
         };
         let ack = match cmd {
             Command::StartScan(task) => self.start_scan(t, task),
@@ -242,12 +272,17 @@ impl ServiceCycle {
                 None => Err("no demonstration is being recorded"),
             },
             Command::Shutdown => {
+                self.begin_stop(t);
+                Ok(())
+            }
+            Command::Panic => {
                 let _ = self.acks.try_send(Ok(()));
-                return Flow::Stop;
+                // Fault injection (`loop-panic`): the panic a bug in the update would raise,
+                // caught by the guard around it.
+                panic!("injected loop panic (fault injection)");
             }
         };
         let _ = self.acks.try_send(ack);
-        Flow::Continue
     }
 
     fn start_scan(&mut self, t: f64, task: Box<ScanTask>) -> Ack {
@@ -303,8 +338,11 @@ impl ServiceCycle {
         Ok(())
     }
 
-    fn finish_scan(&mut self) {
-        if let Some(task) = self.task.take() {
+    /// The scan is over: its final figures are taken from `seen` (where the probe is and how hard
+    /// it presses at the end), and it waits to be handed back.
+    pub(super) fn finish_scan(&mut self, seen: Option<Seen>) {
+        if let Some(mut task) = self.task.take() {
+            task.note_final(seen);
             self.hold = self.controller_pose();
             self.pending_result = Some(task);
             // Frees the scan's renderer and detector on the imager's thread. If its queue is full
@@ -313,11 +351,11 @@ impl ServiceCycle {
         }
     }
 
-    fn controller_pose(&self) -> Isometry3<f64> {
+    pub(super) fn controller_pose(&self) -> Isometry3<f64> {
         self.last_tick.map_or(self.hold, |r| r.probe_pose)
     }
 
-    fn flush_events(&mut self) {
+    pub(super) fn flush_events(&mut self) {
         if let Some(demo) = self.pending_demo.take() {
             if let Err(TrySendError::Full(Internal::DemoFinished(demo))) =
                 self.events.try_send(Internal::DemoFinished(demo))
@@ -428,7 +466,7 @@ impl ServiceCycle {
     }
 
     /// This tick's sample with the probe at `pose`, between scans.
-    fn sample(&self, t: f64, pose: &Isometry3<f64>) -> Sample {
+    pub(super) fn sample(&self, t: f64, pose: &Isometry3<f64>) -> Sample {
         let q = pose.rotation;
         let mut qa = [0.0; 6];
         let n = self.io.arm.q().len().min(6);

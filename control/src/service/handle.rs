@@ -5,6 +5,8 @@
 
 use super::cycle::ServiceCycle;
 use super::demo::DemoTask;
+use super::ending::Ending;
+use super::fallback::Fallback;
 use super::imaging::{self, Imager};
 use super::io::HardwareIo;
 use super::scan::PARK_HEIGHT_M;
@@ -71,6 +73,12 @@ impl Operator {
     /// failure path); `false` if the command slot was full.
     pub fn fail_next_qp(&self) -> bool {
         self.commands.try_send(Command::FailNextQp).is_ok()
+    }
+
+    /// Asks the loop's update to panic (fault injection: `loop-panic`, the path a bug in the
+    /// update would take); `false` if the command slot was full.
+    pub fn panic_loop(&self) -> bool {
+        self.commands.try_send(Command::Panic).is_ok()
     }
 
     /// A reader of the telemetry, starting at the newest sample.
@@ -146,6 +154,7 @@ impl RobotService {
             .map_err(ServiceError::Ultrasound)?;
         let (q0, hold, hw) = prepare_backend(&cfg, hardware)?;
         let controller = prepare_controller(&cfg, &q0)?;
+        let fallback = Box::new(Fallback::new(&cfg.model, &cfg.controller, cfg.actuation)?);
         let links = Links {
             commands: sync_channel(1),
             acks: sync_channel(1),
@@ -214,6 +223,8 @@ impl RobotService {
             last_fault: 0,
             last_update_us: 0.0,
             last_tick: None,
+            fallback,
+            ending: Ending::default(),
         };
         let period = cfg.actuation.period_s();
         let handle = rt::spawn(period, cfg.speed, u64::MAX, cfg.rt_priority, hw, cycle).map_err(
@@ -356,12 +367,34 @@ impl RobotService {
         let _ = self.frames_free.try_send(frame);
     }
 
-    /// Stops the loop (the arm holds where it is) and returns its statistics.
+    /// The longest [`Self::shutdown`] waits for the loop: the safe state's duration (the force
+    /// ramp and the back-off) and a second.
+    pub fn shutdown_bound(&self) -> Duration {
+        Duration::from_secs_f64(self.cfg.controller.safe.back_off_s()) + Duration::from_secs(1)
+    }
+
+    /// Stops the loop and returns its statistics. The loop ends in the safe state: a running scan
+    /// is aborted ([`crate::controller::Fault::Shutdown`]) and the loop goes on until the force is
+    /// ramped to zero and the probe backed off (between scans it stops at once, unless the probe
+    /// presses on something); after a panic, once the fallback's back-off is over. Waits at most
+    /// [`Self::shutdown_bound`]: `None` if the loop had not ended by then (it goes on, detached,
+    /// to its end) or if it could not be joined.
     pub fn shutdown(&self) -> Option<LoopStats> {
+        let bound = self.shutdown_bound();
         if self.running.swap(false, Ordering::AcqRel) {
-            let _ = self.commands.send(Command::Shutdown);
+            let _ = send_within(&self.commands, Command::Shutdown, bound);
         }
         let handle = self.thread.lock().ok()?.take()?;
+        let deadline = Instant::now() + bound;
+        while !handle.is_finished() {
+            if Instant::now() >= deadline {
+                if let Ok(mut slot) = self.thread.lock() {
+                    *slot = Some(handle);
+                }
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let stats = handle.join().ok().map(|(stats, _, _)| stats);
         // The loop's end of the imager's channel went with the loop: the imager ends too.
         if let Some(imager) = self.imager.lock().ok().and_then(|mut g| g.take()) {
@@ -476,5 +509,77 @@ fn send_within<T>(tx: &SyncSender<T>, mut value: T, timeout: Duration) -> Result
                 std::thread::sleep(Duration::from_micros(200));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::controller::Fault;
+    use crate::model::RobotModel;
+    use crate::phantom::Phantom;
+    use crate::service::telemetry::Activity;
+    use crate::service::ScanEnd;
+
+    const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+
+    /// Recycles frames (keeping a finished scan) until `until` says so, or panics after 60 s.
+    fn pump(
+        svc: &RobotService,
+        finished: &mut Option<Box<crate::service::ScanResult>>,
+        mut until: impl FnMut(&Option<Box<crate::service::ScanResult>>) -> bool,
+    ) {
+        let start = Instant::now();
+        while !until(finished) {
+            assert!(start.elapsed() < Duration::from_secs(60), "timed out");
+            match svc.wait_event(Duration::from_millis(2)) {
+                Some(ServiceEvent::Frame(f)) => svc.recycle(f.frame),
+                Some(ServiceEvent::ScanFinished(r)) => *finished = Some(r),
+                _ => {}
+            }
+        }
+    }
+
+    /// The command channel disconnecting (its only sender gone, no shutdown sent) is a stop like
+    /// a shutdown: the scan is aborted through the safe state and the loop ends by itself.
+    #[test]
+    fn a_disconnected_command_channel_ends_the_scan_in_the_safe_state() {
+        let model =
+            RobotModel::from_urdf_file(format!("{ROOT}/config/robots/xarm6.urdf")).expect("urdf");
+        let phantom =
+            Phantom::from_file(format!("{ROOT}/config/phantoms/straight.toml")).expect("phantom");
+        let mut cfg = ServiceConfig::new(model, phantom, Actuation::Servo);
+        cfg.speed = Speed::Max;
+        let mut req = ScanRequest::new(7, 8.0);
+        req.length_m = Some(0.03);
+        let mut svc = RobotService::start_with_scan(cfg, req).expect("starts");
+        let mut telemetry = svc.subscribe();
+        let mut finished = None;
+        let mut sweep_t0 = None;
+        pump(&svc, &mut finished, |_| {
+            telemetry.by_ref().any(|s| {
+                if s.activity == Activity::Sweep {
+                    sweep_t0.get_or_insert(s.t);
+                }
+                sweep_t0.is_some_and(|t0| s.t > t0 + 0.5)
+            })
+        });
+        let (stand_in, _rx) = sync_channel(1);
+        drop(std::mem::replace(&mut svc.commands, stand_in));
+        let handle = svc.thread.lock().expect("lock").take().expect("running");
+        pump(&svc, &mut finished, |_| handle.is_finished());
+        let (_, hw, _) = handle.join().expect("the loop ended without a panic");
+        let truth = hw.truth().expect("the simulator's truth");
+        assert!(
+            truth.contact_normal_force < 1.0,
+            "the loop ended with the probe pressing {} N",
+            truth.contact_normal_force
+        );
+        pump(&svc, &mut finished, |f| f.is_some());
+        let r = finished.expect("handed back");
+        assert_eq!(r.end, ScanEnd::Aborted);
+        assert!(r.faults.contains(&Fault::Shutdown), "{:?}", r.faults);
+        let retract_mm = r.final_state.retract_mm.expect("a pose");
+        assert!(retract_mm > 12.0, "{retract_mm} mm off the skin");
     }
 }

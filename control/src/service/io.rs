@@ -196,10 +196,12 @@ impl HardwareIo {
     }
 }
 
+/// After the back-off, the time the arm is given to settle before a stopped run ends, s.
+pub(crate) const SAFE_STATE_SETTLE_S: f64 = 0.5;
+
 /// Whether a run in its safe state has had time to ramp the force down and back the probe off (then
 /// it ends); `fault_t` remembers when the safe state began.
 pub(crate) fn safe_state_done(controller: &Controller, t: f64, fault_t: &mut Option<f64>) -> bool {
     let t_fault = *fault_t.get_or_insert(t);
-    let sc = &controller.config().safe;
-    t > t_fault + sc.force_ramp_s + sc.retract_distance_m / sc.retract_speed_m_per_s.max(1e-6) + 0.5
+    t > t_fault + controller.config().safe.back_off_s() + SAFE_STATE_SETTLE_S
 }

@@ -27,6 +27,8 @@
 //! | `scan.rs` | loop | a scan's phase machine as plain functions of the phase and the tick's inputs |
 //! | `task.rs` | both | `ScanTask`: `new` and `into_result` on the caller, the rest on the loop |
 //! | `telemetry.rs` | loop writes, anyone reads | [`Sample`], the lock-free ring, fault codes |
+//! | `ending.rs` | loop | how the loop ends: shutdown and disconnect through the safe state, a panic caught and handed to the fallback |
+//! | `fallback.rs` | both | the back-off after a panic, without the controller: built by the handle, run by the loop |
 //! | `io.rs` | loop | [`io::HardwareIo`] (the cycle's reads and writes) and the [`Watchdog`] |
 //! | `record.rs` | both | what a scan records and hands back ([`ScanResult`]) |
 //! | `imaging.rs` | ultrasound thread | the simulated ultrasound machine: rendering and detection |
@@ -65,6 +67,8 @@ use std::time::Duration;
 
 mod cycle;
 mod demo;
+mod ending;
+mod fallback;
 mod handle;
 mod imaging;
 pub mod io;
@@ -78,7 +82,10 @@ pub use demo::{DemoEnd, DemoRequest, DemoResult};
 pub use handle::{Operator, RobotService};
 pub use imaging::{DetectionFilter, Steer};
 pub use io::Watchdog;
-pub use record::{ErrorFigures, FrameMsg, FrameRecord, ScanEnd, ScanResult, ScanRow};
+pub use record::{
+    ErrorFigures, FinalState, FrameMsg, FrameRecord, ScanEnd, ScanResult, ScanRow,
+    RETRACT_FROM_MODEL, RETRACT_FROM_TRUTH,
+};
 pub use telemetry::*;
 
 use demo::DemoTask;
@@ -319,6 +326,9 @@ enum Command {
     Abort(std::time::Instant),
     /// The next QP is given crossing force bounds (fault injection: the solver's failure path).
     FailNextQp,
+    /// The loop's update panics (fault injection: `loop-panic`, the path a bug would take).
+    Panic,
+    /// The loop ends once what it is doing has ended in the safe state.
     Shutdown,
 }
 

@@ -92,6 +92,26 @@ pub enum ScanEnd {
     NoContact,
 }
 
+/// Where a scan left the patient, at its end (every end: completed, aborted, faulted, a panic).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FinalState {
+    /// The true contact force at the end, N: ground truth from the simulator; `None` on the
+    /// drivers, which have none.
+    pub force_true_n: Option<f64>,
+    /// How far the probe face is off the skin at the end, along the probe axis, mm (negative:
+    /// pressed in); `None` if no pose was known.
+    pub retract_mm: Option<f64>,
+    /// What `retract_mm` compares: [`RETRACT_FROM_TRUTH`] or [`RETRACT_FROM_MODEL`].
+    pub retract_source: &'static str,
+}
+
+/// `retract_mm` on the simulator: a truth figure.
+pub const RETRACT_FROM_TRUTH: &str =
+    "truth: the simulator's probe pose against the phantom's skin surface (before any injected surface jump)";
+/// `retract_mm` on the drivers: measured geometry.
+pub const RETRACT_FROM_MODEL: &str =
+    "measured: the model's probe pose at the controller's joints against the configured phantom's skin surface";
+
 /// What a scan recorded, handed back when it ends.
 pub struct ScanResult {
     pub scan_id: i64,
@@ -122,6 +142,8 @@ pub struct ScanResult {
     /// The largest pressing force of the whole scan, every tick: true on the simulator, measured
     /// on the drivers, N.
     pub peak_force_n: f64,
+    /// Where the scan left the patient.
+    pub final_state: FinalState,
 }
 
 impl ScanResult {

@@ -7,7 +7,8 @@
 
 use super::imaging::{Acquire, Imaged, Imaging, ToImager};
 use super::record::{
-    push_bounded, ErrorFigures, FrameMsg, FrameRecord, ScanEnd, ScanResult, ScanRow,
+    push_bounded, ErrorFigures, FinalState, FrameMsg, FrameRecord, ScanEnd, ScanResult, ScanRow,
+    RETRACT_FROM_MODEL, RETRACT_FROM_TRUTH,
 };
 use super::scan::{self, Event, Phase, PhaseInputs, ScanPlan, PARK_HEIGHT_M};
 use super::telemetry::Activity;
@@ -56,6 +57,22 @@ impl Seen {
     }
 }
 
+/// The distance from the probe face at `pose` to the phantom's skin along the probe axis (its z,
+/// into the back), m: positive off the skin, negative pressed in. The surface's signed distance is
+/// followed along the axis (a few secant steps; the probe stands near the normal).
+fn skin_distance_m(phantom: &Phantom, pose: &Isometry3<f64>) -> f64 {
+    use crate::sim::Surface;
+    let p = pose.translation.vector;
+    let axis = pose.rotation * Vector3::z();
+    let mut d = 0.0;
+    for _ in 0..8 {
+        let q = phantom.surface().query(&(p + axis * d));
+        let along = (-q.normal.dot(&axis)).max(0.2);
+        d += q.signed_distance_m / along;
+    }
+    d
+}
+
 /// A scan, prepared off the real-time thread and performed by it.
 pub(super) struct ScanTask {
     pub scan_id: i64,
@@ -98,6 +115,8 @@ pub(super) struct ScanTask {
     pub needs_heartbeat: bool,
     /// The scan's range along the spine's axis, m.
     s_range: (f64, f64),
+    /// Where the probe was and how hard it pressed when the scan ended.
+    final_seen: Option<Seen>,
 }
 
 impl ScanTask {
@@ -201,6 +220,7 @@ impl ScanTask {
             sweep_t0: None,
             s_range: (req.start_s_m, req.start_s_m + length_m),
             peak_force_n: 0.0,
+            final_seen: None,
         })
     }
 
@@ -226,6 +246,7 @@ impl ScanTask {
             }
         }));
         let lateral_mm = ErrorFigures::of(sweep().map(|r| r.lateral_error_m * 1000.0));
+        let final_state = self.final_state();
         let me = *self;
         Box::new(ScanResult {
             scan_id: me.scan_id,
@@ -242,7 +263,28 @@ impl ScanTask {
             sweep_t0_s: me.sweep_t0,
             abort_reaction_s: me.abort_reaction_s,
             peak_force_n: me.peak_force_n,
+            final_state,
         })
+    }
+
+    /// Prepare: the final figures from what the loop saw at the end.
+    fn final_state(&self) -> FinalState {
+        let seen = self.final_seen;
+        let truth = seen.is_some_and(|s| s.true_force);
+        FinalState {
+            force_true_n: seen.filter(|s| s.true_force).map(|s| s.force_n),
+            retract_mm: seen.map(|s| skin_distance_m(&self.phantom, &s.pose) * 1000.0),
+            retract_source: if truth {
+                RETRACT_FROM_TRUTH
+            } else {
+                RETRACT_FROM_MODEL
+            },
+        }
+    }
+
+    /// Perform: what the loop saw when the scan ended (kept for its final figures).
+    pub(super) fn note_final(&mut self, seen: Option<Seen>) {
+        self.final_seen = seen;
     }
 
     /// What telemetry says the scan is doing (out of the safe state).
@@ -493,7 +535,7 @@ impl ScanTask {
             push_bounded(&mut self.fault_times_s, t);
         }
         self.end.get_or_insert(match f {
-            Fault::External { code: ABORT_CODE } => ScanEnd::Aborted,
+            Fault::External { code: ABORT_CODE } | Fault::Shutdown => ScanEnd::Aborted,
             _ => ScanEnd::Faulted { fault: f },
         });
     }

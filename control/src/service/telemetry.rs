@@ -95,6 +95,12 @@ pub const FAULT_OVERRUNS: u16 = 0xF8;
 pub const FAULT_LIMITS: u16 = 0xF9;
 pub const FAULT_OFF_BACK: u16 = 0xFA;
 pub const FAULT_ZERO: u16 = 0xFB;
+/// A servo target beyond a joint's velocity or acceleration limit (not sent).
+pub const FAULT_JOINT_RATE: u16 = 0xFC;
+/// The loop's update panicked; the fallback backs the probe off.
+pub const FAULT_LOOP_PANIC: u16 = 0xFD;
+/// The control thread was stopped (shutdown, drop, or its command channel gone).
+pub const FAULT_SHUTDOWN: u16 = 0xFE;
 
 /// The telemetry code of a fault.
 pub fn fault_code(f: &Fault) -> u16 {
@@ -105,6 +111,9 @@ pub fn fault_code(f: &Fault) -> u16 {
         Fault::JointLimit { .. } | Fault::Workspace { .. } => FAULT_LIMITS,
         Fault::OffBack { .. } => FAULT_OFF_BACK,
         Fault::ZeroFailed { .. } => FAULT_ZERO,
+        Fault::JointSpeed { .. } | Fault::JointAccel { .. } => FAULT_JOINT_RATE,
+        Fault::LoopPanic => FAULT_LOOP_PANIC,
+        Fault::Shutdown => FAULT_SHUTDOWN,
         Fault::External { code } => *code,
         Fault::SensorSilent { .. } => FAULT_SENSOR_SILENT,
         Fault::SensorSaturated { .. } => FAULT_SENSOR_SATURATED,
@@ -259,6 +268,16 @@ impl Iterator for TelemetryCursor {
                     self.next += 1;
                 }
             }
+        }
+    }
+}
+
+/// A recorder that is gone holds nothing up: the loop stops waiting for it (a stopping loop runs
+/// its safe state to the end whether or not anyone still reads).
+impl Drop for TelemetryCursor {
+    fn drop(&mut self) {
+        if let Some(p) = &self.progress {
+            p.store(u64::MAX, Ordering::Release);
         }
     }
 }

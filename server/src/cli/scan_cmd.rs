@@ -70,8 +70,8 @@ pub struct ScanArgs {
     /// Inject a fault, KIND@T_S[:VALUE] with T_S in seconds after the sweep began (repeatable):
     /// surface-jump (mm, default 10), ft-silent (ms, 50), ft-crc-burst (frames, 5), ft-saturate
     /// (ms, 20), ft-nan (samples, 1), arm-report-stale (ms, 50), arm-error (code, 22),
-    /// qp-infeasible, abort, heartbeat-loss, detector-stuck (mm, 15). The JSON then has
-    /// `peak_force_n` and `events`.
+    /// qp-infeasible, abort, heartbeat-loss, detector-stuck (mm, 15), loop-panic. The JSON then
+    /// has `peak_force_n` and `events`.
     #[arg(long = "inject", value_parser = parse_injection)]
     inject: Vec<control::inject::Injection>,
     /// Print one JSON object (the only output format).
@@ -293,6 +293,9 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
         "completed": out.completed,
         "end": out.end,
         "peak_force_n": out.peak_force_n,
+        // Where the scan left the patient: {force_true_n (truth, null on the drivers), retract_mm
+        // (the probe face's distance off the skin along its axis), retract_source}.
+        "final": serde_json::to_value(out.final_state).unwrap_or_default(),
         // One per injected fault: {kind, t_s, value, reaction_ms, peak_force_n, outcome, fault}.
         "events": serde_json::to_value(&out.injections).unwrap_or_default(),
         "wall_s": s.wall_s,
