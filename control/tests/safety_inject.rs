@@ -194,14 +194,22 @@ fn the_back_jumping_10_mm_toward_the_probe_faults_cleanly_and_is_never_pushed_in
             ev.outcome, ev.peak_force_n, out.faults
         );
         assert_eq!(ev.kind, InjectKind::SurfaceJump);
+        // Issue 20 (requirement 7): the reflex's give-way asks the joints for more than the
+        // xArm's 20 rad/s² (43 rad/s² measured), and a servo target beyond the joints' rate
+        // limits is a fault, not sent: the safe state then takes over at once, as the force cap
+        // would a few milliseconds later. So the reflex no longer lowers the peak (it did to
+        // 64–92 N with targets the arm cannot follow); it must not raise it.
         assert!(
-            ev.peak_force_n < 0.9 * stiff,
-            "the reflex did not lower the peak: {:.2} N vs {stiff:.2} N",
+            ev.peak_force_n <= stiff + 0.5,
+            "the reflex raised the peak: {:.2} N vs {stiff:.2} N",
             ev.peak_force_n
         );
         assert_eq!(ev.outcome, "faulted", "{}", out.end);
         assert!(
-            matches!(ev.fault, Some(Fault::ForceLimit { .. })),
+            matches!(
+                ev.fault,
+                Some(Fault::ForceLimit { .. } | Fault::JointAccel { .. })
+            ),
             "{:?}",
             ev.fault
         );

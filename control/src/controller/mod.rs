@@ -537,6 +537,11 @@ impl Controller {
         let r = self.last_pose.rotation.to_rotation_matrix().into_inner();
         let (_, fc, _) = self.sensed_contact(&r, ft);
         self.last_measured_force = fc[self.contact.nc() - 1];
+        // Above the force cap the probe backs off at once, whatever fault began the safe state
+        // (a pose held while the force ramps would keep it pressing).
+        if self.last_measured_force > self.cfg.safe.force_cap_n {
+            self.back_off_now();
+        }
     }
 
     /// The contact wrench the sensor measures with the probe at rotation `r` (probe axes, about

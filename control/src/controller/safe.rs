@@ -39,6 +39,9 @@ struct SafeTarget {
     rotation: Matrix3<f64>,
     /// The fraction of the pressing force at the fault still to apply (torque feed-forward).
     force_ramp: f64,
+    /// Servo, the arm out beyond its commanded state: the joint rates that would bring the
+    /// commanded state to the arm in one period (added to the back-off's, then ramped).
+    catch_up: [f64; MAX_JOINTS],
 }
 
 /// Gain of the resolved rate toward the target (servo), 1/s, and its largest speed, m/s.
@@ -64,6 +67,14 @@ impl Controller {
             });
         }
         fault
+    }
+
+    /// The safe state skips what is left of its force ramp and backs off from now on (the force
+    /// is above the cap). Never allocates.
+    pub(super) fn back_off_now(&mut self) {
+        if let Some(s) = self.safe.as_mut() {
+            s.immediate = true;
+        }
     }
 
     /// One tick of the safe state; `fault` is reported with it, `state_ok` is false when the
@@ -154,17 +165,25 @@ impl Controller {
         if let Some(s) = self.safe.as_mut() {
             s.depth_m = depth;
         }
+        let mut catch_up = [0.0; MAX_JOINTS];
         if arm_is_out && !safe.limited {
             // The arm is out beyond its target (it was moving out fast when the fault came): the
-            // target starts from where the arm is, so the servo does not pull it back in.
+            // commanded state catches up with where the arm is, so the servo does not pull it
+            // back in — as fast as the joints' rate limits allow (`safe_servo`'s ramp), never
+            // by a jump of the streamed target.
             let n = self.n;
-            self.q_cmd[..n].copy_from_slice(arm.q());
-            self.qd_cmd[..n].fill(0.0);
+            for (c, (&q, &q_cmd)) in catch_up[..n]
+                .iter_mut()
+                .zip(arm.q().iter().zip(&self.q_cmd))
+            {
+                *c = (q - q_cmd) / self.period_s;
+            }
         }
         SafeTarget {
             position: safe.hold_pose.translation.vector - axis * (hold_depth - depth),
             rotation,
             force_ramp,
+            catch_up,
         }
     }
 
@@ -191,6 +210,9 @@ impl Controller {
         let mut qd_out = [0.0; MAX_JOINTS];
         if self.safe_dls.factor(jac, SERVO_LAMBDA2) {
             self.safe_dls.joint_velocity(jac, &twist, &mut qd_out[..n]);
+        }
+        for (v, c) in qd_out[..n].iter_mut().zip(&target.catch_up) {
+            *v += c;
         }
         // The back-off's targets stay within the joints' velocity and acceleration limits: from
         // the motion the fault caught, the rate is ramped, never stepped.

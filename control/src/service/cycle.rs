@@ -9,7 +9,6 @@
 //! ([`super::handle`]) and handed back to it.
 
 use super::demo::DemoTask;
-use super::ending::Ending;
 use super::fallback::Fallback;
 use super::imaging::{Imaged, ToImager};
 use super::io::{safe_state_done, HardwareIo};
@@ -64,6 +63,19 @@ pub(super) struct ServiceCycle {
     pub fallback: Box<Fallback>,
     /// Whether the loop is stopping or has panicked ([`super::ending`]).
     pub ending: Ending,
+}
+
+/// The loop's state of ending ([`super::ending`] acts on it).
+#[derive(Debug, Default)]
+pub(super) struct Ending {
+    /// Loop time the loop was asked to stop (shutdown, or the command channel gone).
+    pub stopping: Option<f64>,
+    /// Between scans, the safe state the stop began (the probe pressed on something).
+    pub idle_safe_t: Option<f64>,
+    /// The cycle panicked: only the fallback runs from then on.
+    pub panicked: bool,
+    /// The fallback itself panicked: the arm is told to hold, nothing else runs.
+    pub dead: bool,
 }
 
 /// Each step runs guarded: a panic in it is caught and the fallback takes over

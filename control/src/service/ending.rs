@@ -39,19 +39,6 @@ const PRESSING_N: f64 = 1.0;
 /// What a command is told after a panic.
 const PANICKED: &str = "the control loop panicked: the probe was backed off; restart the service";
 
-/// The loop's state of ending.
-#[derive(Debug, Default)]
-pub(super) struct Ending {
-    /// Loop time the loop was asked to stop (shutdown, or the command channel gone).
-    pub stopping: Option<f64>,
-    /// Between scans, the safe state the stop began (the probe pressed on something).
-    pub idle_safe_t: Option<f64>,
-    /// The cycle panicked: only the fallback runs from then on.
-    pub panicked: bool,
-    /// The fallback itself panicked: the arm is told to hold, nothing else runs.
-    pub dead: bool,
-}
-
 impl ServiceCycle {
     /// The cycle's read, a panic in it caught.
     pub(super) fn guarded_read<H: Hardware + ?Sized>(&mut self, t: f64, hw: &mut H) {

@@ -3,9 +3,8 @@
 //! reserved), hands it over, and takes it back to free it. Code here may allocate and block, but
 //! only with timeouts: it runs on the server's or the command line's threads, never on the loop's.
 
-use super::cycle::ServiceCycle;
+use super::cycle::{Ending, ServiceCycle};
 use super::demo::DemoTask;
-use super::ending::Ending;
 use super::fallback::Fallback;
 use super::imaging::{self, Imager};
 use super::io::HardwareIo;
