@@ -62,7 +62,7 @@ impl TargetLimits {
     /// `(qd − qd_prev)/dt` within the limit.
     pub fn check_rate(&self, qd_prev: &[f64], qd: &[f64], dt: f64) -> Result<(), Fault> {
         for (j, ((&v, &v0), &vmax)) in qd.iter().zip(qd_prev).zip(&self.velocity_max).enumerate() {
-            if !(v.abs() <= vmax) {
+            if v.is_nan() || v.abs() > vmax {
                 return Err(Fault::JointSpeed {
                     joint: j as u8,
                     qd_rad_s: v,
@@ -70,7 +70,7 @@ impl TargetLimits {
                 });
             }
             let a = (v - v0) / dt;
-            if !(a.abs() <= self.accel_max_rad_s2) {
+            if a.is_nan() || a.abs() > self.accel_max_rad_s2 {
                 return Err(Fault::JointAccel {
                     joint: j as u8,
                     qdd_rad_s2: a,

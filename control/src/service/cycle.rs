@@ -251,13 +251,24 @@ impl ServiceCycle {
         }
     }
 
+    /// The caller's command, if one came; the channel gone begins the loop's end
+    /// ([`Self::begin_stop`]).
+    pub(super) fn next_command(&mut self, t: f64) -> Option<Command> {
+        match self.commands.try_recv() {
+            Ok(c) => Some(c),
+            Err(TryRecvError::Empty) => None,
+            Err(TryRecvError::Disconnected) => {
+                self.begin_stop(t);
+                None
+            }
+        }
+    }
+
     /// The caller's command, if one came, applied at this cycle boundary and acknowledged. A
     /// shutdown, or the channel gone, begins the loop's end ([`Self::begin_stop`]).
     fn handle_command(&mut self, t: f64) {
-        let cmd = match self.commands.try_recv() {
-            Ok(c) => c,
-            Err(TryRecvError::Empty) => return,
-            Err(TryRecvError::Disconnected) => return self.begin_stop(t),
+        let Some(cmd) = self.next_command(t) else {
+            return;
         };
         let ack = match cmd {
             Command::StartScan(task) => self.start_scan(t, task),

@@ -30,7 +30,6 @@ use crate::controller::Fault;
 use crate::hardware::{ArmCommand, Hardware};
 use crate::rt::Flow;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::mpsc::TryRecvError;
 
 /// Between scans, a measured pressing force above this means the probe presses on something, N:
 /// a shutdown then runs the safe state before the loop ends.
@@ -207,10 +206,8 @@ impl ServiceCycle {
     /// After a panic the loop still answers: a shutdown, an abort of the scan the fallback is
     /// ending; everything else is refused (a refused task goes back to be freed).
     fn command_after_panic(&mut self, t: f64) {
-        let cmd = match self.commands.try_recv() {
-            Ok(c) => c,
-            Err(TryRecvError::Empty) => return,
-            Err(TryRecvError::Disconnected) => return self.begin_stop(t),
+        let Some(cmd) = self.next_command(t) else {
+            return;
         };
         let ack = match cmd {
             Command::Shutdown => {
