@@ -35,7 +35,7 @@
 pub mod admittance;
 pub mod config;
 pub mod contact;
-mod dls;
+pub mod dls;
 pub mod equality_qp;
 pub mod fault;
 pub mod force;
@@ -51,7 +51,8 @@ pub mod tasks;
 
 pub use config::{
     AdmittanceConfig, ConfigError, ConfigFileError, ControllerConfig, FrictionCompensation, Gains,
-    LimitsConfig, SafeConfig, FORCE_CAP_MAX_N, WORKSPACE_MAX_M, WORKSPACE_MIN_M,
+    LimitsConfig, SafeConfig, FORCE_CAP_MAX_N, JOINT_ACCEL_MAX_RAD_S2, WORKSPACE_MAX_M,
+    WORKSPACE_MIN_M,
 };
 pub use fault::{Fault, Mode, TickReport};
 pub use reference::{NormalReference, Reference, TaskGains};
@@ -572,6 +573,11 @@ impl Controller {
         let r = self.last_pose.rotation.to_rotation_matrix().into_inner();
         let (_, fc, _) = self.sensed_contact(&r, ft);
         self.last_measured_force = fc[self.contact.nc() - 1];
+        // Above the force cap the probe backs off at once, whatever fault began the safe state
+        // (a pose held while the force ramps would keep it pressing).
+        if self.last_measured_force > self.cfg.safe.force_cap_n {
+            self.back_off_now();
+        }
     }
 
     /// The contact wrench the sensor measures with the probe at rotation `r` (probe axes, about
@@ -663,6 +669,10 @@ impl Controller {
                     qd_out[i] = self.qd_cmd[i] + qdd * dt;
                     q_out[i] = self.q_cmd[i] + qd_out[i] * dt;
                 }
+                // Never a silent clamp: a target the arm could not follow within its velocity
+                // and acceleration limits is a fault (the safe state's ramp then takes over).
+                self.limits
+                    .check_rate(&self.qd_cmd[..n], &qd_out[..n], dt)?;
                 self.limits
                     .check_target(&self.model, &mut self.data, self.probe, &q_out[..n])?;
                 self.q_cmd = q_out;
