@@ -73,17 +73,45 @@ impl Default for DetectorConfig {
     }
 }
 
+/// Why a detector configuration (or the geometry it is asked to work on) was refused: the field,
+/// its value and the rule.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum DetectorError {
+    #[error("threshold: {0} is outside (0, 1)")]
+    Threshold(f64),
+    #[error("{field}: {value} must be positive")]
+    NotPositive { field: &'static str, value: f64 },
+    #[error("min_depth_m: {min_depth_m} must be in [0, max_depth_m)")]
+    MinDepth { min_depth_m: f64, max_depth_m: f64 },
+    #[error("side_inner_m, side_outer_m: need echo_half_width_m < side_inner_m < side_outer_m")]
+    SideBoxes {
+        echo_half_width_m: f64,
+        side_inner_m: f64,
+        side_outer_m: f64,
+    },
+    #[error("shadow_from_m, shadow_to_m: need 0 ≤ shadow_from_m < shadow_to_m")]
+    ShadowBox {
+        shadow_from_m: f64,
+        shadow_to_m: f64,
+    },
+    #[error("block_px: {0} is outside [1, 16]")]
+    BlockSize(usize),
+    /// The image is too small for the filter's boxes.
+    #[error("geometry: {width_px}×{height_px} pixels is too small for the filter")]
+    GeometryTooSmall { width_px: usize, height_px: usize },
+}
+
 impl DetectorConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        let pos = |f: &str, x: f64| {
-            if x.is_finite() && x > 0.0 {
+    pub fn validate(&self) -> Result<(), DetectorError> {
+        let pos = |field: &'static str, value: f64| {
+            if value.is_finite() && value > 0.0 {
                 Ok(())
             } else {
-                Err(format!("{f}: {x} must be positive"))
+                Err(DetectorError::NotPositive { field, value })
             }
         };
         if !(self.threshold > 0.0 && self.threshold < 1.0) {
-            return Err(format!("threshold: {} is outside (0, 1)", self.threshold));
+            return Err(DetectorError::Threshold(self.threshold));
         }
         pos("contrast_half", self.contrast_half)?;
         pos("max_depth_m", self.max_depth_m)?;
@@ -91,22 +119,26 @@ impl DetectorConfig {
         pos("echo_height_m", self.echo_height_m)?;
         pos("shadow_to_m", self.shadow_to_m)?;
         if !(self.min_depth_m >= 0.0 && self.min_depth_m < self.max_depth_m) {
-            return Err(format!(
-                "min_depth_m: {} must be in [0, max_depth_m)",
-                self.min_depth_m
-            ));
+            return Err(DetectorError::MinDepth {
+                min_depth_m: self.min_depth_m,
+                max_depth_m: self.max_depth_m,
+            });
         }
         if !(self.side_inner_m > self.echo_half_width_m && self.side_outer_m > self.side_inner_m) {
-            return Err(
-                "side_inner_m, side_outer_m: need echo_half_width_m < side_inner_m < side_outer_m"
-                    .into(),
-            );
+            return Err(DetectorError::SideBoxes {
+                echo_half_width_m: self.echo_half_width_m,
+                side_inner_m: self.side_inner_m,
+                side_outer_m: self.side_outer_m,
+            });
         }
         if !(self.shadow_from_m >= 0.0 && self.shadow_to_m > self.shadow_from_m) {
-            return Err("shadow_from_m, shadow_to_m: need 0 ≤ shadow_from_m < shadow_to_m".into());
+            return Err(DetectorError::ShadowBox {
+                shadow_from_m: self.shadow_from_m,
+                shadow_to_m: self.shadow_to_m,
+            });
         }
         if !(1..=16).contains(&self.block_px) {
-            return Err(format!("block_px: {} is outside [1, 16]", self.block_px));
+            return Err(DetectorError::BlockSize(self.block_px));
         }
         Ok(())
     }
@@ -170,7 +202,7 @@ pub struct SpinousDetector {
 impl SpinousDetector {
     /// A detector for frames of `geometry`; fails (naming the field) on a bad configuration or a
     /// geometry too small for the filter.
-    pub fn new(geometry: &ProbeGeometry, cfg: DetectorConfig) -> Result<Self, String> {
+    pub fn new(geometry: &ProbeGeometry, cfg: DetectorConfig) -> Result<Self, DetectorError> {
         cfg.validate()?;
         let b = cfg.block_px;
         let gw = geometry.width_px / b;
@@ -189,10 +221,10 @@ impl SpinousDetector {
         let row_hi = ((cfg.max_depth_m / mz).ceil() as usize)
             .min(gh.saturating_sub(shadow_to.max(side_bands + echo_h) + 1));
         if gw < 2 * side_out + 3 || row_hi <= row_lo {
-            return Err(format!(
-                "geometry: {}×{} pixels is too small for the filter",
-                geometry.width_px, geometry.height_px
-            ));
+            return Err(DetectorError::GeometryTooSmall {
+                width_px: geometry.width_px,
+                height_px: geometry.height_px,
+            });
         }
         Ok(Self {
             cfg,
@@ -458,6 +490,17 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[k.min(sorted.len() - 1)]
 }
 
+/// Why an evaluation could not run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvalError {
+    #[error("no phantoms")]
+    NoPhantoms,
+    #[error(transparent)]
+    Ultrasound(#[from] crate::ultrasound::UltrasoundError),
+    #[error(transparent)]
+    Detector(#[from] DetectorError),
+}
+
 /// Renders `frames` frames across `phantoms` (round robin) at [`random_placement`]s drawn from
 /// `seed`, each pressed to its force on the phantom's back, runs the detector on each, and scores
 /// it against the renderer's truth. Only the detector's time counts toward `frames_per_s`.
@@ -467,10 +510,10 @@ pub fn evaluate(
     seed: u64,
     us_cfg: &crate::ultrasound::UltrasoundConfig,
     det_cfg: &DetectorConfig,
-) -> Result<EvalReport, String> {
+) -> Result<EvalReport, EvalError> {
     use crate::ultrasound::UltrasoundRenderer;
     if phantoms.is_empty() {
-        return Err("no phantoms".into());
+        return Err(EvalError::NoPhantoms);
     }
     let mut rng = crate::rng::Rng::new(seed);
     let mut renderers = phantoms

@@ -147,7 +147,9 @@ fn a_blank_frame_gives_nothing() {
 fn bad_configurations_name_the_field() {
     let g = UltrasoundConfig::default().geometry;
     let bad = |c: DetectorConfig, field: &str| {
-        let e = SpinousDetector::new(&g, c).expect_err("refused");
+        let e = SpinousDetector::new(&g, c)
+            .expect_err("refused")
+            .to_string();
         assert!(e.contains(field), "'{e}' does not name {field}");
     };
     let d = DetectorConfig::default();

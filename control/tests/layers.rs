@@ -7,6 +7,9 @@
 //!
 //! `super::` paths are not edges: a child module using its parent's items is how a module is split
 //! into files; a parent reaching into a child by `crate::` is an edge like any other.
+//!
+//! Two more rules of issue 19 are checked on the same files: no source file of either crate is over
+//! 800 lines, and no `Result<_, String>` is left in `control/src` (its errors are typed).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -489,4 +492,118 @@ fn describe_cycle(g: &Graph, scc: &[String]) -> String {
         s.push_str(&format!(" (component: {})", scc.join(", ")));
     }
     s
+}
+
+/// The longest a source file of `control/src` or `server/src` may be (issue 19).
+const MAX_FILE_LINES: usize = 800;
+
+#[test]
+fn no_source_file_is_over_800_lines() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut too_long = Vec::new();
+    let mut count = 0;
+    for src in ["control/src", "server/src"] {
+        let mut files = Vec::new();
+        rust_files(&root.join(src), &mut files);
+        for f in files {
+            count += 1;
+            let lines = std::fs::read_to_string(&f)
+                .expect("read a source file")
+                .lines()
+                .count();
+            if lines > MAX_FILE_LINES {
+                let name = f.strip_prefix(&root).unwrap_or(&f).display().to_string();
+                too_long.push(format!("{name}: {lines} lines (at most {MAX_FILE_LINES})"));
+            }
+        }
+    }
+    assert!(count > 50, "only {count} source files found");
+    assert!(too_long.is_empty(), "\n{}", too_long.join("\n"));
+}
+
+/// Every `Result<T, String>` (`String` as the error type, written on one line or several) in
+/// `control/src`: the library's errors are typed (thiserror enums that carry the field, the value,
+/// the file...), and a caller that wants text calls `to_string` (issue 19).
+#[test]
+fn control_has_no_string_errors() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    rust_files(&root, &mut files);
+    let mut found = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).expect("read a source file");
+        for line in string_errors(&text) {
+            let name = f.strip_prefix(&root).unwrap_or(f).display();
+            found.push(format!("control/src/{name}:{line}: Result<_, String>"));
+        }
+    }
+    assert!(files.len() > 50, "only {} source files found", files.len());
+    assert!(found.is_empty(), "\n{}", found.join("\n"));
+}
+
+/// The lines (1-based) of `text` where a `Result<…>` whose last type argument is `String` opens;
+/// comments and string literals are left out.
+fn string_errors(text: &str) -> Vec<usize> {
+    let code = strip_comments_and_strings(text);
+    let b = code.as_bytes();
+    let mut lines = Vec::new();
+    let mut from = 0;
+    while let Some(k) = code[from..].find("Result<") {
+        let start = from + k;
+        from = start + "Result<".len();
+        let ident_before = code[..start]
+            .chars()
+            .next_back()
+            .is_some_and(|c| c.is_alphanumeric() || c == '_');
+        if ident_before {
+            continue; // `MyResult<`, `io_result<`: not this type
+        }
+        // The top-level arguments, up to the matching `>` (`->` inside is no bracket).
+        let (mut depth, mut i, mut last_arg) = (1usize, from, from);
+        while i < b.len() && depth > 0 {
+            match b[i] {
+                b'<' | b'(' | b'[' => depth += 1,
+                b'>' if i > 0 && b[i - 1] == b'-' => {}
+                b'>' | b')' | b']' => depth -= 1,
+                b',' if depth == 1 => last_arg = i + 1,
+                _ => {}
+            }
+            i += 1;
+        }
+        if last_arg == from || depth > 0 {
+            continue; // one argument (`io::Result<T>`), or unbalanced
+        }
+        let err: String = code[last_arg..i - 1]
+            .chars()
+            .filter(|c| !c.is_whitespace())
+            .collect();
+        if matches!(
+            err.as_str(),
+            "String" | "std::string::String" | "alloc::string::String"
+        ) {
+            lines.push(code[..start].matches('\n').count() + 1);
+        }
+    }
+    lines
+}
+
+/// The checker itself: one-line and multi-line signatures, nested types, a type alias; not an
+/// `io::Result`, a `String` inside the value, a string error in a comment or a literal.
+#[test]
+fn string_errors_are_found_however_they_are_written() {
+    let text = r#"
+        fn a() -> Result<(), String> {}
+        fn b() -> Result<
+            Vec<(u8, String)>,
+            String,
+        > {}
+        type C = std::result::Result<Box<dyn Fn(u8) -> u8>, std::string::String>;
+        fn ok1() -> std::io::Result<String> {}
+        fn ok2() -> Result<String, MyError> {}
+        fn ok3() -> MyResult<u8, String> {}
+        // fn no() -> Result<(), String>
+        const S: &str = "Result<(), String>";
+        let v: Vec<Result<Vec<u8>, String>> = Vec::new();
+    "#;
+    assert_eq!(string_errors(text), vec![2, 3, 7, 13]);
 }

@@ -3,7 +3,7 @@
 //! spinous-process line.
 
 use control::model::RobotModel;
-use control::phantom::{measure_curve_angles, Level, Phantom, ProbePlacement};
+use control::phantom::{measure_curve_angles, Level, Phantom, ProbePlacement, ReachError};
 use control::sim::Surface;
 
 fn phantoms() -> Vec<Phantom> {
@@ -243,7 +243,12 @@ fn an_unreachable_phantom_is_refused_naming_the_level() {
         "origin_m = [1.2, 0.0, 0.05]",
     );
     let p = Phantom::from_toml_str(&far, "far").expect("loads");
-    let e = p.check_reachable(&model, probe).expect_err("unreachable");
+    let err = p.check_reachable(&model, probe).expect_err("unreachable");
+    assert!(
+        matches!(err, ReachError::Unreachable { level, .. } if level == Level::L5),
+        "{err:?}"
+    );
+    let e = err.to_string();
     eprintln!("{e}");
     assert!(e.contains("L5") && e.contains("position error"), "{e}");
     // Reachable low down, out of reach higher up: the error names the first level that fails.
@@ -252,7 +257,10 @@ fn an_unreachable_phantom_is_refused_naming_the_level() {
         "origin_m = [0.665, 0.0, 0.35]",
     );
     let p = Phantom::from_toml_str(&tall, "tall").expect("loads");
-    let e = p.check_reachable(&model, probe).expect_err("unreachable");
+    let e = p
+        .check_reachable(&model, probe)
+        .expect_err("unreachable")
+        .to_string();
     eprintln!("{e}");
     assert!(!e.contains("L5 "), "{e}");
     assert!(

@@ -271,13 +271,6 @@ pub enum ConfigFileError {
     Invalid(#[from] ConfigError),
 }
 
-/// Callers that report errors as text (`Result<_, String>`) keep using `?`.
-impl From<ConfigFileError> for String {
-    fn from(e: ConfigFileError) -> Self {
-        e.to_string()
-    }
-}
-
 impl LimitsConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         if !(0.0..=0.5).contains(&self.joint_margin_rad) {

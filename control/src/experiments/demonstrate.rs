@@ -45,8 +45,8 @@ pub enum DemonstrateError {
     #[error("the model has no 'probe' frame")]
     NoProbeFrame,
     /// The phantom's back is out of the arm's reach.
-    #[error("{0}")]
-    Reach(String),
+    #[error(transparent)]
+    Reach(crate::phantom::ReachError),
     #[error("start pose unreachable: {0}")]
     StartUnreachable(#[from] crate::ik::IkError),
     #[error(transparent)]

@@ -138,8 +138,8 @@ pub struct ScanOutcome {
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
     /// The ultrasound machine refused its configuration (its reason).
-    #[error("{0}")]
-    Ultrasound(String),
+    #[error(transparent)]
+    Ultrasound(crate::ultrasound::UltrasoundError),
     #[error("reconstruction: {0}")]
     Reconstruction(ReconError),
     #[error(transparent)]

@@ -49,7 +49,7 @@ mod reach;
 pub mod spec;
 mod surface;
 
-pub use reach::{ProbePlacement, ReachReport};
+pub use reach::{ProbePlacement, ReachError, ReachReport};
 pub use spec::{CurveKind, CurveSpec, PhantomError, PhantomSpec, Side};
 pub use surface::BackSurface;
 

@@ -1,6 +1,6 @@
 //! Probe poses on the phantom's back, and whether the arm reaches them.
 
-use super::Phantom;
+use super::{Level, Phantom};
 use crate::model::{FrameId, RobotModel};
 use crate::sim::{ContactConfig, ContactState, ProbeContact};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
@@ -34,6 +34,43 @@ pub struct ReachReport {
     pub min_joint_margin_rad: f64,
     /// Largest joint change between consecutive poses, rad.
     pub max_joint_step_rad: f64,
+}
+
+/// Why the arm cannot scan a phantom: where along the path, and by how much it misses.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReachError {
+    #[error("expected a 6-joint arm, the model has {joints} joints")]
+    Joints { joints: usize },
+    /// The IK does not reach the pose: its position and orientation errors there (NaN when no
+    /// attempt came back with an error).
+    #[error(
+        "phantom '{phantom}': the probe at {level} (s = {s_m:.3} m, {:+.0} mm lateral) is \
+         unreachable: position error {:.1} mm, orientation error {:.2}°",
+        .lateral_m * 1000.0,
+        .position_error_m * 1000.0,
+        .orientation_error_rad.to_degrees()
+    )]
+    Unreachable {
+        phantom: String,
+        level: Level,
+        s_m: f64,
+        lateral_m: f64,
+        position_error_m: f64,
+        orientation_error_rad: f64,
+    },
+    /// Neighbouring poses need configurations a joint step of `step_rad` apart.
+    #[error(
+        "phantom '{phantom}': at {level} (s = {s_m:.3} m, {:+.0} mm lateral) the arm must \
+         change configuration (a joint moves {step_rad:.2} rad between neighbouring poses)",
+        .lateral_m * 1000.0
+    )]
+    ConfigurationJump {
+        phantom: String,
+        level: Level,
+        s_m: f64,
+        lateral_m: f64,
+        step_rad: f64,
+    },
 }
 
 /// Seeds for the first pose: elbow up, wrist forward, with the flange turned four ways.
@@ -132,7 +169,11 @@ impl Phantom {
     /// pressed 8 mm into the skin over the spinous-process line and 20 mm either side of it, each
     /// pose seeded by its neighbour so that the configuration stays continuous. The error names the
     /// vertebral level and the IK's position and orientation errors (or the configuration jump).
-    pub fn check_reachable(&self, model: &RobotModel, probe_frame: FrameId) -> Result<(), String> {
+    pub fn check_reachable(
+        &self,
+        model: &RobotModel,
+        probe_frame: FrameId,
+    ) -> Result<(), ReachError> {
         self.reach_report(model, probe_frame).map(|_| ())
     }
 
@@ -142,10 +183,10 @@ impl Phantom {
         &self,
         model: &RobotModel,
         probe_frame: FrameId,
-    ) -> Result<ReachReport, String> {
+    ) -> Result<ReachReport, ReachError> {
         let n = model.nv();
         if n != 6 {
-            return Err(format!("expected a 6-joint arm, the model has {n} joints"));
+            return Err(ReachError::Joints { joints: n });
         }
         let l = self.spine_length_m();
         let steps = (l / PATH_STEP_M).round().max(1.0) as usize;
@@ -184,13 +225,14 @@ impl Phantom {
             let (ep, er) = last_err.map_or((f64::NAN, f64::NAN), |e| {
                 (e.position_error_m, e.orientation_error_rad)
             });
-            return Err(format!(
-                "phantom '{}': the probe at L5 (s = 0.000 m, +0 mm lateral) is unreachable: \
-                 position error {:.1} mm, orientation error {:.2}°",
-                self.name(),
-                ep * 1000.0,
-                er.to_degrees()
-            ));
+            return Err(ReachError::Unreachable {
+                phantom: self.name().to_string(),
+                level: Level::L5,
+                s_m: 0.0,
+                lateral_m: 0.0,
+                position_error_m: ep,
+                orientation_error_rad: er,
+            });
         };
         let mut report = ReachReport {
             s_m: Vec::new(),
@@ -205,14 +247,14 @@ impl Phantom {
             for lat in [0.0, -CHECK_LATERAL_M, CHECK_LATERAL_M] {
                 let target = pose(s, lat);
                 let q = crate::ik::solve(model, probe_frame, &target, &q_prev).map_err(|e| {
-                    format!(
-                        "phantom '{}': the probe at {level} (s = {s:.3} m, {:+.0} mm lateral) is \
-                         unreachable: position error {:.1} mm, orientation error {:.2}°",
-                        self.name(),
-                        lat * 1000.0,
-                        e.position_error_m * 1000.0,
-                        e.orientation_error_rad.to_degrees()
-                    )
+                    ReachError::Unreachable {
+                        phantom: self.name().to_string(),
+                        level,
+                        s_m: s,
+                        lateral_m: lat,
+                        position_error_m: e.position_error_m,
+                        orientation_error_rad: e.orientation_error_rad,
+                    }
                 })?;
                 let step = q
                     .iter()
@@ -220,13 +262,13 @@ impl Phantom {
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f64::max);
                 if step > MAX_JOINT_STEP_RAD {
-                    return Err(format!(
-                        "phantom '{}': at {level} (s = {s:.3} m, {:+.0} mm lateral) the arm must \
-                         change configuration (a joint moves {:.2} rad between neighbouring poses)",
-                        self.name(),
-                        lat * 1000.0,
-                        step
-                    ));
+                    return Err(ReachError::ConfigurationJump {
+                        phantom: self.name().to_string(),
+                        level,
+                        s_m: s,
+                        lateral_m: lat,
+                        step_rad: step,
+                    });
                 }
                 report.min_joint_margin_rad = report.min_joint_margin_rad.min(margin(&q));
                 if lat == 0.0 {

@@ -2,13 +2,13 @@
 
 use super::coronal::Coronal;
 use super::curvature::Measurement;
-use super::image::{write_png, Rgb};
+use super::image::{write_png, ImageError, Rgb};
 use std::path::Path;
 
 impl Coronal {
     /// The annotated image: the measured line (red), the end vertebrae's tangents (green), each
     /// curve's angle, side and apex (yellow), the vertebra points (cyan), scaled ×2.
-    pub fn write_annotated_png(&self, path: &Path, m: &Measurement) -> Result<(), String> {
+    pub fn write_annotated_png(&self, path: &Path, m: &Measurement) -> Result<(), ImageError> {
         let scale = 2usize;
         let (w, h, px) = self.display();
         let mut img = Rgb::from_grey(w, h, &px, scale);

@@ -1,6 +1,6 @@
 //! The coronal image: a volume projection in a depth slab that follows the spinous processes.
 
-use super::image::write_png;
+use super::image::{write_png, ImageError};
 use super::tips::DetectedTip;
 use super::{Compounding, ReconConfig, Volume};
 use std::path::Path;
@@ -154,7 +154,7 @@ impl Coronal {
         )
     }
 
-    pub fn write_png(&self, path: &Path) -> Result<(), String> {
+    pub fn write_png(&self, path: &Path) -> Result<(), ImageError> {
         let (w, h, px) = self.display();
         write_png(path, w, h, 1, &px)
     }

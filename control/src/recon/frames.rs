@@ -15,7 +15,7 @@
 //! 0..count without gaps. Each bad frame is reported in [`FrameSet::problems`]; it is never
 //! silently dropped.
 
-use super::image::{crc32, decode_grey_png, encode_png};
+use super::image::{crc32, decode_grey_png, encode_png, ImageError};
 use super::ProbeCalibration;
 use crate::detector::Detection;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
@@ -183,14 +183,53 @@ struct Row {
     crc: u32,
 }
 
-fn parse_row(line: &str) -> Result<Row, String> {
+/// Why a line of `index.csv` was refused (the caller adds the line number).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+enum RowError {
+    #[error("{0} fields, expected 13")]
+    Fields(usize),
+    #[error("frame: '{0}' is not a frame number")]
+    FrameNumber(String),
+    #[error("{field}: '{text}' is not a finite number")]
+    NotFinite { field: &'static str, text: String },
+    #[error("crc32: '{0}'")]
+    Crc(String),
+    #[error("quaternion of norm {norm:.4} is not a rotation")]
+    NotRotation { norm: f64 },
+}
+
+/// Why a frame's image was left out of the set.
+#[derive(Debug, thiserror::Error)]
+enum PixelsError {
+    #[error("{file}: {source}")]
+    Read {
+        file: String,
+        source: std::io::Error,
+    },
+    #[error("{file}: {source}")]
+    Decode { file: String, source: ImageError },
+    #[error("{file}: {width}×{height}, expected {expected_width}×{expected_height}")]
+    Size {
+        file: String,
+        width: usize,
+        height: usize,
+        expected_width: usize,
+        expected_height: usize,
+    },
+    #[error("{file}: pixels do not match the index's CRC-32")]
+    Crc { file: String },
+    #[error("a reader thread panicked")]
+    ReaderPanicked,
+}
+
+fn parse_row(line: &str) -> Result<Row, RowError> {
     let f: Vec<&str> = line.split(',').map(str::trim).collect();
     if f.len() != 13 {
-        return Err(format!("{} fields, expected 13", f.len()));
+        return Err(RowError::Fields(f.len()));
     }
     let frame: usize = f[0]
         .parse()
-        .map_err(|_| format!("frame: '{}' is not a frame number", f[0]))?;
+        .map_err(|_| RowError::FrameNumber(f[0].to_string()))?;
     let mut v = [0.0f64; 11];
     const NAMES: [&str; 11] = [
         "t",
@@ -210,15 +249,15 @@ fn parse_row(line: &str) -> Result<Row, String> {
             .parse::<f64>()
             .ok()
             .filter(|x| x.is_finite())
-            .ok_or_else(|| format!("{}: '{}' is not a finite number", NAMES[i], f[i + 1]))?;
+            .ok_or_else(|| RowError::NotFinite {
+                field: NAMES[i],
+                text: f[i + 1].to_string(),
+            })?;
     }
-    let crc = u32::from_str_radix(f[12], 16).map_err(|_| format!("crc32: '{}'", f[12]))?;
+    let crc = u32::from_str_radix(f[12], 16).map_err(|_| RowError::Crc(f[12].to_string()))?;
     let q = Quaternion::new(v[4], v[5], v[6], v[7]);
     if (q.norm() - 1.0).abs() > 1e-3 {
-        return Err(format!(
-            "quaternion of norm {:.4} is not a rotation",
-            q.norm()
-        ));
+        return Err(RowError::NotRotation { norm: q.norm() });
     }
     Ok(Row {
         frame,
@@ -332,7 +371,7 @@ pub fn read_frames(dir: &Path) -> Result<FrameSet, FramesError> {
     let (w, h) = (header.width, header.height);
     let n = w * h;
     // Decode on two threads; each returns (row position, pixels or the reason).
-    let decoded: Vec<Result<Vec<u8>, String>> = std::thread::scope(|sc| {
+    let decoded: Vec<Result<Vec<u8>, PixelsError>> = std::thread::scope(|sc| {
         let rows = &rows;
         let fdir = &fdir;
         let handles: Vec<_> = (0..2)
@@ -342,23 +381,31 @@ pub fn read_frames(dir: &Path) -> Result<FrameSet, FramesError> {
                     let mut buf = Vec::new();
                     for (pos, r) in rows.iter().enumerate().skip(part).step_by(2) {
                         let path = fdir.join(png_name(r.frame));
+                        let file = || png_name(r.frame);
                         let res = std::fs::read(&path)
-                            .map_err(|e| format!("{}: {e}", png_name(r.frame)))
+                            .map_err(|source| PixelsError::Read {
+                                file: file(),
+                                source,
+                            })
                             .and_then(|bytes| {
-                                decode_grey_png(&bytes, &mut buf)
-                                    .map_err(|e| format!("{}: {e}", png_name(r.frame)))
+                                decode_grey_png(&bytes, &mut buf).map_err(|source| {
+                                    PixelsError::Decode {
+                                        file: file(),
+                                        source,
+                                    }
+                                })
                             })
                             .and_then(|(pw, ph)| {
                                 if (pw, ph) != (w, h) {
-                                    Err(format!(
-                                        "{}: {pw}×{ph}, expected {w}×{h}",
-                                        png_name(r.frame)
-                                    ))
+                                    Err(PixelsError::Size {
+                                        file: file(),
+                                        width: pw,
+                                        height: ph,
+                                        expected_width: w,
+                                        expected_height: h,
+                                    })
                                 } else if crc32(&buf) != r.crc {
-                                    Err(format!(
-                                        "{}: pixels do not match the index's CRC-32",
-                                        png_name(r.frame)
-                                    ))
+                                    Err(PixelsError::Crc { file: file() })
                                 } else {
                                     Ok(buf.clone())
                                 }
@@ -369,17 +416,17 @@ pub fn read_frames(dir: &Path) -> Result<FrameSet, FramesError> {
                 })
             })
             .collect();
-        let mut all: Vec<(usize, Result<Vec<u8>, String>)> = Vec::new();
+        let mut all: Vec<(usize, Result<Vec<u8>, PixelsError>)> = Vec::new();
         for hdl in handles {
             match hdl.join() {
                 Ok(v) => all.extend(v),
-                Err(_) => all.push((usize::MAX, Err("a reader thread panicked".into()))),
+                Err(_) => all.push((usize::MAX, Err(PixelsError::ReaderPanicked))),
             }
         }
         all.sort_by_key(|(p, _)| *p);
         all.into_iter().map(|(_, r)| r).collect()
     });
-    let mut rows_sorted: Vec<(Row, Result<Vec<u8>, String>)> =
+    let mut rows_sorted: Vec<(Row, Result<Vec<u8>, PixelsError>)> =
         rows.into_iter().zip(decoded).collect();
     rows_sorted.sort_by_key(|(r, _)| r.frame);
     let mut set = FrameSet {
@@ -397,9 +444,9 @@ pub fn read_frames(dir: &Path) -> Result<FrameSet, FramesError> {
                 set.frames.push(r.meta);
                 set.pixels.extend_from_slice(&p);
             }
-            Err(reason) => problems.push(FrameProblem {
+            Err(e) => problems.push(FrameProblem {
                 frame: r.frame,
-                reason,
+                reason: e.to_string(),
             }),
         }
     }

@@ -2,7 +2,41 @@
 //! the annotated coronal image.
 
 use std::io::{BufReader, BufWriter, Cursor};
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// Why an image could not be encoded, written or decoded.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageError {
+    #[error("image buffer of {len} bytes is not {width}×{height}×{channels}")]
+    BufferSize {
+        len: usize,
+        width: usize,
+        height: usize,
+        channels: usize,
+    },
+    #[error("{0} channels are not supported")]
+    Channels(usize),
+    /// The PNG encoder's reason.
+    #[error("{0}")]
+    Encode(#[from] png::EncodingError),
+    #[error("{}: {source}", .path.display())]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// The PNG decoder's reason.
+    #[error("{0}")]
+    Decode(#[from] png::DecodingError),
+    #[error("not an 8-bit grey image ({color:?}, {depth:?})")]
+    NotGrey {
+        color: png::ColorType,
+        depth: png::BitDepth,
+    },
+    #[error("image too large")]
+    TooLarge,
+    #[error("unexpected decoded size")]
+    DecodedSize,
+}
 
 /// Encodes an 8-bit image (`channels` 1 = grey, 3 = RGB) as PNG.
 pub fn encode_png(
@@ -11,12 +45,14 @@ pub fn encode_png(
     channels: usize,
     data: &[u8],
     fast: bool,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, ImageError> {
     if data.len() != width * height * channels {
-        return Err(format!(
-            "image buffer of {} bytes is not {width}×{height}×{channels}",
-            data.len()
-        ));
+        return Err(ImageError::BufferSize {
+            len: data.len(),
+            width,
+            height,
+            channels,
+        });
     }
     let mut out = Vec::with_capacity(data.len() / 2 + 1024);
     {
@@ -28,7 +64,7 @@ pub fn encode_png(
         enc.set_color(match channels {
             1 => png::ColorType::Grayscale,
             3 => png::ColorType::Rgb,
-            _ => return Err(format!("{channels} channels are not supported")),
+            _ => return Err(ImageError::Channels(channels)),
         });
         enc.set_depth(png::BitDepth::Eight);
         enc.set_compression(if fast {
@@ -36,9 +72,9 @@ pub fn encode_png(
         } else {
             png::Compression::Balanced
         });
-        let mut w = enc.write_header().map_err(|e| e.to_string())?;
-        w.write_image_data(data).map_err(|e| e.to_string())?;
-        w.finish().map_err(|e| e.to_string())?;
+        let mut w = enc.write_header()?;
+        w.write_image_data(data)?;
+        w.finish()?;
     }
     Ok(out)
 }
@@ -50,31 +86,32 @@ pub fn write_png(
     height: usize,
     channels: usize,
     data: &[u8],
-) -> Result<(), String> {
+) -> Result<(), ImageError> {
     let bytes = encode_png(width, height, channels, data, false)?;
-    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::write(path, bytes).map_err(|source| ImageError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Decodes an 8-bit grey PNG into `buf` (resized to `width × height`); returns `(width, height)`.
-pub fn decode_grey_png(bytes: &[u8], buf: &mut Vec<u8>) -> Result<(usize, usize), String> {
+pub fn decode_grey_png(bytes: &[u8], buf: &mut Vec<u8>) -> Result<(usize, usize), ImageError> {
     let dec = png::Decoder::new(BufReader::new(Cursor::new(bytes)));
-    let mut reader = dec.read_info().map_err(|e| e.to_string())?;
+    let mut reader = dec.read_info()?;
     let info = reader.info();
     if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Eight {
-        return Err(format!(
-            "not an 8-bit grey image ({:?}, {:?})",
-            info.color_type, info.bit_depth
-        ));
+        return Err(ImageError::NotGrey {
+            color: info.color_type,
+            depth: info.bit_depth,
+        });
     }
     let (w, h) = (info.width as usize, info.height as usize);
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| "image too large".to_string())?;
+    let size = reader.output_buffer_size().ok_or(ImageError::TooLarge)?;
     buf.clear();
     buf.resize(size, 0);
-    let out = reader.next_frame(buf).map_err(|e| e.to_string())?;
+    let out = reader.next_frame(buf)?;
     if out.buffer_size() != w * h {
-        return Err("unexpected decoded size".into());
+        return Err(ImageError::DecodedSize);
     }
     buf.truncate(w * h);
     Ok((w, h))

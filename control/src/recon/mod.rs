@@ -55,6 +55,7 @@ pub use curvature::{measure, MeasuredCurveReport, Measurement, VertebraPoint};
 pub use frames::{read_frames, write_frames, FrameSet, FramesError, FRAMES_FORMAT_VERSION};
 pub use volume::{Grid, ReconError, Reconstructor, Volume};
 
+use crate::bounds::OutOfRange;
 use crate::ultrasound::ProbeGeometry;
 
 /// How values meeting in one voxel (or one projection ray) are combined.
@@ -111,28 +112,73 @@ impl Default for ReconConfig {
     }
 }
 
+/// Why a `[reconstruction]` or `[probe_calibration]` table was refused: the field, its value and
+/// the rule.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum ReconConfigError {
+    #[error(transparent)]
+    Range(#[from] OutOfRange),
+    #[error("reconstruction.hole_kernel_voxels: {0} must be 3, 5 or 7")]
+    HoleKernel(usize),
+    #[error("reconstruction.hole_min_ratio: {0} is outside (0, 1]")]
+    HoleMinRatio(f64),
+    #[error("probe_calibration: every value must be finite")]
+    CalibrationNotFinite,
+    /// A pixel's step along `axis` (`u_axis_m_per_px` or `v_axis_m_per_px`) is `m_per_px` long.
+    #[error("probe_calibration.{axis}: a pixel must be 1 µm to 10 mm")]
+    CalibrationPixel { axis: &'static str, m_per_px: f64 },
+    #[error("probe_calibration: u and v axes must not be (nearly) parallel")]
+    CalibrationParallel,
+}
+
+/// Why the reconstruction's tables of a configuration file could not be read.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReconFileError {
+    /// The file is not TOML, or a table has an unknown field (the parser's message names it).
+    #[error("{0}")]
+    Syntax(String),
+    /// A field of `[probe_calibration]` is unknown or of the wrong type.
+    #[error("[probe_calibration]: {0}")]
+    Calibration(String),
+    /// The table could not be turned back into TOML to be read (not expected).
+    #[error("{0}")]
+    Serialize(String),
+    /// The tables read but break a rule.
+    #[error(transparent)]
+    Invalid(#[from] ReconConfigError),
+}
+
+/// Why [`Reconstruction::write_outputs`] failed: the file concerned and the reason.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("creating {}: {source}", .dir.display())]
+    CreateDir {
+        dir: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("writing {file}: {source}")]
+    Image {
+        file: &'static str,
+        source: image::ImageError,
+    },
+    #[error("writing {file}: {source}")]
+    Volume {
+        file: &'static str,
+        source: std::io::Error,
+    },
+}
+
 impl ReconConfig {
     /// Checks every value; the error names the field.
-    pub fn validate(&self) -> Result<(), String> {
-        let range = |f: &str, x: f64, lo: f64, hi: f64| {
-            if x.is_finite() && (lo..=hi).contains(&x) {
-                Ok(())
-            } else {
-                Err(format!("reconstruction.{f}: {x} is outside [{lo}, {hi}]"))
-            }
-        };
+    pub fn validate(&self) -> Result<(), ReconConfigError> {
+        let range =
+            |field, value, lo, hi| OutOfRange::check("reconstruction", field, value, lo, hi);
         range("voxel_m", self.voxel_m, 0.0001, 0.01)?;
         if !(3..=7).contains(&self.hole_kernel_voxels) || self.hole_kernel_voxels % 2 == 0 {
-            return Err(format!(
-                "reconstruction.hole_kernel_voxels: {} must be 3, 5 or 7",
-                self.hole_kernel_voxels
-            ));
+            return Err(ReconConfigError::HoleKernel(self.hole_kernel_voxels));
         }
         if !(self.hole_min_ratio > 0.0 && self.hole_min_ratio <= 1.0) {
-            return Err(format!(
-                "reconstruction.hole_min_ratio: {} is outside (0, 1]",
-                self.hole_min_ratio
-            ));
+            return Err(ReconConfigError::HoleMinRatio(self.hole_min_ratio));
         }
         range("slab_above_m", self.slab_above_m, 0.0, 0.05)?;
         range("slab_below_m", self.slab_below_m, 0.0, 0.05)?;
@@ -184,43 +230,43 @@ impl ProbeCalibration {
             + nalgebra::Vector3::from(self.v_axis_m_per_px) * v
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ReconConfigError> {
         let all = self
             .origin_m
             .iter()
             .chain(&self.u_axis_m_per_px)
             .chain(&self.v_axis_m_per_px);
         if all.clone().any(|x| !x.is_finite()) {
-            return Err("probe_calibration: every value must be finite".into());
+            return Err(ReconConfigError::CalibrationNotFinite);
         }
         let u = nalgebra::Vector3::from(self.u_axis_m_per_px);
         let v = nalgebra::Vector3::from(self.v_axis_m_per_px);
-        if !(u.norm() > 1e-6 && u.norm() < 0.01) {
-            return Err("probe_calibration.u_axis_m_per_px: a pixel must be 1 µm to 10 mm".into());
-        }
-        if !(v.norm() > 1e-6 && v.norm() < 0.01) {
-            return Err("probe_calibration.v_axis_m_per_px: a pixel must be 1 µm to 10 mm".into());
+        for (axis, m_per_px) in [("u_axis_m_per_px", u.norm()), ("v_axis_m_per_px", v.norm())] {
+            if !(m_per_px > 1e-6 && m_per_px < 0.01) {
+                return Err(ReconConfigError::CalibrationPixel { axis, m_per_px });
+            }
         }
         if u.cross(&v).norm() < 0.5 * u.norm() * v.norm() {
-            return Err("probe_calibration: u and v axes must not be (nearly) parallel".into());
+            return Err(ReconConfigError::CalibrationParallel);
         }
         Ok(())
     }
 
     /// The `[probe_calibration]` table of a configuration file's text, read strictly and
     /// validated; `None` when the file has none (other tables are left to their owners).
-    pub fn table_in(config_text: &str) -> Result<Option<Self>, String> {
+    pub fn table_in(config_text: &str) -> Result<Option<Self>, ReconFileError> {
         #[derive(serde::Deserialize)]
         struct Tables {
             probe_calibration: Option<toml::Value>,
         }
-        let t: Tables = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
+        let t: Tables = toml::from_str(config_text)
+            .map_err(|e| ReconFileError::Syntax(e.message().to_string()))?;
         let Some(v) = t.probe_calibration else {
             return Ok(None);
         };
-        let text = toml::to_string(&v).map_err(|e| e.to_string())?;
-        let c: Self =
-            toml::from_str(&text).map_err(|e| format!("[probe_calibration]: {}", e.message()))?;
+        let text = toml::to_string(&v).map_err(|e| ReconFileError::Serialize(e.to_string()))?;
+        let c: Self = toml::from_str(&text)
+            .map_err(|e| ReconFileError::Calibration(e.message().to_string()))?;
         c.validate()?;
         Ok(Some(c))
     }
@@ -254,8 +300,9 @@ pub struct ReconFile {
 
 impl ReconFile {
     /// Parses and checks a TOML document.
-    pub fn from_toml_str(text: &str) -> Result<Self, String> {
-        let f: ReconFile = toml::from_str(text).map_err(|e| e.message().to_string())?;
+    pub fn from_toml_str(text: &str) -> Result<Self, ReconFileError> {
+        let f: ReconFile =
+            toml::from_str(text).map_err(|e| ReconFileError::Syntax(e.message().to_string()))?;
         f.reconstruction.validate()?;
         f.probe_calibration.validate()?;
         Ok(f)
@@ -363,17 +410,26 @@ impl Reconstruction {
 
     /// Writes `coronal.png`, `coronal_annotated.png` and `volume.mha` into `dir` (created if
     /// missing); the error names the file.
-    pub fn write_outputs(&self, dir: &std::path::Path) -> Result<(), String> {
-        std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    pub fn write_outputs(&self, dir: &std::path::Path) -> Result<(), OutputError> {
+        std::fs::create_dir_all(dir).map_err(|source| OutputError::CreateDir {
+            dir: dir.to_path_buf(),
+            source,
+        })?;
+        let png_err = |file: &'static str| {
+            move |source: image::ImageError| OutputError::Image { file, source }
+        };
         self.coronal
             .write_png(&dir.join(CORONAL_PNG))
-            .map_err(|e| format!("writing {CORONAL_PNG}: {e}"))?;
+            .map_err(png_err(CORONAL_PNG))?;
         self.coronal
             .write_annotated_png(&dir.join(CORONAL_ANNOTATED_PNG), &self.measurement)
-            .map_err(|e| format!("writing {CORONAL_ANNOTATED_PNG}: {e}"))?;
+            .map_err(png_err(CORONAL_ANNOTATED_PNG))?;
         self.volume
             .write_mha(&dir.join(VOLUME_MHA))
-            .map_err(|e| format!("writing {VOLUME_MHA}: {e}"))?;
+            .map_err(|source| OutputError::Volume {
+                file: VOLUME_MHA,
+                source,
+            })?;
         Ok(())
     }
 }
@@ -516,9 +572,9 @@ mod tests {
     fn an_unknown_table_or_field_is_refused_by_name() {
         let e = super::ReconFile::from_toml_str("[reconstuction]\nvoxel_m = 0.001\n")
             .expect_err("refused");
-        assert!(e.contains("reconstuction"), "{e}");
+        assert!(e.to_string().contains("reconstuction"), "{e}");
         let e = super::ReconFile::from_toml_str("[reconstruction]\nvoxel = 0.001\n")
             .expect_err("refused");
-        assert!(e.contains("voxel"), "{e}");
+        assert!(e.to_string().contains("voxel"), "{e}");
     }
 }

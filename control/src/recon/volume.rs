@@ -8,8 +8,8 @@ use std::path::Path;
 /// Why a reconstruction could not be made.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ReconError {
-    #[error("{0}")]
-    Config(String),
+    #[error(transparent)]
+    Config(#[from] super::ReconConfigError),
     #[error("no frames to reconstruct")]
     NoFrames,
     #[error("the grid would hold {0} voxels (more than 400 million): the poses span too much")]

@@ -207,8 +207,8 @@ pub enum ServiceError {
     #[error(transparent)]
     Guidance(#[from] OutOfRange),
     /// The ultrasound table of the configuration is not usable (the renderer's reason).
-    #[error("{0}")]
-    Ultrasound(String),
+    #[error(transparent)]
+    Ultrasound(crate::ultrasound::UltrasoundError),
     #[error(transparent)]
     Controller(#[from] crate::controller::ControllerError),
     #[error(transparent)]
@@ -218,8 +218,8 @@ pub enum ServiceError {
     #[error("no frame '{0}' in the robot model")]
     NoProbeFrame(String),
     /// The phantom's back is out of the arm's reach (the reach check's reason).
-    #[error("{0}")]
-    Unreachable(String),
+    #[error(transparent)]
+    Unreachable(crate::phantom::ReachError),
     #[error("park pose unreachable: {0}")]
     ParkUnreachable(crate::ik::IkError),
     /// The scan to start with was refused.
@@ -264,9 +264,12 @@ pub enum RequestError {
     LongestRecording(f64),
     #[error("sample period {0} s is outside [0.004, 1] s")]
     SamplePeriod(f64),
-    /// The ultrasound machine or the detector refused its configuration (their reason).
-    #[error("{0}")]
-    Imaging(String),
+    /// The ultrasound machine refused its configuration (its reason).
+    #[error(transparent)]
+    Ultrasound(crate::ultrasound::UltrasoundError),
+    /// The detector refused its configuration (its reason).
+    #[error(transparent)]
+    Detector(crate::detector::DetectorError),
     #[error(transparent)]
     Guidance(#[from] OutOfRange),
     #[error(transparent)]

@@ -147,9 +147,10 @@ impl ScanTask {
             .seed
             .wrapping_add(cfg.seed)
             .wrapping_add(req.scan_id as u64);
-        let renderer = UltrasoundRenderer::new(phantom, us_cfg).map_err(RequestError::Imaging)?;
+        let renderer =
+            UltrasoundRenderer::new(phantom, us_cfg).map_err(RequestError::Ultrasound)?;
         let detector = SpinousDetector::new(renderer.geometry(), cfg.detector)
-            .map_err(RequestError::Imaging)?;
+            .map_err(RequestError::Detector)?;
         let mut gcfg = cfg.guidance;
         gcfg.confidence_threshold = detector.threshold();
         gcfg.speed_m_per_s = req.speed_m_per_s;

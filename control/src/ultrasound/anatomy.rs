@@ -126,7 +126,13 @@ impl Vert {
     }
 
     /// Crossings of a beam with this vertebra's structures, appended to `hits`.
-    pub(super) fn intersect(&self, vb: &VBeam, index: usize, hits: &mut [Hit; MAX_HITS], n: &mut usize) {
+    pub(super) fn intersect(
+        &self,
+        vb: &VBeam,
+        index: usize,
+        hits: &mut [Hit; MAX_HITS],
+        n: &mut usize,
+    ) {
         let sh = &self.shape;
         let dir = (vb.a.1, vb.b.1, vb.s.1);
         let mut push = |h: Hit| {

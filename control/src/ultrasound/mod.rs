@@ -51,6 +51,7 @@ mod speckle;
 
 pub use render::UltrasoundRenderer;
 
+use crate::bounds::OutOfRange;
 use crate::phantom::Level;
 use nalgebra::{Isometry3, Vector3};
 
@@ -110,7 +111,7 @@ impl ProbeGeometry {
         0.5 * self.width_px as f64
     }
 
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), UltrasoundError> {
         let ok = (16..=4096).contains(&self.width_px)
             && (16..=4096).contains(&self.height_px)
             && self.aperture_m.is_finite()
@@ -120,9 +121,20 @@ impl ProbeGeometry {
         if ok {
             Ok(())
         } else {
-            Err(format!("geometry: {self:?} is out of range"))
+            Err(UltrasoundError::Geometry(*self))
         }
     }
+}
+
+/// Why an ultrasound configuration was refused: the field, its value and its range.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum UltrasoundError {
+    /// The image geometry is out of range: 16 to 4096 pixels each way, an aperture and a depth
+    /// of 5 to 500 mm.
+    #[error("geometry: {0:?} is out of range")]
+    Geometry(ProbeGeometry),
+    #[error(transparent)]
+    Field(#[from] OutOfRange),
 }
 
 /// Renderer settings. Every field has a default (the Sonoptek probe of the paper).
@@ -174,15 +186,9 @@ impl Default for UltrasoundConfig {
 
 impl UltrasoundConfig {
     /// Checks every value; the error names the field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), UltrasoundError> {
         self.geometry.check()?;
-        let range = |f: &str, x: f64, lo: f64, hi: f64| {
-            if x.is_finite() && (lo..=hi).contains(&x) {
-                Ok(())
-            } else {
-                Err(format!("{f}: {x} is outside [{lo}, {hi}]"))
-            }
-        };
+        let range = |field, value, lo, hi| OutOfRange::check("", field, value, lo, hi);
         range("frequency_mhz", self.frequency_mhz, 1.0, 30.0)?;
         range("frame_rate_hz", self.frame_rate_hz, 0.1, 200.0)?;
         range("gain_db", self.gain_db, -40.0, 40.0)?;

@@ -8,7 +8,7 @@ use super::anatomy::{
     SEPTUM_PERIOD_M, SKIN_M, SPECKLE_MEAN_DB, STRIATION_PERIOD_M,
 };
 use super::speckle::{speckle_table, Q_OFFSET_DB, Q_PER_DB, TABLE, TABLE_MASK};
-use super::{Frame, FrameTruth, ProbeGeometry, ProcessTruth, UltrasoundConfig};
+use super::{Frame, FrameTruth, ProbeGeometry, ProcessTruth, UltrasoundConfig, UltrasoundError};
 use crate::phantom::{BackSurface, Phantom, PhantomFrame};
 use nalgebra::{Isometry3, Vector3};
 
@@ -34,7 +34,7 @@ pub struct UltrasoundRenderer {
 
 impl UltrasoundRenderer {
     /// A renderer for `phantom`. Fails (naming the field) if the configuration is out of range.
-    pub fn new(phantom: &Phantom, cfg: UltrasoundConfig) -> Result<Self, String> {
+    pub fn new(phantom: &Phantom, cfg: UltrasoundConfig) -> Result<Self, UltrasoundError> {
         cfg.validate()?;
         let g = cfg.geometry;
         let verts = phantom
