@@ -308,7 +308,10 @@ async fn a_scan_gets_its_results_and_its_coronal_image_exports_as_dicom_read_bac
     // The command line (at the server, with the records' access) writes the record as it is;
     // the tablet's key, made without --phi, gets the same instance pseudonymised.
     let exported = std::fs::read(&file).expect("the exported file");
-    assert_ne!(exported, dcm, "a read-only key without --phi gets no name or birth date");
+    assert_ne!(
+        exported, dcm,
+        "a read-only key without --phi gets no name or birth date"
+    );
     assert_eq!(
         spinesweep_server::dicom::pseudonymised(&exported, "E2E-1").expect("pseudonymise"),
         dcm,

@@ -21,7 +21,7 @@
 //! and values carry no patient data either way.
 use crate::auth::Caller;
 use crate::error::{ApiError, ApiResult};
-use crate::robot::LiveSample;
+use crate::robot::{Activity, Sample};
 use crate::AppState;
 use axum::extract::{MatchedPath, Request, State};
 use axum::http::header;
@@ -96,7 +96,7 @@ impl Metrics {
     }
 
     /// Takes one control tick's telemetry sample (every tick, in order).
-    pub fn observe_sample(&self, s: &LiveSample) {
+    pub fn observe_sample(&self, s: &Sample) {
         self.ticks.fetch_add(1, Ordering::Relaxed);
         let update_s = s.update_us * 1e-6;
         if update_s.is_finite() {
@@ -105,7 +105,7 @@ impl Metrics {
                 self.overruns.fetch_add(1, Ordering::Relaxed);
             }
         }
-        if s.activity == "sweep" {
+        if s.activity == Activity::Sweep {
             let e = (s.force_measured_n - s.force_ref_n).abs();
             if e.is_finite() {
                 lock(&self.force_error).observe(e);
@@ -360,18 +360,19 @@ pub async fn metrics(
 mod tests {
     use super::*;
 
-    fn sample(seq: u64, update_us: f64, fault_code: u16) -> LiveSample {
-        LiveSample {
+    fn sample(seq: u64, update_us: f64, fault_code: u16) -> Sample {
+        Sample {
             seq,
             t: seq as f64 * 0.004,
             scan_id: Some(1),
-            activity: "sweep".into(),
+            activity: Activity::Sweep,
             fault_code,
             q: [0.0; 6],
             position: [0.0; 3],
             quaternion: [1.0, 0.0, 0.0, 0.0],
             force_measured_n: 9.0,
             force_ref_n: 10.0,
+            force_true_n: f64::NAN,
             lateral_offset_m: 0.0,
             progress: 0.0,
             eta_s: 0.0,

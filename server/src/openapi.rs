@@ -30,7 +30,7 @@ use utoipa::{Modify, OpenApi};
         crate::api::live::scan_live, crate::api::live::robot_live,
         crate::api::recordings::recording_mcap, crate::metrics::metrics,
     ),
-    components(schemas(crate::error::ErrorBody, crate::robot::LiveSample)),
+    components(schemas(crate::error::ErrorBody, crate::robot::Sample)),
     modifiers(&Security),
     security(("session" = [])),
 )]
@@ -102,4 +102,33 @@ fn document_bad_request(api: &mut utoipa::openapi::OpenApi) {
 /// `GET /api/openapi.json`.
 pub async fn openapi_json() -> axum::Json<utoipa::openapi::OpenApi> {
     axum::Json(ApiDoc::openapi())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ApiDoc;
+    use utoipa::OpenApi;
+
+    /// The telemetry sample's schema (control's `Sample` under its API name) describes what the
+    /// live streams send: every wire field with its JSON type, the activity as a string, and not
+    /// the simulator's true force.
+    #[test]
+    fn the_live_sample_schema_is_the_wire_format() {
+        let doc = serde_json::to_value(ApiDoc::openapi()).expect("serialises");
+        let s = &doc["components"]["schemas"]["LiveSample"];
+        let props = s["properties"]
+            .as_object()
+            .expect("LiveSample has properties");
+        let mut names: Vec<&str> = props.keys().map(String::as_str).collect();
+        names.sort_unstable();
+        let mut want = control::service::SAMPLE_FIELDS.to_vec();
+        want.sort_unstable();
+        assert_eq!(names, want, "{s:#}");
+        assert_eq!(props["activity"]["type"], "string", "{s:#}");
+        assert_eq!(props["t"]["type"], "number", "{s:#}");
+        assert_eq!(props["q"]["type"], "array", "{s:#}");
+        let required = s["required"].as_array().expect("required");
+        assert_eq!(required.len(), want.len() - 1, "all but scan_id: {s:#}");
+        assert!(!required.iter().any(|r| r == "scan_id"), "{s:#}");
+    }
 }

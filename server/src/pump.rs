@@ -6,7 +6,7 @@ use crate::audit::{self, Actor};
 use crate::error::ApiResult;
 use crate::live::LiveMsg;
 use crate::recording::{Record, Recorder};
-use crate::robot::{LiveFrame, LiveSample, RobotEvent, ScanEnded};
+use crate::robot::{LiveFrame, RobotEvent, Sample, ScanEnded};
 use crate::AppState;
 use std::time::{Duration, Instant};
 
@@ -23,7 +23,7 @@ async fn pump(state: AppState) {
     let frame_period_s = 1.0 / state.cfg.live_frames_per_s;
     let mut last_emit_t = f64::NEG_INFINITY;
     let mut last_frame_t = f64::NEG_INFINITY;
-    let mut rows: Vec<LiveSample> = Vec::with_capacity(64);
+    let mut rows: Vec<Sample> = Vec::with_capacity(64);
     let mut last_flush = Instant::now();
     let mut tick = tokio::time::interval(Duration::from_millis(5));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -145,13 +145,13 @@ fn start_recorder(state: &AppState) -> Option<Recorder> {
     }
 }
 
-fn sample_json(s: &LiveSample) -> Result<String, serde_json::Error> {
+fn sample_json(s: &Sample) -> Result<String, serde_json::Error> {
     // `{"type":"sample",` + the sample's own fields.
     let body = serde_json::to_string(s)?;
     Ok(format!("{{\"type\":\"sample\",{}", &body[1..]))
 }
 
-async fn store_rows(state: &AppState, rows: &[LiveSample]) -> Result<(), sqlx::Error> {
+async fn store_rows(state: &AppState, rows: &[Sample]) -> Result<(), sqlx::Error> {
     let mut tx = state.db.begin().await?;
     for s in rows {
         let Some(scan_id) = s.scan_id else { continue };
@@ -163,7 +163,7 @@ async fn store_rows(state: &AppState, rows: &[LiveSample]) -> Result<(), sqlx::E
         .bind(scan_id)
         .bind(s.seq as i64)
         .bind(s.t)
-        .bind(&s.activity)
+        .bind(s.activity.name())
         .bind(json_array(&s.q))
         .bind(json_array(&s.position))
         .bind(json_array(&s.quaternion))

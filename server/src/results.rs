@@ -25,7 +25,7 @@
 //! would give a coronal image and angles of part of the spine that could be mistaken for the whole.
 use crate::config::ServerConfig;
 use crate::pacs::queue::PacsQueue;
-use crate::robot::{LiveFrame, LiveSample, ScanEnded, ScanOutcome};
+use crate::robot::{Activity, LiveFrame, Sample, ScanEnded, ScanOutcome};
 use control::detector::Detection;
 use control::phantom::{Phantom, ProbePlacement};
 use control::recon::{
@@ -172,14 +172,14 @@ impl Results {
 
     /// A telemetry sample (every one, before any downsampling). Never blocks for long: a short
     /// uncontended lock.
-    pub fn on_sample(&self, s: &LiveSample) {
+    pub fn on_sample(&self, s: &Sample) {
         let (Some(inner), Some(scan_id)) = (&self.inner, s.scan_id) else {
             return;
         };
         if let Ok(mut map) = inner.timelines.lock() {
             map.entry(scan_id)
                 .or_default()
-                .observe(s.t, s.activity == "sweep");
+                .observe(s.t, s.activity == Activity::Sweep);
         }
     }
 
@@ -236,7 +236,7 @@ pub fn recon_settings(config_text: &str) -> Result<(ReconConfig, ProbeCalibratio
         doc.insert("probe_calibration".into(), v);
     }
     let text = toml::to_string(&doc).map_err(|e| e.to_string())?;
-    let mut file = ReconFile::from_toml_str(&text)?;
+    let mut file = ReconFile::from_toml_str(&text).map_err(|e| e.to_string())?;
     if !doc.contains_key("probe_calibration") {
         file.probe_calibration = ProbeCalibration::from_geometry(
             &control::ultrasound::UltrasoundConfig::default().geometry,

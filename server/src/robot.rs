@@ -6,7 +6,6 @@
 //! can block (`start_scan`, `abort`: use `spawn_blocking`).
 use serde::Serialize;
 use std::time::Duration;
-use utoipa::ToSchema;
 
 /// What a scan should do, in the control thread's units.
 #[derive(Debug, Clone, PartialEq)]
@@ -79,39 +78,10 @@ pub enum RobotError {
     Stopped,
 }
 
-/// One telemetry sample, as sent on the live streams.
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
-pub struct LiveSample {
-    pub seq: u64,
-    /// Control-thread time, s.
-    pub t: f64,
-    pub scan_id: Option<i64>,
-    /// `idle`, `transit`, `approach`, `sweep`, `retract`, `safe`, ...
-    pub activity: String,
-    /// 0: no fault.
-    pub fault_code: u16,
-    /// Joint angles, rad.
-    pub q: [f64; 6],
-    /// Probe position in the base frame, m.
-    pub position: [f64; 3],
-    /// Probe orientation, `[w, x, y, z]`.
-    pub quaternion: [f64; 4],
-    pub force_measured_n: f64,
-    pub force_ref_n: f64,
-    /// Detected spinous process's offset across the back, m.
-    pub lateral_offset_m: f64,
-    /// 0–1 along the planned sweep.
-    pub progress: f64,
-    pub eta_s: f64,
-    /// Duration of the control update of this tick, µs.
-    pub update_us: f64,
-    /// Samples the control thread could not publish (slow reader).
-    pub dropped: u64,
-    /// The FT300's last reading, whole: `[fx, fy, fz, mx, my, mz]` in N and N·m, sensor frame,
-    /// as the sensor gives it (`force_measured_n` is the controller's estimate of the contact
-    /// force from it).
-    pub ft_wrench: [f64; 6],
-}
+/// One telemetry sample, as the control thread publishes it and the live streams, the telemetry
+/// table, the recordings and the metrics take it (control's type: its serialised form is the wire
+/// format and the API's `LiveSample` schema; the true force stays off the wire).
+pub use control::service::{Activity, Sample};
 
 /// How a scan ended on the control thread.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -166,7 +136,7 @@ pub enum RobotEvent {
 
 /// A reader of the telemetry stream; `next` never blocks.
 pub trait SampleCursor: Send {
-    fn next(&mut self) -> Option<LiveSample>;
+    fn next(&mut self) -> Option<Sample>;
 }
 
 /// The control thread, seen from the server.
@@ -196,7 +166,7 @@ pub struct Offline;
 struct NoSamples;
 
 impl SampleCursor for NoSamples {
-    fn next(&mut self) -> Option<LiveSample> {
+    fn next(&mut self) -> Option<Sample> {
         None
     }
 }
@@ -226,8 +196,8 @@ impl Robot for Offline {
 pub mod service {
     use super::*;
     use control::service::{
-        Activity, CommandError, DemoEnd, DemoRequest, RobotService, ScanEnd, ScanRequest,
-        ServiceConfig, ServiceEvent, TelemetryCursor,
+        CommandError, DemoEnd, DemoRequest, RobotService, ScanEnd, ScanRequest, ServiceConfig,
+        ServiceEvent, TelemetryCursor,
     };
 
     /// The `[sim]` table of the configuration file; other tables are left to their owners.
@@ -248,7 +218,8 @@ pub mod service {
         ),
         String,
     > {
-        let controller = control::controller::ControllerConfig::from_config_file_str(config_text)?;
+        let controller = control::controller::ControllerConfig::from_config_file_str(config_text)
+            .map_err(|e| e.to_string())?;
         let t: SimTable = toml::from_str(config_text).map_err(|e| e.message().to_string())?;
         let sim = match t.sim {
             None => control::sim::SimConfig::default(),
@@ -293,7 +264,8 @@ pub mod service {
         let mut sc = service_config(cfg, config_text)?;
         let hardware = control::hw::config::HardwareConfig::from_config_file_str(config_text)
             .map_err(|e| format!("[hardware]: {e}"))?;
-        let table = control::recon::ProbeCalibration::table_in(config_text)?;
+        let table =
+            control::recon::ProbeCalibration::table_in(config_text).map_err(|e| e.to_string())?;
         sc.probe_calibration = control::recon::ProbeCalibration::of_rig(
             table,
             hardware.is_simulated(),
@@ -320,40 +292,8 @@ pub mod service {
     struct Cursor(TelemetryCursor);
 
     impl SampleCursor for Cursor {
-        fn next(&mut self) -> Option<LiveSample> {
-            let s = self.0.next()?;
-            Some(LiveSample {
-                seq: s.seq,
-                t: s.t,
-                scan_id: s.scan_id,
-                activity: activity_name(s.activity).into(),
-                fault_code: s.fault_code,
-                q: s.q,
-                position: s.position,
-                quaternion: s.quaternion,
-                force_measured_n: s.force_measured_n,
-                force_ref_n: s.force_ref_n,
-                lateral_offset_m: s.lateral_offset_m,
-                progress: s.progress,
-                eta_s: s.eta_s,
-                update_us: s.update_us,
-                dropped: s.dropped,
-                ft_wrench: s.ft_wrench,
-            })
-        }
-    }
-
-    fn activity_name(a: Activity) -> &'static str {
-        match a {
-            Activity::Idle => "idle",
-            Activity::Transit => "transit",
-            Activity::Zeroing => "zeroing",
-            Activity::Approach => "approach",
-            Activity::Settle => "settle",
-            Activity::Sweep => "sweep",
-            Activity::Lift => "lift",
-            Activity::Safe => "safe",
-            Activity::Demonstrate => "demonstrate",
+        fn next(&mut self) -> Option<Sample> {
+            self.0.next()
         }
     }
 

@@ -41,6 +41,21 @@ impl Activity {
         Activity::Demonstrate,
     ];
 
+    /// The activity's name on the wire (as it serialises): `idle`, `transit`, `sweep`, ...
+    pub fn name(self) -> &'static str {
+        match self {
+            Activity::Idle => "idle",
+            Activity::Transit => "transit",
+            Activity::Zeroing => "zeroing",
+            Activity::Approach => "approach",
+            Activity::Settle => "settle",
+            Activity::Sweep => "sweep",
+            Activity::Lift => "lift",
+            Activity::Safe => "safe",
+            Activity::Demonstrate => "demonstrate",
+        }
+    }
+
     pub(super) fn code(self) -> u64 {
         self as u64
     }
@@ -49,39 +64,71 @@ impl Activity {
     }
 }
 
-/// One tick's telemetry.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One tick's telemetry: what the loop publishes, and, serialised, what the server sends on its
+/// live streams, stores and records (field names and order are the wire format; the truth,
+/// `force_true_n`, stays off the wire). With the `openapi` feature it is the API's `LiveSample`
+/// schema.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema), schema(as = LiveSample))]
 pub struct Sample {
     /// Tick number since the service started.
     pub seq: u64,
-    /// Loop time, s.
+    /// Control-thread time, s.
     pub t: f64,
     /// The running scan (`None` between scans).
     pub scan_id: Option<i64>,
+    /// `idle`, `transit`, `zeroing`, `approach`, `settle`, `sweep`, `lift`, `safe` or
+    /// `demonstrate`.
+    #[cfg_attr(feature = "openapi", schema(value_type = String))]
     pub activity: Activity,
-    /// Code of the last fault (`Fault::External` codes, or one of `FAULT_*`), 0 for none.
+    /// Code of the last fault (`Fault::External` codes, or one of `FAULT_*`); 0: no fault.
     pub fault_code: u16,
+    /// Joint angles, rad.
     pub q: [f64; 6],
-    /// Probe pose from the controller's model: position (m) and quaternion `[w, x, y, z]`.
+    /// Probe position in the base frame, m.
     pub position: [f64; 3],
+    /// Probe orientation, `[w, x, y, z]`.
     pub quaternion: [f64; 4],
     pub force_measured_n: f64,
     pub force_ref_n: f64,
-    /// The simulator's true contact force (NaN on hardware).
+    /// The simulator's true contact force (NaN on hardware). Truth: never serialised.
+    #[serde(skip)]
     pub force_true_n: f64,
-    /// Guidance's filtered lateral offset of the spinous process in the image, m.
+    /// Detected spinous process's offset across the back, m.
     pub lateral_offset_m: f64,
-    /// Progress of the sweep, 0–1, and the time it still needs, s.
+    /// 0–1 along the planned sweep.
     pub progress: f64,
     pub eta_s: f64,
-    /// Compute time of the last update, µs.
+    /// Duration of the control update of this tick, µs.
     pub update_us: f64,
-    /// Frames and telemetry samples dropped so far because the server was behind.
+    /// Samples the control thread could not publish (slow reader).
     pub dropped: u64,
-    /// The force/torque sensor's last reading, whole: `[fx, fy, fz, mx, my, mz]` in N and N·m,
-    /// sensor frame, as the device gives it (before the controller's zeroing in the air).
+    /// The FT300's last reading, whole: `[fx, fy, fz, mx, my, mz]` in N and N·m, sensor frame,
+    /// as the sensor gives it (`force_measured_n` is the controller's estimate of the contact
+    /// force from it).
     pub ft_wrench: [f64; 6],
 }
+
+/// The fields of a serialised [`Sample`], in their order: the wire format (`force_true_n` is not
+/// one of them).
+pub const SAMPLE_FIELDS: [&str; 16] = [
+    "seq",
+    "t",
+    "scan_id",
+    "activity",
+    "fault_code",
+    "q",
+    "position",
+    "quaternion",
+    "force_measured_n",
+    "force_ref_n",
+    "lateral_offset_m",
+    "progress",
+    "eta_s",
+    "update_us",
+    "dropped",
+    "ft_wrench",
+];
 
 /// Fault codes in telemetry for the controller's own faults.
 pub const FAULT_NON_FINITE: u16 = 0xF1;
@@ -279,5 +326,55 @@ impl TelemetryCursor {
     /// Samples this cursor skipped because it fell behind.
     pub fn lost(&self) -> u64 {
         self.lost
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Activity, Sample, SAMPLE_FIELDS};
+
+    /// The serialised sample is the server's wire format (live streams, telemetry table,
+    /// recordings): these names in this order, the activity as its lowercase name, and no truth.
+    #[test]
+    fn a_sample_serialises_as_the_wire_format_without_the_truth() {
+        let s = Sample {
+            seq: 7,
+            t: 1.5,
+            scan_id: Some(3),
+            activity: Activity::Sweep,
+            fault_code: 0,
+            q: [0.0; 6],
+            position: [0.1, 0.2, 0.3],
+            quaternion: [1.0, 0.0, 0.0, 0.0],
+            force_measured_n: 9.5,
+            force_ref_n: 10.0,
+            force_true_n: 9.75,
+            lateral_offset_m: 0.001,
+            progress: 0.5,
+            eta_s: 3.0,
+            update_us: 40.0,
+            dropped: 0,
+            ft_wrench: [0.0, 0.0, 9.5, 0.0, 0.0, 0.0],
+        };
+        let text = serde_json::to_string(&s).expect("serialises");
+        let names = SAMPLE_FIELDS;
+        let at: Vec<usize> = names
+            .iter()
+            .map(|n| {
+                text.find(&format!("\"{n}\":"))
+                    .unwrap_or_else(|| panic!("no {n} in {text}"))
+            })
+            .collect();
+        assert!(at.windows(2).all(|w| w[0] < w[1]), "order: {text}");
+        assert_eq!(text.matches("\":").count(), names.len(), "{text}");
+        assert!(
+            !text.contains("force_true") && !text.contains("9.75"),
+            "{text}"
+        );
+        assert!(text.contains("\"activity\":\"sweep\""), "{text}");
+        for a in Activity::ALL {
+            let json = serde_json::to_string(&a).expect("serialises");
+            assert_eq!(json, format!("\"{}\"", a.name()));
+        }
     }
 }

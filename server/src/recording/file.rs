@@ -1,7 +1,7 @@
 //! One scan's MCAP file while it is written: its channels, the messages of a telemetry sample and
 //! of a frame (Foxglove's and spinesweep's JSON shapes), and the end's metadata and summary.
 use super::{schemas, RecordingError, FILE_NAME, FLUSH_EVERY, JOINT_NAMES, PARTIAL_NAME};
-use crate::robot::{LiveFrame, LiveSample, ScanEnded};
+use crate::robot::{LiveFrame, Sample, ScanEnded};
 use base64::Engine;
 use mcap::records::{MessageHeader, Metadata};
 use serde::Serialize;
@@ -207,7 +207,7 @@ impl OpenRecording {
         Ok(())
     }
 
-    pub(super) fn sample(&mut self, s: &LiveSample) -> Result<(), RecordingError> {
+    pub(super) fn sample(&mut self, s: &Sample) -> Result<(), RecordingError> {
         let ns = self.log_time_ns(s.t);
         let ts = Time::of(ns);
         let seq = s.seq as u32; // wraps after 200 days of 250 Hz ticks
@@ -261,7 +261,7 @@ impl OpenRecording {
             ns,
             &GuidanceState {
                 timestamp: ts,
-                activity: &s.activity,
+                activity: s.activity.name(),
                 lateral_offset_m: s.lateral_offset_m,
                 progress: s.progress,
                 eta_s: s.eta_s,

@@ -47,7 +47,7 @@ mod tests;
 
 pub use reader::{read, recover, Contents};
 
-use crate::robot::{LiveFrame, LiveSample, ScanEnded};
+use crate::robot::{LiveFrame, Sample, ScanEnded};
 use file::OpenRecording;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -78,7 +78,7 @@ pub fn scan_dir(data_dir: &Path, scan_id: i64) -> PathBuf {
 /// What the pump hands the writer.
 pub enum Record {
     /// Consecutive telemetry samples (those of a scan only).
-    Samples(Vec<LiveSample>),
+    Samples(Vec<Sample>),
     Frame(LiveFrame),
     /// The scan ended: its file is finished and renamed.
     Ended(ScanEnded),

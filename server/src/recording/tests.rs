@@ -1,21 +1,23 @@
 //! The writer and the reader together: a whole scan, and a file cut short.
 use super::*;
+use crate::robot::Activity;
 use base64::Engine;
 use std::fs::File;
 use std::io::BufWriter;
 
-fn sample(seq: u64, t: f64, scan_id: Option<i64>) -> LiveSample {
-    LiveSample {
+fn sample(seq: u64, t: f64, scan_id: Option<i64>) -> Sample {
+    Sample {
         seq,
         t,
         scan_id,
-        activity: "sweep".into(),
+        activity: Activity::Sweep,
         fault_code: 0,
         q: [0.1; 6],
         position: [0.3, 0.0, 0.2],
         quaternion: [1.0, 0.0, 0.0, 0.0],
         force_measured_n: 9.5,
         force_ref_n: 10.0,
+        force_true_n: f64::NAN,
         lateral_offset_m: 0.001,
         progress: 0.5,
         eta_s: 3.0,
