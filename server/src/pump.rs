@@ -36,7 +36,7 @@ async fn pump(state: AppState) {
             state.results.on_sample(&s);
             state.metrics.observe_sample(&s);
             if recorder.is_some() {
-                recorded.push(s.clone());
+                recorded.push(s);
             }
             if s.t < last_emit_t {
                 last_emit_t = f64::NEG_INFINITY; // a new clock (a restarted simulation)
