@@ -559,26 +559,37 @@ fn string_errors(text: &str) -> Vec<usize> {
             continue; // `MyResult<`, `io_result<`: not this type
         }
         // The top-level arguments, up to the matching `>` (`->` inside is no bracket).
-        let (mut depth, mut i, mut last_arg) = (1usize, from, from);
+        let (mut depth, mut i, mut commas) = (1usize, from, vec![from]);
         while i < b.len() && depth > 0 {
             match b[i] {
                 b'<' | b'(' | b'[' => depth += 1,
                 b'>' if i > 0 && b[i - 1] == b'-' => {}
                 b'>' | b')' | b']' => depth -= 1,
-                b',' if depth == 1 => last_arg = i + 1,
+                b',' if depth == 1 => commas.push(i + 1),
                 _ => {}
             }
             i += 1;
         }
-        if last_arg == from || depth > 0 {
-            continue; // one argument (`io::Result<T>`), or unbalanced
+        if depth > 0 {
+            continue; // unbalanced
         }
-        let err: String = code[last_arg..i - 1]
-            .chars()
-            .filter(|c| !c.is_whitespace())
+        commas.push(i);
+        let args: Vec<String> = commas
+            .windows(2)
+            .map(|w| {
+                code[w[0]..w[1] - 1]
+                    .chars()
+                    .filter(|c| !c.is_whitespace())
+                    .collect()
+            })
+            .filter(|a: &String| !a.is_empty()) // a trailing comma
             .collect();
+        if args.len() < 2 {
+            continue; // one argument (`io::Result<T>`)
+        }
+        let err = args[args.len() - 1].as_str();
         if matches!(
-            err.as_str(),
+            err,
             "String" | "std::string::String" | "alloc::string::String"
         ) {
             lines.push(code[..start].matches('\n').count() + 1);
