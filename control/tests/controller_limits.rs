@@ -271,8 +271,30 @@ fn servo_a_joint_driven_to_its_limit_faults_and_the_back_off_stops_short() {
     ));
 }
 
+/// The rates of every servo target written: (largest joint speed over its URDF limit, largest
+/// joint acceleration over `joint_accel_max_rad_s2`), from the targets alone.
+fn target_rates(m: &RobotModel, limits: &LimitsConfig, written: &[ArmCommand]) -> (f64, f64) {
+    let targets: Vec<_> = written
+        .iter()
+        .map(|c| match c {
+            ArmCommand::Servo { q, .. } => Some(*q),
+            _ => None,
+        })
+        .collect();
+    common::rates::check_rates(
+        m,
+        limits.joint_accel_max_rad_s2,
+        &targets,
+        Actuation::Servo.period_s(),
+    )
+}
+
+/// Moving up at 2 cm/s, then the reference jumps 10 cm further up: K_P·e alone asks 90 m/s² of
+/// the probe, several times what the joints may do. The arm follows as fast as its limits allow
+/// (the QP's accelerations scaled down together for the ticks that ask too much), no target
+/// moves or accelerates a joint beyond its limit, and the probe gets there.
 #[test]
-fn servo_a_reference_jump_that_demands_too_much_faults_and_every_target_keeps_the_rates() {
+fn servo_a_reference_jump_that_demands_too_much_is_followed_within_the_joint_rates() {
     let m = model();
     let start = start_pose(0.30);
     let q0 = ik(&m, &start);
@@ -280,21 +302,73 @@ fn servo_a_reference_jump_that_demands_too_much_faults_and_every_target_keeps_th
     let limits = cfg.limits.clone();
     assert_eq!(limits.joint_accel_max_rad_s2, 20.0);
     let mut rig = Rig::new(&m, &q0, Actuation::Servo, cfg);
-    // Moving up at 2 cm/s (the safe state then starts from a moving arm) ...
     let v = Vector3::new(0.0, 0.0, 0.02);
     while rig.t() < 0.8 {
         let r = moving(&start, v, rig.t());
         rig.step(&r);
+        assert_eq!(rig.ctrl.accel_saturated_ticks(), 0, "before the jump");
     }
     assert!(rig.faults.is_empty(), "{:?}", rig.faults);
-    // ... then the reference jumps 10 cm further up: K_P·e alone asks 90 m/s² of the probe.
+    let before = rig.written.len();
     let t_jump = rig.t();
+    // (and stops there: a still target the probe can be measured against)
     let mut jumped = moving(&start, v, t_jump);
     jumped.position.z += 0.10;
-    while rig.t() < 3.0 {
+    jumped.velocity = Vector3::zeros();
+    let mut saturated = 0;
+    while rig.t() < t_jump + 2.0 {
         rig.step(&jumped);
+        saturated = saturated.max(rig.ctrl.accel_saturated_ticks());
     }
-    let (t_fault, fault) = *rig.faults.first().expect("the jump faults");
+    assert!(
+        saturated >= 2,
+        "the jump asked for no more than the limit: {saturated} ticks"
+    );
+    assert!(rig.faults.is_empty(), "{:?}", rig.faults);
+    assert_eq!(rig.ctrl.mode(), Mode::Running);
+    check_every_target(&m, &limits, &rig.written);
+    let (v_frac, a_frac) = target_rates(&m, &limits, &rig.written);
+    assert!(v_frac < 1.0 && a_frac <= 1.0 + 1e-6, "{v_frac} {a_frac}");
+    // Scaled, not dropped: the accelerations of the saturated ticks are at the limit.
+    let (_, a_jump) = target_rates(&m, &limits, &rig.written[before - 2..before + 4]);
+    assert!(
+        a_jump > 0.999,
+        "the jump's targets accelerate at {a_jump} of the limit"
+    );
+    let err_mm = (rig.probe_position() - jumped.position).norm() * 1e3;
+    assert!(
+        err_mm < 1.0,
+        "the probe is {err_mm} mm from the jumped reference"
+    );
+}
+
+/// A reference running away at 2 m/s, which no joint of the arm can keep up with: the QP's
+/// accelerations stay scaled to the limit past `ACCEL_SATURATION_MAX_S` (or a joint reaches its
+/// speed limit first), a fault, and the safe state's ramp takes over within the same rates.
+#[test]
+fn servo_a_reference_the_arm_cannot_follow_faults_and_every_target_keeps_the_rates() {
+    let m = model();
+    let start = start_pose(0.30);
+    let q0 = ik(&m, &start);
+    let cfg = ControllerConfig::default();
+    let limits = cfg.limits.clone();
+    let mut rig = Rig::new(&m, &q0, Actuation::Servo, cfg);
+    while rig.t() < 0.5 {
+        let r = moving(&start, Vector3::zeros(), rig.t());
+        rig.step(&r);
+    }
+    let t0 = rig.t();
+    let run = |t: f64| {
+        let mut r = moving(&start, Vector3::zeros(), t);
+        r.position.z += 2.0 * (t - t0);
+        r.velocity = Vector3::new(0.0, 0.0, 2.0);
+        r
+    };
+    while rig.t() < t0 + 2.0 {
+        let r = run(rig.t());
+        rig.step(&r);
+    }
+    let (t_fault, fault) = *rig.faults.first().expect("a runaway reference faults");
     match fault {
         Fault::JointAccel {
             qdd_rad_s2,
@@ -303,33 +377,24 @@ fn servo_a_reference_jump_that_demands_too_much_faults_and_every_target_keeps_th
         } => {
             assert_eq!(limit_rad_s2, 20.0);
             assert!(qdd_rad_s2.abs() > 20.0, "{fault:?}");
+            assert!(
+                t_fault - t0 > control::controller::ACCEL_SATURATION_MAX_S - 1e-9,
+                "faulted {} s after the start: a transient, not a lasting demand",
+                t_fault - t0
+            );
         }
-        other => panic!("not a joint acceleration fault: {other:?}"),
+        Fault::JointSpeed { .. } => {}
+        other => panic!("not a joint rate fault: {other:?}"),
     }
     assert!(
-        (t_fault - t_jump).abs() < 1e-9,
-        "faulted at {t_fault} s, the jump came at {t_jump} s"
+        t_fault - t0 < 0.5,
+        "faulted only {} s after the start",
+        t_fault - t0
     );
     assert_eq!(rig.ctrl.mode(), Mode::Safe);
-    assert!(rig.faults.len() == 1, "{:?}", rig.faults);
     check_every_target(&m, &limits, &rig.written);
-    let targets: Vec<_> = rig
-        .written
-        .iter()
-        .map(|c| match c {
-            ArmCommand::Servo { q, .. } => Some(*q),
-            _ => None,
-        })
-        .collect();
-    let (v_frac, a_frac) = common::rates::check_rates(
-        &m,
-        limits.joint_accel_max_rad_s2,
-        &targets,
-        Actuation::Servo.period_s(),
-    );
+    let (v_frac, a_frac) = target_rates(&m, &limits, &rig.written);
     assert!(v_frac < 1.0 && a_frac <= 1.0 + 1e-6, "{v_frac} {a_frac}");
-    // The safe state backed off (it did not just hold at the fault).
-    assert!(targets.iter().rev().take(100).all(|q| q.is_some()));
 }
 
 #[test]

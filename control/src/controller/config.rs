@@ -227,10 +227,11 @@ pub struct LimitsConfig {
     /// Upper corner of that box, m.
     pub workspace_max_m: [f64; 3],
     /// The largest joint acceleration a streamed servo target may ask for, rad/s² (every joint).
-    /// A QP output beyond it, or beyond a joint's URDF velocity limit, faults
-    /// ([`Fault::JointAccel`](super::Fault::JointAccel),
-    /// [`Fault::JointSpeed`](super::Fault::JointSpeed)); the safe state's own targets are ramped
-    /// within both. Default 20 rad/s²: the xArm's own ceiling for joint acceleration (the vendor
+    /// QP accelerations beyond it are scaled down together, and fault
+    /// ([`Fault::JointAccel`](super::Fault::JointAccel)) when that lasts more than
+    /// [`ACCEL_SATURATION_MAX_S`](super::ACCEL_SATURATION_MAX_S); a QP output beyond a joint's
+    /// URDF velocity limit faults at once ([`Fault::JointSpeed`](super::Fault::JointSpeed)); the
+    /// safe state's own targets are ramped within both. Default 20 rad/s²: the xArm's own ceiling for joint acceleration (the vendor
     /// SDK's `_max_joint_acc`, `xarm/x3/base.py`), far above what a scan needs.
     pub joint_accel_max_rad_s2: f64,
 }

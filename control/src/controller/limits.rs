@@ -1,12 +1,13 @@
 //! Where targets may be sent: every joint inside its position limits less `joint_margin_rad`, and
 //! the probe origin inside the workspace box (base frame); and how fast they may move: no servo
 //! target moves a joint faster than its URDF velocity limit or accelerates it beyond
-//! `joint_accel_max_rad_s2` (a QP output that would is a fault; the safe state ramps its own
-//! targets within both, [`TargetLimits::ramp_velocity`]). A servo target is checked before it is
+//! `joint_accel_max_rad_s2` (QP accelerations beyond it are scaled down together,
+//! [`TargetLimits::scale_accel`], and fault when that lasts; a speed beyond the limit faults at
+//! once; the safe state ramps its own targets within both, [`TargetLimits::ramp_velocity`]). A servo target is checked before it is
 //! sent (its forward kinematics in the controller's model data, which the next tick then starts
 //! from); in torque actuation, where there is no
-//! position target, the measured state is held to the same limits. A breach is a [`Fault`], never
-//! a clamp. Real-time: no allocation, no panic.
+//! position target, the measured state is held to the same limits. A breach of a position limit is a
+//! [`Fault`], never a clamp. Real-time: no allocation, no panic.
 
 use super::config::LimitsConfig;
 use super::{ControllerError, Fault};
@@ -70,7 +71,8 @@ impl TargetLimits {
                 });
             }
             let a = (v - v0) / dt;
-            if a.is_nan() || a.abs() > self.accel_max_rad_s2 {
+            // (1e-9: the rounding of a step scaled to the limit exactly, `scale_accel`.)
+            if a.is_nan() || a.abs() > self.accel_max_rad_s2 * (1.0 + 1e-9) {
                 return Err(Fault::JointAccel {
                     joint: j as u8,
                     qdd_rad_s2: a,
@@ -79,6 +81,27 @@ impl TargetLimits {
             }
         }
         Ok(())
+    }
+
+    /// The QP's joint accelerations `qdd` scaled down together, when one exceeds the limit, so
+    /// that the largest is at it: the joint-space direction of the motion is kept, only slower.
+    /// Returns the largest demanded `|qdd|` over the limit (at most 1 when nothing was scaled; NaN
+    /// when a demand is not finite, left as it is for [`Self::check_rate`] to refuse).
+    pub fn scale_accel(&self, qdd: &mut [f64]) -> f64 {
+        let mut worst = 0.0_f64;
+        for a in qdd.iter() {
+            if !a.is_finite() {
+                return f64::NAN;
+            }
+            worst = worst.max(a.abs());
+        }
+        let ratio = worst / self.accel_max_rad_s2;
+        if ratio > 1.0 {
+            for a in qdd.iter_mut() {
+                *a /= ratio;
+            }
+        }
+        ratio
     }
 
     /// The safe state's ramp: `qd` brought within `qd_prev ± a_max·dt` and within each joint's

@@ -111,6 +111,8 @@ pub struct Controller {
     /// `data` holds the forward kinematics at `q_cmd` (the target checked last tick, servo):
     /// the next tick does not compute them again.
     data_at_q_cmd: bool,
+    /// Servo: consecutive ticks whose QP accelerations were scaled down to the joint limit.
+    accel_saturated_ticks: u32,
     started: bool,
     safe: Option<SafeState>,
     /// The safe state's resolved rate.
@@ -120,6 +122,11 @@ pub struct Controller {
     /// The contact wrench on the probe from the last tick, probe axes, about the probe origin.
     last_contact_wrench: Vector6<f64>,
 }
+
+/// How long the QP's joint accelerations may stay scaled down to the limit before it is a fault
+/// ([`Fault::JointAccel`]), s: longer than a disturbance's transient (a 10 mm surface jump
+/// saturates for a few ticks), far shorter than the safe state's 0.5 s ramp.
+pub const ACCEL_SATURATION_MAX_S: f64 = 0.1;
 
 /// Why a controller could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -318,6 +325,7 @@ impl Controller {
             q_cmd,
             qd_cmd: [0.0; MAX_JOINTS],
             data_at_q_cmd: false,
+            accel_saturated_ticks: 0,
             started: false,
             safe: None,
             safe_dls: DampedLeastSquares::new(),
@@ -451,6 +459,7 @@ impl Controller {
         if !self.started {
             self.started = true;
             self.data_at_q_cmd = false;
+            self.accel_saturated_ticks = 0;
             if finite {
                 self.q_cmd[..n].copy_from_slice(arm.q());
                 self.qd_cmd[..n].fill(0.0);
@@ -664,13 +673,33 @@ impl Controller {
             Actuation::Servo => {
                 let mut q_out = [0.0; MAX_JOINTS];
                 let mut qd_out = [0.0; MAX_JOINTS];
+                let mut qdd = [0.0; MAX_JOINTS];
+                for (i, a) in qdd[..n].iter_mut().enumerate() {
+                    *a = self.qp.task_value(i);
+                }
+                // A demand beyond the joint acceleration limit (a surface jump meeting the
+                // admittance, say) is followed as fast as the arm may: all joints scaled together.
+                // One that lasts is no transient but a reference the arm cannot follow: a fault,
+                // as a speed beyond a joint's velocity limit is at once (never a silent clamp of
+                // one joint; the safe state's ramp then takes over).
+                let demand = self.limits.scale_accel(&mut qdd[..n]);
+                if demand > 1.0 {
+                    self.accel_saturated_ticks += 1;
+                    if f64::from(self.accel_saturated_ticks) * dt > ACCEL_SATURATION_MAX_S {
+                        let (joint, qdd_rad_s2) = self.largest_qp_acceleration();
+                        return Err(Fault::JointAccel {
+                            joint,
+                            qdd_rad_s2,
+                            limit_rad_s2: self.limits.accel_max_rad_s2(),
+                        });
+                    }
+                } else {
+                    self.accel_saturated_ticks = 0;
+                }
                 for i in 0..n {
-                    let qdd = self.qp.task_value(i);
-                    qd_out[i] = self.qd_cmd[i] + qdd * dt;
+                    qd_out[i] = self.qd_cmd[i] + qdd[i] * dt;
                     q_out[i] = self.q_cmd[i] + qd_out[i] * dt;
                 }
-                // Never a silent clamp: a target the arm could not follow within its velocity
-                // and acceleration limits is a fault (the safe state's ramp then takes over).
                 self.limits
                     .check_rate(&self.qd_cmd[..n], &qd_out[..n], dt)?;
                 self.limits
@@ -688,6 +717,24 @@ impl Controller {
             }
         }
         Ok(())
+    }
+
+    /// Servo: for how many consecutive ticks, up to this one, the QP's joint accelerations were
+    /// scaled down to `limits.joint_accel_max_rad_s2` (0 when this tick's were within it).
+    pub fn accel_saturated_ticks(&self) -> u32 {
+        self.accel_saturated_ticks
+    }
+
+    /// The QP's largest joint acceleration this tick: its joint and value, rad/s².
+    fn largest_qp_acceleration(&self) -> (u8, f64) {
+        let mut worst = (0_u8, 0.0_f64);
+        for i in 0..self.n {
+            let a = self.qp.task_value(i);
+            if a.abs() > worst.1.abs() {
+                worst = (i as u8, a);
+            }
+        }
+        worst
     }
 
     /// The state the model is evaluated at: measured (torque) or commanded (servo).
