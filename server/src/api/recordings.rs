@@ -32,6 +32,9 @@ pub async fn recording_mcap(
 ) -> ApiResult<Response> {
     let scan = super::scans::load(&state.db, id).await?;
     let dir = recording::scan_dir(&state.cfg.data_dir, id);
+    if scan.state != super::scans::ScanState::Running {
+        wait_for_the_writer(&dir).await;
+    }
     let (bytes, how) = match tokio::fs::read(dir.join(recording::FILE_NAME)).await {
         Ok(b) => (b, "recorded"),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -83,3 +86,41 @@ pub async fn recording_mcap(
     )
         .into_response())
 }
+
+/// A scan that has just ended may still have its recording open: the writer thread finishes and
+/// renames it moments after the end reaches the database. While the `.partial` is this process's
+/// own (written since [`recording::WRITING_SINCE`]) and fresh (written in the last
+/// [`WRITER_FRESH`]) and the finished file is not there yet, wait for it, up to [`WRITER_WAIT`],
+/// instead of rebuilding what the writer is about to finish. A partial left by a killed process is
+/// recovered at once.
+async fn wait_for_the_writer(dir: &std::path::Path) {
+    let (done, partial) = (
+        dir.join(recording::FILE_NAME),
+        dir.join(recording::PARTIAL_NAME),
+    );
+    let deadline = tokio::time::Instant::now() + WRITER_WAIT;
+    while tokio::time::Instant::now() < deadline {
+        if tokio::fs::try_exists(&done).await.unwrap_or(false) {
+            return;
+        }
+        let Some(since) = recording::WRITING_SINCE.get() else {
+            return;
+        };
+        let fresh = match tokio::fs::metadata(&partial)
+            .await
+            .and_then(|m| m.modified())
+        {
+            Ok(t) => t >= *since && t.elapsed().is_ok_and(|age| age < WRITER_FRESH),
+            Err(_) => false,
+        };
+        if !fresh {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+}
+
+/// How recently a `.partial` must have been written to count as still open.
+const WRITER_FRESH: std::time::Duration = std::time::Duration::from_secs(5);
+/// The longest a request waits for the writer to finish a recording.
+const WRITER_WAIT: std::time::Duration = std::time::Duration::from_secs(5);

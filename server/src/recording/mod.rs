@@ -75,6 +75,10 @@ pub fn scan_dir(data_dir: &Path, scan_id: i64) -> PathBuf {
     data_dir.join("scans").join(scan_id.to_string())
 }
 
+/// When this process's first recording writer started: a `.partial` written since is (or was) this
+/// process's own, one written before it was left by a process that is gone.
+pub static WRITING_SINCE: std::sync::OnceLock<std::time::SystemTime> = std::sync::OnceLock::new();
+
 /// What the pump hands the writer.
 pub enum Record {
     /// Consecutive telemetry samples (those of a scan only).
@@ -103,6 +107,7 @@ impl Recorder {
         wait_when_full: bool,
         dropped: Arc<AtomicU64>,
     ) -> std::io::Result<Self> {
+        WRITING_SINCE.get_or_init(std::time::SystemTime::now);
         let (tx, rx) = mpsc::channel(QUEUE);
         let counter = dropped.clone();
         let thread = std::thread::Builder::new()
