@@ -179,9 +179,11 @@ fn jump_scan(t: &str, yield_reflex: bool) -> ScanOutcome {
 /// It is NOT met, and cannot be on this plant: the simulated back (4 N/mm, Hunt–Crossley damping
 /// 20 s/m) coming at the probe at up to 0.3 m/s presses 28 N after 4 ms and 48 N after 8 ms on a
 /// probe that has not moved, before the FT300's next 10 ms sample can tell the loop anything. The
-/// peak measured is 64–92 N depending on where the jump falls between samples (108–114 N with the
-/// yield reflex off). What the test holds the loop to: the force cap faults the scan, the reflex
-/// lowers the peak, and the safe state never moves the probe toward the patient — it follows the
+/// peak measured is 86–108 N depending on where the jump falls between samples (109–114 N with the
+/// yield reflex off), with the joints held to the xArm's 20 rad/s² (issue 20, requirement 7: the
+/// reflex asks 43–98 rad/s², which was 64–92 N with targets the arm could not have followed).
+/// What the test holds the loop to: the force cap faults the scan, the reflex does not raise the
+/// peak, and the safe state never moves the probe toward the patient — it follows the
 /// arm out if the arm is already farther out than the back-off — and backs off at least 15 mm.
 #[test]
 fn the_back_jumping_10_mm_toward_the_probe_faults_cleanly_and_is_never_pushed_into() {
@@ -195,10 +197,10 @@ fn the_back_jumping_10_mm_toward_the_probe_faults_cleanly_and_is_never_pushed_in
         );
         assert_eq!(ev.kind, InjectKind::SurfaceJump);
         // Issue 20 (requirement 7): the reflex's give-way asks the joints for more than the
-        // xArm's 20 rad/s² (43 rad/s² measured), and a servo target beyond the joints' rate
-        // limits is a fault, not sent: the safe state then takes over at once, as the force cap
-        // would a few milliseconds later. So the reflex no longer lowers the peak (it did to
-        // 64–92 N with targets the arm cannot follow); it must not raise it.
+        // xArm's 20 rad/s² (43–98 rad/s² measured). Its accelerations are scaled down to the
+        // limit (a fault only if that lasted 0.1 s): it still gives way, as fast as the arm may,
+        // until the force cap faults (86–108 N peaks against 109–114 N with the reflex off; a
+        // fault at the first saturated tick instead gave 107–110 N). It must not raise the peak.
         assert!(
             ev.peak_force_n <= stiff + 0.5,
             "the reflex raised the peak: {:.2} N vs {stiff:.2} N",
