@@ -175,6 +175,41 @@ fn jump_scan(t: &str, yield_reflex: bool) -> ScanOutcome {
     scan::run(&model(), &phantom(), setup).expect("scan runs")
 }
 
+/// Torque actuation: the back jumping 10 mm at the probe ends, as every fault must, with the force
+/// at zero and the probe off the skin — the skin where the jump left it, 10 mm nearer than
+/// `retract_mm`'s reference. The safe state's torque feed-forward is the disturbance observer's
+/// slow estimate: the fast one, frozen at the force-cap fault, still held the contact the FT300
+/// had not reported yet, and kept the probe pressing 8.6 N, 9 mm out (1 mm into the moved back),
+/// 685 ms above f_cap.
+#[test]
+fn torque_a_surface_jump_ends_with_the_probe_off_the_moved_back() {
+    for t in ["2", "2.003"] {
+        let mut setup = ScanSetup::new(Actuation::Torque);
+        setup.length_m = Some(0.03);
+        setup.injections = vec![format!("surface-jump@{t}:10").parse().expect("injection")];
+        let out = scan::run(&model(), &phantom(), setup).expect("scan runs");
+        let ev = &out.injections[0];
+        let fin = &out.final_state;
+        eprintln!(
+            "torque surface-jump@{t}:10: {} peak {:.2} N, {:.1} ms above f_cap; final {:?} N, {:?} mm",
+            ev.outcome, ev.peak_force_n, ev.above_cap_ms, fin.force_true_n, fin.retract_mm
+        );
+        assert_eq!(ev.outcome, "faulted", "{}", out.end);
+        let force = fin.force_true_n.expect("the simulator's truth");
+        assert!(force < 0.5, "still pressing {force:.2} N at the end");
+        let off_moved_skin_mm = fin.retract_mm.expect("a pose") - 10.0;
+        assert!(
+            off_moved_skin_mm > 5.0,
+            "the probe ends {off_moved_skin_mm:.2} mm off the moved back"
+        );
+        assert!(
+            ev.above_cap_ms < 200.0,
+            "{} ms above f_cap",
+            ev.above_cap_ms
+        );
+    }
+}
+
 /// Issue 10's target for a 10 mm jump within 50 ms is a peak true force below f_cap + 3 = 23 N.
 /// It is NOT met, and cannot be on this plant: the simulated back (4 N/mm, Hunt–Crossley damping
 /// 20 s/m) coming at the probe at up to 0.3 m/s presses 28 N after 4 ms and 48 N after 8 ms on a

@@ -3,11 +3,18 @@
 //! `τ̂_d ← τ̂_d + α (τ + J_cᵀ f_c + J_uᵀ f_u − M q̈ − ĉ − ĝ − τ̂_f − τ̂_d)`, `α = 1 − e^{−2π f_o Δt}`,
 //! with `q̈` from the velocity difference and the sensed contact wrench taken out, so that it learns
 //! the model's error (link masses, payload, friction) and not the contact. Its estimate is added to
-//! `c + g`, and the safe state keeps it as a feed-forward. Real-time: no allocation, no panic.
+//! `c + g`. The safe state keeps, as its feed-forward, a slow average of it (time constant
+//! [`SLOW_TIME_CONSTANT_S`]): the model's error is constant or slow, while the fast estimate also
+//! holds whatever contact the sensor has not reported yet — a back jumping at the probe between
+//! two FT300 samples — which, frozen at the fault, would go on pushing the probe into the patient.
+//! Real-time: no allocation, no panic.
 
 use super::contact::ContactMaps;
 use crate::hardware::MAX_JOINTS;
 use nalgebra::{DMatrix, DVector};
+
+/// The time constant of the slow estimate the safe state keeps, s.
+pub const SLOW_TIME_CONSTANT_S: f64 = 1.0;
 
 /// The estimate `τ̂_d`, and the last velocity and applied torque it needs.
 #[derive(Debug, Clone)]
@@ -15,6 +22,10 @@ pub struct DisturbanceObserver {
     /// `α`; zero turns the observer off.
     alpha: f64,
     estimate: [f64; MAX_JOINTS],
+    /// `estimate` low-passed with [`SLOW_TIME_CONSTANT_S`].
+    slow: [f64; MAX_JOINTS],
+    /// The slow filter's coefficient.
+    alpha_slow: f64,
     qd_prev: [f64; MAX_JOINTS],
     tau_prev: [f64; MAX_JOINTS],
     ready: bool,
@@ -31,6 +42,8 @@ impl DisturbanceObserver {
         Self {
             alpha,
             estimate: [0.0; MAX_JOINTS],
+            slow: [0.0; MAX_JOINTS],
+            alpha_slow: 1.0 - (-dt / SLOW_TIME_CONSTANT_S).exp(),
             qd_prev: [0.0; MAX_JOINTS],
             tau_prev: [0.0; MAX_JOINTS],
             ready: false,
@@ -74,6 +87,7 @@ impl DisturbanceObserver {
                 r += contact.ju[(k, i)] * fu[k];
             }
             self.estimate[i] += self.alpha * (r - self.estimate[i]);
+            self.slow[i] += self.alpha_slow * (self.estimate[i] - self.slow[i]);
         }
         self.qd_prev[..n].copy_from_slice(qd);
     }
@@ -90,10 +104,11 @@ impl DisturbanceObserver {
         self.tau_prev = *tau;
     }
 
-    /// The estimate, or zeros if it is not finite (a feed-forward must never be NaN).
-    pub fn finite_estimate(&self) -> [f64; MAX_JOINTS] {
-        if self.estimate.iter().all(|v| v.is_finite()) {
-            self.estimate
+    /// The slow estimate (the model's error, without a recent contact transient), or zeros if it
+    /// is not finite (a feed-forward must never be NaN).
+    pub fn finite_slow_estimate(&self) -> [f64; MAX_JOINTS] {
+        if self.slow.iter().all(|v| v.is_finite()) {
+            self.slow
         } else {
             [0.0; MAX_JOINTS]
         }

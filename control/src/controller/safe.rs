@@ -20,8 +20,9 @@ pub(super) struct SafeState {
     force_at_fault_n: f64,
     /// Back off at once, without ramping the force down first (the force cap).
     immediate: bool,
-    /// The disturbance observer's estimate at the fault, kept as a feed-forward: without it the
-    /// plant's model error (heavier payload, link masses) pushes the probe back into the patient.
+    /// The disturbance observer's slow estimate at the fault, kept as a feed-forward: without it
+    /// the plant's model error (heavier payload, link masses) pushes the probe back into the
+    /// patient; the fast estimate would also keep an unreported contact transient pushing.
     tau_dist: [f64; MAX_JOINTS],
     /// The back-off reached a limit (servo): the arm holds its last target from then on, and the
     /// fault has been reported.
@@ -61,7 +62,7 @@ impl Controller {
                 hold_pose: self.last_pose,
                 force_at_fault_n: self.last_measured_force.max(0.0),
                 immediate: matches!(fault, Fault::ForceLimit { .. }),
-                tau_dist: self.observer.finite_estimate(),
+                tau_dist: self.observer.finite_slow_estimate(),
                 limited: false,
                 depth_m: axis.dot(&self.last_pose.translation.vector),
             });
