@@ -33,7 +33,10 @@ It is solved by ProxQP (proxsuite, through qpsolvers) to eps_abs 1e-11 (1e-10 or
 cannot; P's condition number is about 1e7, its smallest eigenvalue about 0.2, so u is then accurate
 to about 1e-9). Writes, per state, u, the joint accelerations of that u by Pinocchio's ABA
 (tau + J_c^T f_c + J_u^T f_u - compensations), the joint accelerations of the controller's u by
-ABA, the inequalities active at Pinocchio's solution, ProxQP's KKT residuals, and how far the
+ABA, u of the same QP written a second way (over [qdd; tau; f_c] with the plant
+M qdd + h = tau + J_c^T f_c + J_u^T f_u and the contact J_c qdd + Jdot_c qd = a_n as equalities: no
+M^-1, no A or b, so a slip in transcribing METHOD.md's A and b here shows as well), the
+inequalities active at Pinocchio's solution, ProxQP's KKT residuals, and how far the
 controller's probe pose is from Pinocchio's. The Rust test compares; this script exits 1 only when
 it cannot solve.
 """
@@ -119,7 +122,52 @@ def build_qp(s, m, nle, jb, ab):
             g[r, n + 2] = -k
         h_in = np.zeros(4)
     lb, ub = np.array(s["u_min"]), np.array(s["u_max"])
-    return dict(P=p_mat, c=c, A_eq=a_eq, b_eq=b_eq, G=g, h=h_in, lb=lb, ub=ub, jc=jc, ju=ju, fu=fu, comp=h - nle)
+    return dict(
+        P=p_mat, c=c, A_eq=a_eq, b_eq=b_eq, G=g, h=h_in, lb=lb, ub=ub,
+        jc=jc, ju=ju, dc=dc, du=du, fu=fu, h_total=h, comp=h - nle,
+    )
+
+
+def solve_dynamics_form(s, qp, m, eps):
+    """The same QP written without M^-1: over x = [qdd; tau; f_c], the plant
+    M qdd - tau - J_c^T f_c = J_u^T f_u - h and the contact J_c qdd = a_n - Jdot_c qd as equalities,
+    the task rows qdd, J_u qdd + Jdot_u qd and f_c against v*. Returns u = [tau; f_c] or None."""
+    n, nc = s["n"], s["nc"]
+    jc, ju = qp["jc"], qp["ju"]
+    nu = 6 - nc
+    # Task rows as T x + t.
+    t_mat = np.zeros((n + 6, 2 * n + nc))
+    t_mat[:n, :n] = np.eye(n)
+    t_mat[n : n + nu, :n] = ju
+    t_mat[n + nu :, 2 * n :] = np.eye(nc)
+    t_vec = np.concatenate([np.zeros(n), qp["du"], np.zeros(nc)])
+    w = np.diag(s["weights"])
+    v_star = np.array(s["v_star"])
+    p_mat = t_mat.T @ w @ t_mat
+    c = t_mat.T @ w @ (t_vec - v_star)
+    a_eq = np.zeros((n + nc, 2 * n + nc))
+    a_eq[:n, :n] = m
+    a_eq[:n, n : 2 * n] = -np.eye(n)
+    a_eq[:n, 2 * n :] = -jc.T
+    a_eq[n:, :n] = jc
+    b_eq = np.concatenate([ju.T @ qp["fu"] - qp["h_total"], np.array(s["a_n"]) - qp["dc"]])
+    # Bounds on u only, as rows (qdd is free).
+    sel = np.zeros((n + nc, 2 * n + nc))
+    sel[:, n:] = np.eye(n + nc)
+    g_rows = [sel, -sel]
+    h_rows = [qp["ub"], -qp["lb"]]
+    if qp["G"] is not None:
+        g_rows.append(np.hstack([np.zeros((4, n)), qp["G"]]))
+        h_rows.append(qp["h"])
+    g, h = np.vstack(g_rows), np.concatenate(h_rows)
+    # P is only semidefinite (tau has no cost of its own: the plant rows fix it from qdd and f_c);
+    # ProxQP's proximal iterations need no more.
+    problem = qpsolvers.Problem(p_mat, c, g, h, a_eq, b_eq)
+    # Semidefinite and with many bounds active, ProxQP may need some 10^4 iterations here.
+    sol = qpsolvers.solve_problem(problem, solver="proxqp", eps_abs=eps, eps_rel=0.0, max_iter=200000)
+    if not sol.found or sol.x is None:
+        return None
+    return np.array(sol.x[n:])
 
 
 def active_set(qp, u, n):
@@ -200,11 +248,37 @@ def main():
             tau = uu[:n] + qp["jc"].T @ uu[n:] + qp["ju"].T @ qp["fu"] - qp["comp"]
             return pin.aba(model, data, q, qd, tau).copy()
 
+        u_dyn = None
+        for eps_dyn in (1e-9, 1e-8):
+            u_dyn = solve_dynamics_form(s, qp, m, eps_dyn)
+            if u_dyn is not None:
+                break
+        if u_dyn is None:
+            print(f"check_qp_pinocchio: state {i}: ProxQP found no solution of the dynamics form")
+            return 1
         stat, eq, ineq = kkt_residuals(qp, sol)
         r_rust = np.array(s["probe_rotation"])
+        # The controller's u on this QP: its objective and how far it is from feasible (each row
+        # relative to its size: |row| . |u| and the right-hand side, at least 1).
+        u_r = np.array(s["u"])
+
+        def objective(uu):
+            return float(0.5 * uu @ qp["P"] @ uu + qp["c"] @ uu)
+
+        eq_size = np.maximum(np.abs(qp["A_eq"]) @ np.abs(u_r) + np.abs(qp["b_eq"]), 1.0)
+        eq_rust = float(np.max(np.abs(qp["A_eq"] @ u_r - qp["b_eq"]) / eq_size))
+        ineq_rust = max(0.0, float(np.max((qp["lb"] - u_r) / np.maximum(np.abs(qp["lb"]), 1.0))),
+                        float(np.max((u_r - qp["ub"]) / np.maximum(np.abs(qp["ub"]), 1.0))))
+        if qp["G"] is not None:
+            ineq_rust = max(ineq_rust, float(np.max(qp["G"] @ u_r - qp["h"])) / max(1.0, abs(u_r[n + 2])))
         results.append(
             {
                 "u": u.tolist(),
+                "u_dynamics_form": u_dyn.tolist(),
+                "objective": objective(u),
+                "objective_of_rust_u": objective(u_r),
+                "equality_of_rust_u": eq_rust,
+                "inequality_of_rust_u": ineq_rust,
                 "qdd": joint_accel(u).tolist(),
                 "qdd_of_rust_u": joint_accel(np.array(s["u"])).tolist(),
                 "active": active_set(qp, u, n),

@@ -19,7 +19,8 @@
 //! Any fault (non-finite measurement, QP not solved, force cap, limit) puts the controller into its
 //! safe state (`safe.rs`): hold the pose, ramp the pressing force to zero, back the probe off along
 //! its axis. Configuration is `config.rs`, the reference `reference.rs`, faults and the tick's
-//! report `fault.rs`.
+//! report `fault.rs`; `snapshot.rs` gives checks the last QP's task data and solution (not on the
+//! real-time path).
 //!
 //! **Code on the real-time path** (everything `tick` reaches) never allocates (every buffer is
 //! made by [`Controller::new`]; Clarabel's own per-solve allocation is kept away, see `qp.rs`),
@@ -47,6 +48,7 @@ pub mod observer;
 pub mod qp;
 pub mod reference;
 mod safe;
+pub mod snapshot;
 pub mod tasks;
 
 pub use config::{
@@ -56,6 +58,7 @@ pub use config::{
 };
 pub use fault::{Fault, Mode, TickReport};
 pub use reference::{NormalReference, Reference, TaskGains};
+pub use snapshot::QpSnapshot;
 
 use crate::hardware::{Actuation, ArmCommand, ArmState, WrenchSample, MAX_JOINTS};
 use crate::model::{invert_spd_in_place, FrameId, ModelData, ModelError, RobotModel};
@@ -108,6 +111,11 @@ pub struct Controller {
     /// Servo actuation: the commanded state.
     q_cmd: [f64; MAX_JOINTS],
     qd_cmd: [f64; MAX_JOINTS],
+    /// The state the model was last evaluated at, and whether that tick solved its QP (for
+    /// [`Controller::qp_snapshot`]).
+    state_q: [f64; MAX_JOINTS],
+    state_qd: [f64; MAX_JOINTS],
+    qp_solved: bool,
     /// `data` holds the forward kinematics at `q_cmd` (the target checked last tick, servo):
     /// the next tick does not compute them again.
     data_at_q_cmd: bool,
@@ -324,6 +332,9 @@ impl Controller {
             zero_report: None,
             q_cmd,
             qd_cmd: [0.0; MAX_JOINTS],
+            state_q: [0.0; MAX_JOINTS],
+            state_qd: [0.0; MAX_JOINTS],
+            qp_solved: false,
             data_at_q_cmd: false,
             accel_saturated_ticks: 0,
             started: false,
@@ -454,6 +465,7 @@ impl Controller {
         command: &mut ArmCommand,
     ) -> TickReport {
         let n = self.n;
+        self.qp_solved = false;
         let finite = arm.q().iter().chain(arm.qd()).all(|v| v.is_finite())
             && ft.wrench.iter().all(|v| v.is_finite());
         if !self.started {
@@ -493,6 +505,7 @@ impl Controller {
     ) -> Result<TickReport, Fault> {
         let n = self.n;
         let (qs, qds) = self.control_state(arm);
+        (self.state_q, self.state_qd) = (qs, qds);
         let (q, qd) = (&qs[..n], &qds[..n]);
         let pose = self.evaluate_model(q, qd)?;
         let r = pose.rotation.to_rotation_matrix().into_inner();
@@ -516,6 +529,7 @@ impl Controller {
         self.compensate_joint_torques(qd);
         self.solve_qp()?;
         self.write_command(command)?;
+        self.qp_solved = true;
         Ok(TickReport {
             fault: None,
             mode: Mode::Running,

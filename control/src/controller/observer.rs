@@ -90,6 +90,11 @@ impl DisturbanceObserver {
         self.tau_prev = *tau;
     }
 
+    /// The estimate `τ̂_d` as it is (for checks).
+    pub fn estimate(&self) -> &[f64; MAX_JOINTS] {
+        &self.estimate
+    }
+
     /// The estimate, or zeros if it is not finite (a feed-forward must never be NaN).
     pub fn finite_estimate(&self) -> [f64; MAX_JOINTS] {
         if self.estimate.iter().all(|v| v.is_finite()) {
