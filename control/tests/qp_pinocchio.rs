@@ -6,10 +6,13 @@
 //! Pinocchio from the URDF and the snapshot's state, builds METHOD.md's QP from them and solves it
 //! with ProxQP, and once more written over `[q̈; τ; f_c]` with the plant as an equality (no `M⁻¹`,
 //! `A` or `b`). The test asserts, at every state, against both,
-//! `‖u_rust − u_python‖∞ ≤ 1e-6 · max(1, ‖u_python‖∞)` (τ in N·m and f_c in N share the norm:
-//! both are of order 1–50) and the same for the joint accelerations (Rust's `A u + b` rows against
-//! Pinocchio's ABA at Pinocchio's `u`), and that both solution paths occurred: the closed form and
-//! Clarabel with bounds or the friction pyramid active.
+//! for the closed form's solutions `‖u_rust − u_python‖∞ ≤ 1e-6 · max(1, ‖u_python‖∞)` (τ in N·m
+//! and f_c in N share the norm: both are of order 1–50) and the same for the joint accelerations
+//! (Rust's `A u + b` rows against Pinocchio's ABA at Pinocchio's `u`); for Clarabel's, which stop at
+//! a relative duality gap of 1e-7, that Rust's `u` is feasible on Pinocchio's QP and its objective
+//! within that gap of Pinocchio's optimum (see `CLARABEL_GAP`); at every state that Rust's `q̈`
+//! rows equal Pinocchio's ABA at Rust's `u`; and that both paths occurred, Clarabel with bounds and
+//! the friction pyramid active.
 //!
 //! Unlike `controller_qp` (KKT residuals of Clarabel's solution against the data the controller
 //! built), a sign error in `A`, `b`, the contact rows or the contact Jacobian's drift fails here.
@@ -33,11 +36,13 @@ const STATES: usize = 100;
 /// The closed form's solutions (exact up to rounding) against Pinocchio's, relative.
 const TOL: f64 = 1e-6;
 /// Clarabel's solutions stop at the controller's tolerances (`qp.rs`: relative duality gap
-/// `1e-7`), and the objective `½uᵀPu + qᵀu` is of order 10⁶ here, so `u` is only as close as that
-/// gap allows: its objective must be within `1e-7 · max(1, |f*|)` of Pinocchio's optimum (and
-/// `u` feasible to `TOL`), and `u` within `CLARABEL_U_TOL` of Pinocchio's.
+/// `1e-7`), and the objective `½uᵀPu + qᵀu` is of order 10⁵–10⁶ here while it is flat along some
+/// directions of `u` (a pressing force traded against torques), so `u` is only as close as that
+/// gap allows (up to 0.4 N of `f_c` at a bound, see the report): on that path the test asserts
+/// that Rust's `u` is feasible on Pinocchio's QP (to `TOL`) and that its objective is within
+/// `1e-7 · max(1, |f*|)` of Pinocchio's optimum (for a convex QP that bounds `‖Δu‖_P`), and prints
+/// `‖Δu‖`.
 const CLARABEL_GAP: f64 = 1e-7;
-const CLARABEL_U_TOL: f64 = 2e-2;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -78,8 +83,11 @@ struct Case {
     wrench: [f64; 6],
 }
 
+/// Every other case is gentle (small errors and velocities, a force inside `[0, f_max]`, the
+/// configured gains), where the closed form usually holds; the others push the bounds.
 fn draw_case(model: &RobotModel, rng: &mut Rng, i: usize) -> Case {
     let n = model.nv();
+    let g = if i % 2 == 0 { 0.25 } else { 1.0 };
     let actuation = if i % 4 == 3 {
         Actuation::Servo
     } else {
@@ -106,8 +114,8 @@ fn draw_case(model: &RobotModel, rng: &mut Rng, i: usize) -> Case {
         .iter()
         .map(|j| rng.range(j.lower + 0.1, j.upper - 0.1))
         .collect();
-    let qd: Vec<f64> = (0..n).map(|_| rng.range(-0.6, 0.6)).collect();
-    let q_posture = q.iter().map(|v| v + rng.range(-0.2, 0.2)).collect();
+    let qd: Vec<f64> = (0..n).map(|_| rng.range(-0.6, 0.6) * g).collect();
+    let q_posture = q.iter().map(|v| v + rng.range(-0.2, 0.2) * g).collect();
     let probe = model.frame_id("probe").expect("probe frame");
     let mut data = ModelData::new(model);
     model.compute_all(&mut data, &q, &qd, probe);
@@ -115,15 +123,19 @@ fn draw_case(model: &RobotModel, rng: &mut Rng, i: usize) -> Case {
     let r: Matrix3<f64> = pose.rotation.to_rotation_matrix().into_inner();
     let normal = if rng.uniform() < 0.7 {
         NormalReference::Force {
-            force_n: rng.range(0.0, 30.0),
-            rate_n_per_s: rng.range(-20.0, 20.0),
+            force_n: if g < 1.0 {
+                rng.range(3.0, 15.0)
+            } else {
+                rng.range(0.0, 30.0)
+            },
+            rate_n_per_s: rng.range(-20.0, 20.0) * g,
         }
     } else {
         NormalReference::Velocity {
             speed_m_per_s: rng.range(-0.02, 0.02),
         }
     };
-    let gains = if rng.uniform() < 0.4 {
+    let gains = if g == 1.0 && rng.uniform() < 0.6 {
         let mut g = TaskGains::from_config(&cfg.gains);
         let s = rng.range(0.2, 5.0);
         g.ku_p *= s;
@@ -135,12 +147,12 @@ fn draw_case(model: &RobotModel, rng: &mut Rng, i: usize) -> Case {
         None
     };
     let reference = Reference {
-        position: pose.translation.vector + vec3(rng, 0.03),
-        velocity: vec3(rng, 0.05),
-        acceleration: vec3(rng, 0.5),
-        rotation: r * so3::exp(&vec3(rng, 0.2)),
-        angular_velocity: vec3(rng, 0.3),
-        angular_acceleration: vec3(rng, 1.0),
+        position: pose.translation.vector + vec3(rng, 0.03 * g),
+        velocity: vec3(rng, 0.05 * g),
+        acceleration: vec3(rng, 0.5 * g),
+        rotation: r * so3::exp(&vec3(rng, 0.2 * g)),
+        angular_velocity: vec3(rng, 0.3 * g),
+        angular_acceleration: vec3(rng, 1.0 * g),
         normal,
         zero_sensor: false,
         gains,
@@ -148,9 +160,9 @@ fn draw_case(model: &RobotModel, rng: &mut Rng, i: usize) -> Case {
     let mut wrench = [0.0; 6];
     for (k, w) in wrench.iter_mut().enumerate() {
         *w = if k < 3 {
-            rng.range(-6.0, 6.0)
+            rng.range(-6.0, 6.0) * g
         } else {
-            rng.range(-0.5, 0.5)
+            rng.range(-0.5, 0.5) * g
         };
     }
     Case {
@@ -302,6 +314,8 @@ struct Report {
     u_closed: (f64, usize),
     u_clarabel: (f64, usize),
     u_dyn: f64,
+    /// Python's two forms against each other.
+    forms: f64,
     qdd_closed: f64,
     qdd_clarabel: f64,
     /// Rust's rows of `A u + b` against Pinocchio's ABA at the controller's own `u`.
@@ -335,7 +349,9 @@ impl Report {
         let u_py = floats(r, "u");
         let d_u = rel_diff(&s.u, &u_py);
         // The Python QP written over [q̈; τ; f_c] with the plant as an equality (no M⁻¹, A, b).
-        let d_dyn = rel_diff(&s.u, &floats(r, "u_dynamics_form"));
+        let u_dyn = floats(r, "u_dynamics_form");
+        let d_dyn = rel_diff(&s.u, &u_dyn);
+        self.forms = self.forms.max(rel_diff(&u_dyn, &u_py));
         let d_qdd = rel_diff(&s.qdd, &floats(r, "qdd"));
         let d_own = rel_diff(&s.qdd, &floats(r, "qdd_of_rust_u"));
         let num = |key: &str| r[key].as_f64().unwrap_or(f64::INFINITY);
@@ -367,7 +383,7 @@ impl Report {
             self.clarabel_active += usize::from(!active.is_empty());
             worst(&mut self.u_clarabel, d_u.max(d_dyn), k);
             self.qdd_clarabel = self.qdd_clarabel.max(d_qdd);
-            subopt <= CLARABEL_GAP && d_u <= CLARABEL_U_TOL && d_dyn <= CLARABEL_U_TOL
+            subopt <= CLARABEL_GAP
         };
         self.u_dyn = self.u_dyn.max(d_dyn);
         self.torque_bound += usize::from(active.iter().any(|a| a.starts_with("tau")));
@@ -397,7 +413,8 @@ impl Report {
              ‖Δq̈‖∞/max(1,‖q̈‖∞) {:.2e}; Clarabel ({} states, {} with an inequality active at \
              the Pinocchio solution): worst ‖Δu‖∞/max(1,‖u‖∞) {:.2e} (state {}), ‖Δq̈‖ {:.2e}, \
              objective above Pinocchio's optimum {:.2e} of max(1,|f*|) (state {}); Rust's u \
-             infeasible on Pinocchio's QP by {:.1e}; the two Python forms against Rust {:.2e}",
+             infeasible on Pinocchio's QP by {:.1e}; Rust against the dynamics form {:.2e}, \
+             Python's two forms against each other {:.2e}",
             self.closed_form,
             self.u_closed.0,
             self.u_closed.1,
@@ -410,7 +427,8 @@ impl Report {
             self.suboptimality.0,
             self.suboptimality.1,
             self.infeasibility,
-            self.u_dyn
+            self.u_dyn,
+            self.forms
         );
         eprintln!(
             "qp_pinocchio: Rust's q̈ vs ABA at Rust's u {:.2e}; probe pose vs Pinocchio {:.1e}; \
@@ -436,6 +454,11 @@ impl Report {
             self.failures.join("\n")
         );
         assert!(self.rotation <= 1e-9, "probe pose {:e}", self.rotation);
+        assert!(
+            self.forms <= TOL,
+            "Python's two forms differ by {:e}",
+            self.forms
+        );
         // Both paths and every kind of inequality were exercised.
         assert!(self.closed_form >= 10, "closed form {}", self.closed_form);
         assert!(
