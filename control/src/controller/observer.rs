@@ -104,6 +104,11 @@ impl DisturbanceObserver {
         self.tau_prev = *tau;
     }
 
+    /// The estimate `τ̂_d` as it is (for checks).
+    pub fn estimate(&self) -> &[f64; MAX_JOINTS] {
+        &self.estimate
+    }
+
     /// The slow estimate (the model's error, without a recent contact transient), or zeros if it
     /// is not finite (a feed-forward must never be NaN).
     pub fn finite_slow_estimate(&self) -> [f64; MAX_JOINTS] {
