@@ -85,23 +85,27 @@ impl TargetLimits {
 
     /// The QP's joint accelerations `qdd` scaled down together, when one exceeds the limit, so
     /// that the largest is at it: the joint-space direction of the motion is kept, only slower.
-    /// Returns the largest demanded `|qdd|` over the limit (at most 1 when nothing was scaled; NaN
-    /// when a demand is not finite, left as it is for [`Self::check_rate`] to refuse).
-    pub fn scale_accel(&self, qdd: &mut [f64]) -> f64 {
-        let mut worst = 0.0_f64;
-        for a in qdd.iter() {
+    /// Returns the largest demand, its joint and value (rad/s²), when it was beyond the limit and
+    /// `qdd` was scaled; `None` when nothing was, or when a demand is not finite (left as it is
+    /// for [`Self::check_rate`] to refuse).
+    pub fn scale_accel(&self, qdd: &mut [f64]) -> Option<(u8, f64)> {
+        let mut worst = (0_u8, 0.0_f64);
+        for (j, &a) in qdd.iter().enumerate() {
             if !a.is_finite() {
-                return f64::NAN;
+                return None;
             }
-            worst = worst.max(a.abs());
-        }
-        let ratio = worst / self.accel_max_rad_s2;
-        if ratio > 1.0 {
-            for a in qdd.iter_mut() {
-                *a /= ratio;
+            if a.abs() > worst.1.abs() {
+                worst = (j as u8, a);
             }
         }
-        ratio
+        let ratio = worst.1.abs() / self.accel_max_rad_s2;
+        if ratio <= 1.0 {
+            return None;
+        }
+        for a in qdd.iter_mut() {
+            *a /= ratio;
+        }
+        Some(worst)
     }
 
     /// The safe state's ramp: `qd` brought within `qd_prev ± a_max·dt` and within each joint's

@@ -696,11 +696,9 @@ impl Controller {
                 // One that lasts is no transient but a reference the arm cannot follow: a fault,
                 // as a speed beyond a joint's velocity limit is at once (never a silent clamp of
                 // one joint; the safe state's ramp then takes over).
-                let demand = self.limits.scale_accel(&mut qdd[..n]);
-                if demand > 1.0 {
+                if let Some((joint, qdd_rad_s2)) = self.limits.scale_accel(&mut qdd[..n]) {
                     self.accel_saturated_ticks += 1;
                     if f64::from(self.accel_saturated_ticks) * dt > ACCEL_SATURATION_MAX_S {
-                        let (joint, qdd_rad_s2) = self.largest_qp_acceleration();
                         return Err(Fault::JointAccel {
                             joint,
                             qdd_rad_s2,
@@ -737,18 +735,6 @@ impl Controller {
     /// scaled down to `limits.joint_accel_max_rad_s2` (0 when this tick's were within it).
     pub fn accel_saturated_ticks(&self) -> u32 {
         self.accel_saturated_ticks
-    }
-
-    /// The QP's largest joint acceleration this tick: its joint and value, rad/s².
-    fn largest_qp_acceleration(&self) -> (u8, f64) {
-        let mut worst = (0_u8, 0.0_f64);
-        for i in 0..self.n {
-            let a = self.qp.task_value(i);
-            if a.abs() > worst.1.abs() {
-                worst = (i as u8, a);
-            }
-        }
-        worst
     }
 
     /// The state the model is evaluated at: measured (torque) or commanded (servo).
