@@ -18,6 +18,7 @@
 //!
 //! Real-time once built: no allocation, no panic in its paths (finite checks before use).
 
+use crate::controller::contact::frame_velocity;
 use crate::controller::dls::DampedLeastSquares;
 use crate::controller::limits::TargetLimits;
 use crate::controller::{ControllerConfig, ControllerError, SafeConfig};
@@ -241,13 +242,7 @@ impl Fallback {
         let pose = *self.data.frame_pose();
         let r = pose.rotation.to_rotation_matrix().into_inner();
         let jac = self.data.jacobian();
-        let (mut v, mut w) = (Vector3::zeros(), Vector3::zeros());
-        for j in 0..n {
-            for k in 0..3 {
-                v[k] += jac[(k, j)] * qd[j];
-                w[k] += jac[(k + 3, j)] * qd[j];
-            }
-        }
+        let (v, w) = frame_velocity(jac, qd);
         let s = &self.safe;
         let e_p = target - pose.translation.vector;
         let e_r = -r * so3::orientation_error(&r, rotation);
