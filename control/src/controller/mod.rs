@@ -45,6 +45,7 @@ pub mod force_rate;
 pub mod friction;
 pub mod limits;
 pub mod observer;
+pub mod polish;
 pub mod qp;
 pub mod reference;
 mod safe;

@@ -17,7 +17,10 @@
 //! (`equality_qp.rs`): when that minimiser satisfies every bound and the pyramid, it is the QP's
 //! solution (all KKT conditions hold with zero multipliers on the inequalities; it is checked
 //! against the contact rows too). In contact, pressing well inside `[0, f_max]` with torques inside
-//! their limits, that is the usual case. Otherwise an inequality binds and Clarabel solves it.
+//! their limits, that is the usual case. Otherwise an inequality binds and Clarabel solves it, and
+//! its solution is polished (`polish.rs`): re-solved exactly on the active set its slacks and duals
+//! mark, and kept when that point meets every KKT condition of the QP (Clarabel's relative gap of
+//! 1e-7 alone leaves `u` up to tenths of a newton off the optimum where the objective is flat).
 //!
 //! The Clarabel solver is built once from the first problem and updated in place whenever it is
 //! needed, as Clarabel's `data_updating` allows. Nothing here allocates per tick (Clarabel's solve
@@ -25,6 +28,7 @@
 //! down). A solver status other than `Solved` is returned as data, never a panic.
 
 use super::equality_qp::EqualityQp;
+use super::polish::{ConstraintRows, Polish};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
@@ -150,6 +154,10 @@ pub struct InnerQp {
     dual: Vec<f64>,
     closed_form: bool,
     closed_form_enabled: bool,
+    /// Clarabel's solutions re-solved exactly on their active set (`polish.rs`), and whether the
+    /// last one was.
+    polish: Polish,
+    polished: bool,
 }
 
 impl InnerQp {
@@ -270,6 +278,8 @@ impl InnerQp {
             dual: vec![0.0; n_con],
             closed_form: false,
             closed_form_enabled: true,
+            polish: Polish::new(m, n_con),
+            polished: false,
         };
         me.build(first).map_err(QpSetupError::FirstProblem)?;
         let p_csc = CscMatrix {
@@ -486,6 +496,7 @@ impl InnerQp {
     pub fn solve(&mut self, x: &QpInputs) -> Result<(), QpFailure> {
         self.build(x)?;
         self.closed_form = self.closed_form_enabled && self.solve_without_inequalities();
+        self.polished = false;
         if self.closed_form {
             return Ok(());
         }
@@ -509,7 +520,33 @@ impl InnerQp {
         }
         self.u.copy_from_slice(&sol.x);
         self.dual.copy_from_slice(&sol.z);
+        self.polish_solution();
         Ok(())
+    }
+
+    /// Clarabel's solution re-solved exactly on its active set and kept if it passes the KKT
+    /// checks of `polish.rs` (otherwise Clarabel's stays; [`polish_counts`](Self::polish_counts)).
+    fn polish_solution(&mut self) {
+        let rows = ConstraintRows {
+            n: self.n,
+            nc: self.nc,
+            eq_rows: &self.eq_row,
+            rhs: &self.b_con,
+            mu_p: self.mu_p,
+        };
+        let sol = &self.solver.solution;
+        self.polished = self.polish.run(&self.p, &self.q, &rows, &sol.s, &sol.z);
+        if !self.polished {
+            return;
+        }
+        // The bounds exactly (the polished point meets them to rounding; `max`/`min`, not
+        // `clamp`, which panics on crossed bounds).
+        let (nc, m) = (self.nc, self.m);
+        for (j, (u, v)) in self.u.iter_mut().zip(self.polish.u()).enumerate() {
+            *u = v.max(-self.b_con[nc + m + j]).min(self.b_con[nc + j]);
+        }
+        self.dual.copy_from_slice(self.polish.dual());
+        self.objective = objective(&self.p, &self.q, &self.u);
     }
 
     /// The closed-form minimiser with the inequalities left out, taken as the solution when it
@@ -533,16 +570,7 @@ impl InnerQp {
         self.dual[..nc].copy_from_slice(&lambda[..nc]);
         self.status = QpStatus::Solved;
         self.iterations = 0;
-        let u = &self.u;
-        let mut objective = 0.0;
-        for i in 0..self.m {
-            let mut pu = 0.0;
-            for j in 0..self.m {
-                pu += self.p[(i, j)] * u[j];
-            }
-            objective += u[i] * (0.5 * pu + self.q[i]);
-        }
-        self.objective = objective;
+        self.objective = objective(&self.p, &self.q, &self.u);
         true
     }
 
@@ -585,6 +613,17 @@ impl InnerQp {
         self.closed_form
     }
 
+    /// Whether the last solution is Clarabel's polished on its active set (`polish.rs`).
+    pub fn polished(&self) -> bool {
+        self.polished
+    }
+
+    /// Clarabel's solutions polished so far, and those whose polish failed its checks (Clarabel's
+    /// kept).
+    pub fn polish_counts(&self) -> (u64, u64) {
+        (self.polish.accepted(), self.polish.rejected())
+    }
+
     /// Fault injection's solver-failure hook: the next solve is given crossing bounds on the
     /// pressing force (`f_max + 1 ≤ f_c ≤ f_max`), so that Clarabel finds it infeasible and the
     /// failure path runs exactly as for a real one. The bounds are the caller's again after it.
@@ -622,32 +661,44 @@ impl InnerQp {
     }
     /// The last problem's data, for checks: `(P dense, q, constraint rows as dense matrix, b_con, n_eq)`.
     pub fn problem(&self) -> (DMatrix<f64>, Vec<f64>, DMatrix<f64>, Vec<f64>, usize) {
-        let (n, nc, m) = (self.n, self.nc, self.m);
-        let mut a = DMatrix::zeros(self.n_con, m);
-        for c in 0..nc {
-            for j in 0..m {
-                a[(c, j)] = self.eq_row[(c, j)];
+        let rows = ConstraintRows {
+            n: self.n,
+            nc: self.nc,
+            eq_rows: &self.eq_row,
+            rhs: &self.b_con,
+            mu_p: self.mu_p,
+        };
+        let mut a = DMatrix::zeros(self.n_con, self.m);
+        let mut row = vec![0.0; self.m];
+        for r in 0..self.n_con {
+            rows.row(r, &mut row);
+            for (j, v) in row.iter().enumerate() {
+                a[(r, j)] = *v;
             }
         }
-        for j in 0..m {
-            a[(nc + j, j)] = 1.0;
-            a[(nc + m + j, j)] = -1.0;
-        }
-        if nc == 3 {
-            let mu_p = self.mu_p;
-            let base = nc + 2 * m;
-            a[(base, n)] = 1.0;
-            a[(base + 1, n)] = -1.0;
-            a[(base + 2, n + 1)] = 1.0;
-            a[(base + 3, n + 1)] = -1.0;
-            for r in 0..4 {
-                a[(base + r, n + 2)] = -mu_p;
-            }
-        }
-        (self.p.clone(), self.q.clone(), a, self.b_con.clone(), nc)
+        (
+            self.p.clone(),
+            self.q.clone(),
+            a,
+            self.b_con.clone(),
+            self.nc,
+        )
     }
     /// The dual solution `z` (Clarabel's sign convention: `P u + q + Aᵀ z = 0`).
     pub fn dual(&self) -> &[f64] {
         &self.dual
     }
+}
+
+/// `½ uᵀPu + qᵀu`.
+fn objective(p: &DMatrix<f64>, q: &[f64], u: &[f64]) -> f64 {
+    let mut objective = 0.0;
+    for i in 0..u.len() {
+        let mut pu = 0.0;
+        for j in 0..u.len() {
+            pu += p[(i, j)] * u[j];
+        }
+        objective += u[i] * (0.5 * pu + q[i]);
+    }
+    objective
 }

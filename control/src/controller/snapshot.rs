@@ -61,6 +61,8 @@ pub struct QpSnapshot {
     /// Whether the solution came from the closed form (no inequality binding), Clarabel's
     /// status and its iterations (0 for the closed form).
     pub closed_form: bool,
+    /// Whether Clarabel's solution was polished on its active set (`polish.rs`).
+    pub polished: bool,
     pub status: QpStatus,
     pub iterations: u32,
 }
@@ -116,6 +118,7 @@ impl Controller {
             u: self.qp.u().to_vec(),
             qdd: (0..n).map(|i| self.qp.task_value(i)).collect(),
             closed_form: self.qp.solved_in_closed_form(),
+            polished: self.qp.polished(),
             status: self.qp.status(),
             iterations: self.qp.iterations(),
         })
