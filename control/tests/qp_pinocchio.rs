@@ -6,13 +6,17 @@
 //! Pinocchio from the URDF and the snapshot's state, builds METHOD.md's QP from them and solves it
 //! with ProxQP, and once more written over `[q̈; τ; f_c]` with the plant as an equality (no `M⁻¹`,
 //! `A` or `b`). The test asserts, at every state, against both,
-//! for the closed form's solutions `‖u_rust − u_python‖∞ ≤ 1e-6 · max(1, ‖u_python‖∞)` (τ in N·m
-//! and f_c in N share the norm: both are of order 1–50) and the same for the joint accelerations
-//! (Rust's `A u + b` rows against Pinocchio's ABA at Pinocchio's `u`); for Clarabel's, which stop at
-//! a relative duality gap of 1e-7, that Rust's `u` is feasible on Pinocchio's QP and its objective
-//! within that gap of Pinocchio's optimum (see `CLARABEL_GAP`); at every state that Rust's `q̈`
-//! rows equal Pinocchio's ABA at Rust's `u`; and that both paths occurred, Clarabel with bounds and
-//! the friction pyramid active.
+//! on both paths (the closed form, and Clarabel's solution polished on its active set, `polish.rs`)
+//! `‖u_rust − u_python‖∞ ≤ 1e-6 · max(1, ‖u_python‖∞)` (τ in N·m and f_c in N share the norm: both
+//! are of order 1–50) and the same for the joint accelerations (Rust's `A u + b` rows against
+//! Pinocchio's ABA at Pinocchio's `u`); that Rust's `u` is feasible on Pinocchio's QP; at every
+//! state that Rust's `q̈` rows equal Pinocchio's ABA at Rust's `u`; that `P` is positive definite at
+//! every state (Pinocchio's `P`, its smallest eigenvalue: the minimiser is unique, so `u` itself is
+//! comparable, with no regularisation on either side); and that both paths occurred, Clarabel with
+//! bounds and the friction pyramid active. Clarabel alone stops at a relative duality gap of 1e-7,
+//! which leaves `u` up to 0.12 of its scale off the optimum here (the objective is of order
+//! 10⁵–10⁶ and nearly flat where a pressing force trades against torques); the polish is what
+//! brings it to 1e-6, and a state where it failed its checks fails here.
 //!
 //! Unlike `controller_qp` (KKT residuals of Clarabel's solution against the data the controller
 //! built), a sign error in `A`, `b`, the contact rows or the contact Jacobian's drift fails here.
@@ -33,16 +37,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 const STATES: usize = 100;
-/// The closed form's solutions (exact up to rounding) against Pinocchio's, relative.
+/// Rust's solutions (the closed form's, and Clarabel's polished: exact up to rounding) against
+/// Pinocchio's, relative.
 const TOL: f64 = 1e-6;
-/// Clarabel's solutions stop at the controller's tolerances (`qp.rs`: relative duality gap
-/// `1e-7`), and the objective `½uᵀPu + qᵀu` is of order 10⁵–10⁶ here while it is flat along some
-/// directions of `u` (a pressing force traded against torques), so `u` is only as close as that
-/// gap allows (up to 0.4 N of `f_c` at a bound, see the report): on that path the test asserts
-/// that Rust's `u` is feasible on Pinocchio's QP (to `TOL`) and that its objective is within
-/// `1e-7 · max(1, |f*|)` of Pinocchio's optimum (for a convex QP that bounds `‖Δu‖_P`), and prints
-/// `‖Δu‖`.
-const CLARABEL_GAP: f64 = 1e-7;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -330,6 +327,11 @@ struct Report {
     closed_form: usize,
     clarabel: usize,
     clarabel_active: usize,
+    /// Clarabel's solutions polished on their active set.
+    polished: usize,
+    /// Pinocchio's `P`: the smallest of its smallest eigenvalues, the largest condition number.
+    p_eig_min: f64,
+    p_cond: f64,
     torque_bound: usize,
     force_bound: usize,
     pyramid: usize,
@@ -358,6 +360,11 @@ impl Report {
         let f_star = num("objective");
         let subopt = (num("objective_of_rust_u") - f_star) / f_star.abs().max(1.0);
         let infeasible = num("equality_of_rust_u").max(num("inequality_of_rust_u"));
+        let (eig_min, eig_max) = (num("p_eig_min"), num("p_eig_max"));
+        if k == 0 || eig_min < self.p_eig_min {
+            self.p_eig_min = eig_min;
+        }
+        self.p_cond = self.p_cond.max(eig_max / eig_min);
         let active: Vec<String> = r["active"]
             .as_array()
             .expect("active")
@@ -373,18 +380,19 @@ impl Report {
             .max(num("position_diff"));
         self.stationarity = self.stationarity.max(num("stationarity"));
         self.equality = self.equality.max(num("equality"));
-        let ok = if s.closed_form {
+        if s.closed_form {
             self.closed_form += 1;
             worst(&mut self.u_closed, d_u.max(d_dyn), k);
             self.qdd_closed = self.qdd_closed.max(d_qdd);
-            d_u <= TOL && d_dyn <= TOL && d_qdd <= TOL
         } else {
             self.clarabel += 1;
             self.clarabel_active += usize::from(!active.is_empty());
+            self.polished += usize::from(s.polished);
             worst(&mut self.u_clarabel, d_u.max(d_dyn), k);
             self.qdd_clarabel = self.qdd_clarabel.max(d_qdd);
-            subopt <= CLARABEL_GAP
-        };
+        }
+        let convex = eig_min.is_finite() && eig_min > 0.0;
+        let ok = d_u <= TOL && d_dyn <= TOL && d_qdd <= TOL && convex;
         self.u_dyn = self.u_dyn.max(d_dyn);
         self.torque_bound += usize::from(active.iter().any(|a| a.starts_with("tau")));
         self.force_bound += usize::from(active.iter().any(|a| a.starts_with('f')));
@@ -395,7 +403,15 @@ impl Report {
             let path = if s.closed_form {
                 "closed form".to_string()
             } else {
-                format!("Clarabel, {} iterations", s.iterations)
+                format!(
+                    "Clarabel, {} iterations, {}",
+                    s.iterations,
+                    if s.polished {
+                        "polished"
+                    } else {
+                        "not polished"
+                    }
+                )
             };
             self.failures.push(format!(
                 "state {k} ({:?}, {:?}, {path}): u differs by {d_u:.2e} (dynamics form \
@@ -411,7 +427,7 @@ impl Report {
         eprintln!(
             "qp_pinocchio: closed form ({} states): worst ‖Δu‖∞/max(1,‖u‖∞) {:.2e} (state {}), \
              ‖Δq̈‖∞/max(1,‖q̈‖∞) {:.2e}; Clarabel ({} states, {} with an inequality active at \
-             the Pinocchio solution): worst ‖Δu‖∞/max(1,‖u‖∞) {:.2e} (state {}), ‖Δq̈‖ {:.2e}, \
+             the Pinocchio solution, {} polished): worst ‖Δu‖∞/max(1,‖u‖∞) {:.2e} (state {}), ‖Δq̈‖ {:.2e}, \
              objective above Pinocchio's optimum {:.2e} of max(1,|f*|) (state {}); Rust's u \
              infeasible on Pinocchio's QP by {:.1e}; Rust against the dynamics form {:.2e}, \
              Python's two forms against each other {:.2e}",
@@ -421,6 +437,7 @@ impl Report {
             self.qdd_closed,
             self.clarabel,
             self.clarabel_active,
+            self.polished,
             self.u_clarabel.0,
             self.u_clarabel.1,
             self.qdd_clarabel,
@@ -433,7 +450,8 @@ impl Report {
         eprintln!(
             "qp_pinocchio: Rust's q̈ vs ABA at Rust's u {:.2e}; probe pose vs Pinocchio {:.1e}; \
              ProxQP stationarity {:.1e}, equality {:.1e} (absolute); states with a torque bound \
-             active {}, a force bound {}, the pyramid {}; {} sticking (n_c = 3), {} servo",
+             active {}, a force bound {}, the pyramid {}; {} sticking (n_c = 3), {} servo; \
+             Pinocchio's P: smallest eigenvalue {:.2e}, largest condition number {:.1e}",
             self.qdd_own,
             self.rotation,
             self.stationarity,
@@ -442,7 +460,9 @@ impl Report {
             self.force_bound,
             self.pyramid,
             self.sticking,
-            self.servo
+            self.servo,
+            self.p_eig_min,
+            self.p_cond
         );
     }
 

@@ -36,9 +36,9 @@ to about 1e-9). Writes, per state, u, the joint accelerations of that u by Pinoc
 ABA, u of the same QP written a second way (over [qdd; tau; f_c] with the plant
 M qdd + h = tau + J_c^T f_c + J_u^T f_u and the contact J_c qdd + Jdot_c qd = a_n as equalities: no
 M^-1, no A or b, so a slip in transcribing METHOD.md's A and b here shows as well), the
-inequalities active at Pinocchio's solution, ProxQP's KKT residuals, and how far the
-controller's probe pose is from Pinocchio's. The Rust test compares; this script exits 1 only when
-it cannot solve.
+inequalities active at Pinocchio's solution, ProxQP's KKT residuals, P's extreme eigenvalues
+(strict convexity: the minimiser is unique), and how far the controller's probe pose is from
+Pinocchio's. The Rust test compares; this script exits 1 only when it cannot solve.
 """
 
 import argparse
@@ -243,6 +243,7 @@ def main():
         eps_worst = max(eps_worst, eps)
         u = np.array(sol.x)
         n = s["n"]
+        eig = np.linalg.eigvalsh(qp["P"])
 
         def joint_accel(uu):
             tau = uu[:n] + qp["jc"].T @ uu[n:] + qp["ju"].T @ qp["fu"] - qp["comp"]
@@ -282,6 +283,10 @@ def main():
                 "qdd": joint_accel(u).tolist(),
                 "qdd_of_rust_u": joint_accel(np.array(s["u"])).tolist(),
                 "active": active_set(qp, u, n),
+                # Strict convexity: P's extreme eigenvalues (a positive smallest one makes the
+                # minimiser unique, so that u itself, not only the objective, can be compared).
+                "p_eig_min": float(eig[0]),
+                "p_eig_max": float(eig[-1]),
                 "iterations": int(sol.extras["info"].iter),
                 "stationarity": stat,
                 "equality": eq,
