@@ -14,7 +14,8 @@
 //!   friction compensation or force integral). `P` and the constraint matrix are the controller's;
 //!   `q` and the right-hand sides differ slightly.
 //! - After criterion, the per-tick distribution (p50/p99/p99.9/max over 20 000 ticks, timed with
-//!   `Instant`) of the three, with the share of solutions the closed form gave, printed as one line
+//!   `Instant`) of the three, with the shares of solutions the closed form gave and of Clarabel's
+//!   that were polished on their active set (`polish.rs`), printed as one line
 //!   `tick-percentiles {json}` on stdout.
 //!
 //! `cargo bench -p spinesweep-control --bench tick`
@@ -461,15 +462,17 @@ fn quantile_us(sorted: &[Duration], p: f64) -> f64 {
     sorted[idx].as_secs_f64() * 1e6
 }
 
-/// One distribution as JSON; `iterations` and `closed_form` are totals over its solutions.
-fn summary(mut d: Vec<Duration>, iterations: u64, closed_form: u64) -> String {
+/// One distribution as JSON; `iterations`, `closed_form` and `polished` (Clarabel's solutions
+/// polished on their active set) are totals over its solutions.
+fn summary(mut d: Vec<Duration>, iterations: u64, closed_form: u64, polished: u64) -> String {
     d.sort_unstable();
     let mean = d.iter().sum::<Duration>().as_secs_f64() * 1e6 / d.len() as f64;
     format!(
-        "{{\"n\": {}, \"qp_iterations_mean\": {:.2}, \"closed_form_share\": {:.3}, \"mean_us\": {:.2}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}}}",
+        "{{\"n\": {}, \"qp_iterations_mean\": {:.2}, \"closed_form_share\": {:.3}, \"polished_share\": {:.3}, \"mean_us\": {:.2}, \"p50_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \"max_us\": {:.2}}}",
         d.len(),
         iterations as f64 / d.len() as f64,
         closed_form as f64 / d.len() as f64,
+        polished as f64 / d.len() as f64,
         mean,
         quantile_us(&d, 0.5),
         quantile_us(&d, 0.99),
@@ -499,12 +502,13 @@ fn percentiles_on_this_thread(ticks: usize) {
     for _ in 0..200 {
         rig.step();
     }
-    let (mut tick_iterations, mut tick_closed) = (0u64, 0u64);
+    let (mut tick_iterations, mut tick_closed, mut tick_polished) = (0u64, 0u64, 0u64);
     let tick: Vec<Duration> = (0..ticks)
         .map(|_| {
             let dt = rig.step();
             tick_iterations += u64::from(rig.last_iterations);
             tick_closed += u64::from(rig.controller.qp().solved_in_closed_form());
+            tick_polished += u64::from(rig.controller.qp().polished());
             dt
         })
         .collect();
@@ -513,7 +517,7 @@ fn percentiles_on_this_thread(ticks: usize) {
     let mut qp = new_qp(&rec, &snaps[0]);
     let mut solves = |closed_form: bool| {
         qp.set_closed_form(closed_form);
-        let (mut iterations, mut closed) = (0u64, 0u64);
+        let (mut iterations, mut closed, mut polished) = (0u64, 0u64, 0u64);
         let d: Vec<Duration> = (0..ticks)
             .map(|k| {
                 let x = rec.inputs(&snaps[k % snaps.len()]);
@@ -523,16 +527,17 @@ fn percentiles_on_this_thread(ticks: usize) {
                 black_box(qp.u());
                 iterations += u64::from(qp.iterations());
                 closed += u64::from(qp.solved_in_closed_form());
+                polished += u64::from(qp.polished());
                 dt
             })
             .collect();
-        summary(d, iterations, closed)
+        summary(d, iterations, closed, polished)
     };
     let solve = solves(true);
     let clarabel = solves(false);
     println!(
         "tick-percentiles {{\"tick\": {}, \"qp_solve\": {solve}, \"qp_solve_clarabel\": {clarabel}, \"realtime_policy\": {realtime}}}",
-        summary(tick, tick_iterations, tick_closed),
+        summary(tick, tick_iterations, tick_closed, tick_polished),
     );
 }
 
