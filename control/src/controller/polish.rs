@@ -57,7 +57,19 @@ pub struct ConstraintRows<'a> {
     pub mu_p: f64,
 }
 
-impl ConstraintRows<'_> {
+impl<'a> ConstraintRows<'a> {
+    /// The rows of a problem with `n` joints, `n_c` contact forces, the contact rows `eq_rows`,
+    /// every row's right-hand side `rhs` and the pyramid's `μ_p`.
+    pub fn new(n: usize, nc: usize, eq_rows: &'a DMatrix<f64>, rhs: &'a [f64], mu_p: f64) -> Self {
+        Self {
+            n,
+            nc,
+            eq_rows,
+            rhs,
+            mu_p,
+        }
+    }
+
     /// Decision variables `m = n + n_c`.
     pub fn m(&self) -> usize {
         self.n + self.nc
@@ -289,10 +301,15 @@ impl Polish {
         s: &[f64],
         z: &[f64],
     ) -> bool {
-        let ok = rows.len() == self.active.len()
+        let sized = rows.len() == self.active.len()
             && s.len() == self.active.len()
-            && z.len() == self.active.len()
-            && self.polish(p, q, rows, s, z);
+            && z.len() == self.active.len();
+        if sized {
+            for (r, a) in self.active.iter_mut().enumerate() {
+                *a = r < rows.nc || z[r] > s[r];
+            }
+        }
+        let ok = sized && self.polish(p, q, rows);
         if ok {
             self.accepted += 1;
         } else {
@@ -301,18 +318,8 @@ impl Polish {
         ok
     }
 
-    fn polish(
-        &mut self,
-        p: &DMatrix<f64>,
-        q: &[f64],
-        rows: &ConstraintRows,
-        s: &[f64],
-        z: &[f64],
-    ) -> bool {
-        let nc = rows.nc;
-        for (r, a) in self.active.iter_mut().enumerate() {
-            *a = r < nc || z[r] > s[r];
-        }
+    /// From the active set `run` marked: solve, check, correct, at most `PASSES` times.
+    fn polish(&mut self, p: &DMatrix<f64>, q: &[f64], rows: &ConstraintRows) -> bool {
         if !self.qp.set_objective(p, q) {
             return false;
         }
@@ -473,13 +480,7 @@ mod tests {
         let q = [0.0, -3.0];
         let eq = DMatrix::from_row_slice(1, 2, &[1.0, 1.0]);
         let rhs = [1.0, 5.0, 0.2, 5.0, 0.0];
-        let rows = ConstraintRows {
-            n: 1,
-            nc: 1,
-            eq_rows: &eq,
-            rhs: &rhs,
-            mu_p: 0.0,
-        };
+        let rows = ConstraintRows::new(1, 1, &eq, &rhs, 0.0);
         let mut polish = Polish::new(2, rows.len());
         // Slacks and duals that mark f ≥ 0 (row 4) active instead of f ≤ 0.2 (row 2).
         let s = [0.0, 1.0, 1.0, 1.0, 0.0];
@@ -501,13 +502,7 @@ mod tests {
         let p = DMatrix::identity(2, 2);
         let eq = DMatrix::from_row_slice(1, 2, &[1.0, 1.0]);
         let rhs = [1.0, 0.0, 0.0, 5.0, 5.0];
-        let rows = ConstraintRows {
-            n: 1,
-            nc: 1,
-            eq_rows: &eq,
-            rhs: &rhs,
-            mu_p: 0.0,
-        };
+        let rows = ConstraintRows::new(1, 1, &eq, &rhs, 0.0);
         let mut polish = Polish::new(2, rows.len());
         assert!(!polish.run(&p, &[0.0, 0.0], &rows, &[0.0; 5], &[0.0; 5]));
         assert_eq!((polish.accepted(), polish.rejected()), (0, 1));

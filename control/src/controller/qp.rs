@@ -158,6 +158,7 @@ pub struct InnerQp {
     /// last one was.
     polish: Polish,
     polished: bool,
+    polish_enabled: bool,
 }
 
 impl InnerQp {
@@ -280,6 +281,7 @@ impl InnerQp {
             closed_form_enabled: true,
             polish: Polish::new(m, n_con),
             polished: false,
+            polish_enabled: true,
         };
         me.build(first).map_err(QpSetupError::FirstProblem)?;
         let p_csc = CscMatrix {
@@ -520,20 +522,16 @@ impl InnerQp {
         }
         self.u.copy_from_slice(&sol.x);
         self.dual.copy_from_slice(&sol.z);
-        self.polish_solution();
+        if self.polish_enabled {
+            self.polish_solution();
+        }
         Ok(())
     }
 
     /// Clarabel's solution re-solved exactly on its active set and kept if it passes the KKT
     /// checks of `polish.rs` (otherwise Clarabel's stays; [`polish_counts`](Self::polish_counts)).
     fn polish_solution(&mut self) {
-        let rows = ConstraintRows {
-            n: self.n,
-            nc: self.nc,
-            eq_rows: &self.eq_row,
-            rhs: &self.b_con,
-            mu_p: self.mu_p,
-        };
+        let rows = ConstraintRows::new(self.n, self.nc, &self.eq_row, &self.b_con, self.mu_p);
         let sol = &self.solver.solution;
         self.polished = self.polish.run(&self.p, &self.q, &rows, &sol.s, &sol.z);
         if !self.polished {
@@ -613,6 +611,12 @@ impl InnerQp {
         self.closed_form
     }
 
+    /// For checks and benchmarks: with `false`, Clarabel's solutions are taken as it returns them
+    /// (as before the polish existed); `true` (the default) polishes them.
+    pub fn set_polish(&mut self, enabled: bool) {
+        self.polish_enabled = enabled;
+    }
+
     /// Whether the last solution is Clarabel's polished on its active set (`polish.rs`).
     pub fn polished(&self) -> bool {
         self.polished
@@ -661,13 +665,7 @@ impl InnerQp {
     }
     /// The last problem's data, for checks: `(P dense, q, constraint rows as dense matrix, b_con, n_eq)`.
     pub fn problem(&self) -> (DMatrix<f64>, Vec<f64>, DMatrix<f64>, Vec<f64>, usize) {
-        let rows = ConstraintRows {
-            n: self.n,
-            nc: self.nc,
-            eq_rows: &self.eq_row,
-            rhs: &self.b_con,
-            mu_p: self.mu_p,
-        };
+        let rows = ConstraintRows::new(self.n, self.nc, &self.eq_row, &self.b_con, self.mu_p);
         let mut a = DMatrix::zeros(self.n_con, self.m);
         let mut row = vec![0.0; self.m];
         for r in 0..self.n_con {
