@@ -15,7 +15,9 @@
 //!   `q` and the right-hand sides differ slightly.
 //! - After criterion, the per-tick distribution (p50/p99/p99.9/max over 20 000 ticks, timed with
 //!   `Instant`) of the three, with the shares of solutions the closed form gave and of Clarabel's
-//!   that were polished on their active set (`polish.rs`), printed as one line
+//!   that were polished on their active set (`polish.rs`), and Clarabel with and without the
+//!   polish alternating problem by problem (`qp_solve_clarabel_paired_*`: the polish's cost under
+//!   the same load), printed as one line
 //!   `tick-percentiles {json}` on stdout.
 //!
 //! `cargo bench -p spinesweep-control --bench tick`
@@ -535,8 +537,34 @@ fn percentiles_on_this_thread(ticks: usize) {
     };
     let solve = solves(true);
     let clarabel = solves(false);
+    // Clarabel with and without the polish, alternating problem by problem in the same window
+    // (so that load on the machine falls on both alike): what the polish costs.
+    qp.set_closed_form(false);
+    let (mut with, mut without) = (Vec::with_capacity(ticks), Vec::with_capacity(ticks));
+    let (mut it_with, mut it_without, mut polished) = (0u64, 0u64, 0u64);
+    for k in 0..ticks {
+        let x = rec.inputs(&snaps[k % snaps.len()]);
+        for polish in [k % 2 == 0, k % 2 != 0] {
+            qp.set_polish(polish);
+            let t0 = Instant::now();
+            qp.solve(black_box(&x)).expect("QP solves");
+            let dt = t0.elapsed();
+            black_box(qp.u());
+            if polish {
+                with.push(dt);
+                it_with += u64::from(qp.iterations());
+                polished += u64::from(qp.polished());
+            } else {
+                without.push(dt);
+                it_without += u64::from(qp.iterations());
+            }
+        }
+    }
+    qp.set_polish(true);
+    let paired_with = summary(with, it_with, 0, polished);
+    let paired_without = summary(without, it_without, 0, 0);
     println!(
-        "tick-percentiles {{\"tick\": {}, \"qp_solve\": {solve}, \"qp_solve_clarabel\": {clarabel}, \"realtime_policy\": {realtime}}}",
+        "tick-percentiles {{\"tick\": {}, \"qp_solve\": {solve}, \"qp_solve_clarabel\": {clarabel}, \"qp_solve_clarabel_paired_polished\": {paired_with}, \"qp_solve_clarabel_paired_unpolished\": {paired_without}, \"realtime_policy\": {realtime}}}",
         summary(tick, tick_iterations, tick_closed, tick_polished),
     );
 }
