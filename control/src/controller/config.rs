@@ -29,6 +29,9 @@ pub struct ControllerConfig {
     /// Gain of the normal-velocity loop when the normal direction is velocity-controlled, 1/s.
     pub normal_velocity_gain_per_s: f64,
     pub admittance: AdmittanceConfig,
+    /// Servo actuation: the admittance of the free directions on the measured wrench
+    /// (`compliance.rs`).
+    pub compliance: super::compliance::ComplianceConfig,
     pub friction_compensation: FrictionCompensation,
     /// Bandwidth of the joint disturbance observer (torque actuation), Hz; 0 turns it off. It
     /// estimates what the nominal model misses (link masses, friction) from the measured motion,
@@ -58,6 +61,7 @@ impl Default for ControllerConfig {
             contact_damping_per_s: 400.0,
             normal_velocity_gain_per_s: 60.0,
             admittance: AdmittanceConfig::default(),
+            compliance: super::compliance::ComplianceConfig::default(),
             friction_compensation: FrictionCompensation::default(),
             disturbance_observer_hz: 80.0,
             safe: SafeConfig::default(),
@@ -264,6 +268,11 @@ pub const FORCE_CAP_MAX_N: f64 = 25.0;
 pub enum ConfigError {
     #[error("{path}: not a finite number")]
     NonFinite { path: String },
+    #[error("{field}: {reason}")]
+    Compliance {
+        field: &'static str,
+        reason: &'static str,
+    },
     #[error("force_max_n must be positive")]
     ForceMaxNotPositive,
     #[error("safe.force_cap_n: {force_cap_n} N is outside (0, {FORCE_CAP_MAX_N}] N")]
@@ -411,6 +420,9 @@ impl ControllerConfig {
         {
             return Err(ConfigError::RetractDistanceOrRamp);
         }
+        self.compliance
+            .check()
+            .map_err(|(field, reason)| ConfigError::Compliance { field, reason })?;
         if let Some(h) = &self.holder {
             h.validate().map_err(ConfigError::Holder)?;
         }

@@ -34,6 +34,7 @@
 //! fails on them exactly as on a real infeasible problem.
 
 pub mod admittance;
+pub mod compliance;
 pub mod config;
 pub mod contact;
 pub mod dls;
@@ -62,6 +63,7 @@ pub use snapshot::QpSnapshot;
 
 use crate::hardware::{Actuation, ArmCommand, ArmState, WrenchSample, MAX_JOINTS};
 use crate::model::{invert_spd_in_place, FrameId, ModelData, ModelError, RobotModel};
+use compliance::Compliance;
 use contact::ContactMaps;
 use dls::DampedLeastSquares;
 use force::ForceEstimator;
@@ -69,7 +71,7 @@ use force_cap::ForceCap;
 use force_rate::ForceRate;
 use friction::JointFriction;
 use limits::TargetLimits;
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector2, Vector3, Vector6};
 use observer::DisturbanceObserver;
 use qp::{InnerQp, QpFailure, QpInputs, QpSetupError};
 use safe::SafeState;
@@ -96,6 +98,8 @@ pub struct Controller {
     friction: JointFriction,
     observer: DisturbanceObserver,
     outer: OuterLoop,
+    /// Servo actuation: the free directions' admittance on the measured wrench.
+    compliance: Compliance,
     qp: InnerQp,
     /// `M⁻¹`, the Cholesky factor's buffer, and `c + g` with the torque compensations.
     minv: DMatrix<f64>,
@@ -321,6 +325,7 @@ impl Controller {
             n,
             contact,
             outer,
+            compliance: Compliance::new(&cfg.compliance),
             qp,
             minv,
             chol,
@@ -396,6 +401,7 @@ impl Controller {
         self.safe = None;
         self.started = false;
         self.outer.reset();
+        self.compliance.reset();
         self.force_cap.reset();
     }
 
@@ -512,6 +518,8 @@ impl Controller {
         let f_meas = self.sense_contact(&r, ft, reference)?;
         self.invert_mass_matrix()?;
         let gains = reference.gains.unwrap_or(self.gains);
+        let (moved, gains) = self.comply(&r, reference, gains);
+        let reference = &moved;
         self.outer.update(&TaskState {
             q,
             qd,
@@ -539,6 +547,48 @@ impl Controller {
             face_pose: pose,
             qp_iterations: self.qp.iterations(),
         })
+    }
+
+    /// Servo actuation with the compliance on: steps the admittance of the free directions under
+    /// the measured wrench with this tick's stiffness `gains`, and returns the reference moved by
+    /// its offset, with the configured gains to track it (the learned ones act through the
+    /// admittance). Otherwise the reference and the gains as they are (torque actuation keeps the
+    /// paper's formulation). Before the sensor is zeroed, and while it is, the wrench is not
+    /// trusted: the offset relaxes.
+    fn comply(
+        &mut self,
+        r: &Matrix3<f64>,
+        reference: &Reference,
+        gains: TaskGains,
+    ) -> (Reference, TaskGains) {
+        if self.actuation != Actuation::Servo || !self.compliance.config().enabled() {
+            return (*reference, gains);
+        }
+        let w = &self.last_contact_wrench;
+        let trusted = self.estimator.is_zeroed() && !reference.zero_sensor;
+        let (force, moment) = if trusted {
+            (Vector2::new(w[0], w[1]), Vector3::new(w[3], w[4], w[5]))
+        } else {
+            (Vector2::zeros(), Vector3::zeros())
+        };
+        self.compliance
+            .update(&gains, &force, &moment, self.period_s);
+        let (x, v, a) = self.compliance.linear.state();
+        let (th, om, al) = self.compliance.angular.state();
+        let lift = |p: &Vector2<f64>| r * Vector3::new(p[0], p[1], 0.0);
+        let mut c = *reference;
+        c.position += lift(&x);
+        c.velocity += lift(&v);
+        c.acceleration += lift(&a);
+        c.rotation = reference.rotation * crate::so3::exp(&th);
+        c.angular_velocity += r * om;
+        c.angular_acceleration += r * al;
+        (c, self.gains)
+    }
+
+    /// The compliance's state (servo actuation), for checks and telemetry.
+    pub fn compliance(&self) -> &Compliance {
+        &self.compliance
     }
 
     /// The model terms and the contact maps at the control state; in torque actuation, where
