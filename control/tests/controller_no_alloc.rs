@@ -273,6 +273,18 @@ fn untouched(_: &mut ArmState) {}
 /// the controller: nothing should need them, but the first use of a code path may, e.g. lazily
 /// initialised statics in the standard library); everything after is checked.
 fn run_sequence(actuation: Actuation, cfg: ControllerConfig, fault: &str, strict: bool) {
+    run_sequence_with(actuation, cfg, fault, strict, false);
+}
+
+/// [`run_sequence`]; with `learned`, the sliding carries time-varying full gain matrices in
+/// `Reference.gains`, as a learned profile's (in servo actuation: the compliance's path).
+fn run_sequence_with(
+    actuation: Actuation,
+    cfg: ControllerConfig,
+    fault: &str,
+    strict: bool,
+    learned: bool,
+) {
     let label = format!("{actuation:?} {:?} {fault}", cfg.contact);
     let mut rig = Rig::new(actuation, cfg);
     let mut warm = Tally::default();
@@ -312,6 +324,16 @@ fn run_sequence(actuation: Actuation, cfg: ControllerConfig, fault: &str, strict
         if tau > 1.0 {
             reference.position = p0 + Vector3::z() * 0.05 * (tau - 1.0);
             reference.velocity = Vector3::z() * 0.05;
+            if learned {
+                let k = 500.0 + 400.0 * (tau * 7.0).sin();
+                let m = nalgebra::Matrix3::new(k, 50.0, 0.0, 50.0, 0.8 * k, 20.0, 0.0, 20.0, k);
+                reference.gains = Some(control::controller::TaskGains {
+                    ku_p: m,
+                    ku_d: nalgebra::Matrix3::identity() * 40.0,
+                    kr_p: m * 0.9,
+                    kr_d: nalgebra::Matrix3::identity() * 40.0,
+                });
+            }
         }
         let r = rig.cycle(&reference, &mut board, untouched);
         assert_eq!(r.mode, Mode::Running, "{label}: {:?}", r.fault);
@@ -409,6 +431,17 @@ fn torque_ticks_do_not_allocate() {
         ControllerConfig::default(),
         "infeasible",
         false,
+    );
+}
+
+#[test]
+fn servo_ticks_with_learned_gains_do_not_allocate() {
+    run_sequence_with(
+        Actuation::Servo,
+        ControllerConfig::default(),
+        "infeasible",
+        false,
+        true,
     );
 }
 

@@ -46,6 +46,9 @@ pub struct ComplianceConfig {
     pub damping_ratio: f64,
     /// Capacity of the energy tank, J (it starts full).
     pub tank_capacity_j: f64,
+    /// Cut-off of the first-order low-pass the controller puts on the sensed wrench before it
+    /// reaches the law (the sensor's moment noise would otherwise jitter the tilt), Hz.
+    pub wrench_filter_hz: f64,
 }
 
 impl Default for ComplianceConfig {
@@ -55,6 +58,7 @@ impl Default for ComplianceConfig {
             inertia_kg_m2: 0.01,
             damping_ratio: 1.0,
             tank_capacity_j: 0.005,
+            wrench_filter_hz: 4.0,
         }
     }
 }
@@ -71,6 +75,9 @@ impl ComplianceConfig {
         }
         if !(self.damping_ratio.is_finite() && self.damping_ratio > 0.0) {
             return Err(("compliance.damping_ratio", "must be finite and > 0"));
+        }
+        if !(self.wrench_filter_hz.is_finite() && self.wrench_filter_hz > 0.0) {
+            return Err(("compliance.wrench_filter_hz", "must be finite and > 0"));
         }
         if !ok(self.tank_capacity_j) {
             return Err(("compliance.tank_capacity_j", "must be finite and ≥ 0"));

@@ -100,6 +100,8 @@ pub struct Controller {
     outer: OuterLoop,
     /// Servo actuation: the free directions' admittance on the measured wrench.
     compliance: Compliance,
+    /// The wrench the compliance takes, low-passed (probe axes).
+    compliance_wrench: Vector6<f64>,
     qp: InnerQp,
     /// `M⁻¹`, the Cholesky factor's buffer, and `c + g` with the torque compensations.
     minv: DMatrix<f64>,
@@ -326,6 +328,7 @@ impl Controller {
             contact,
             outer,
             compliance: Compliance::new(&cfg.compliance),
+            compliance_wrench: Vector6::zeros(),
             qp,
             minv,
             chol,
@@ -402,6 +405,7 @@ impl Controller {
         self.started = false;
         self.outer.reset();
         self.compliance.reset();
+        self.compliance_wrench = Vector6::zeros();
         self.force_cap.reset();
     }
 
@@ -430,6 +434,12 @@ impl Controller {
             self.last_contact_wrench[4],
             self.last_contact_wrench[5],
         )
+    }
+
+    /// The sensed contact wrench on the probe at the last tick (probe axes, about the probe
+    /// origin), N and N·m.
+    pub fn contact_wrench(&self) -> &Vector6<f64> {
+        &self.last_contact_wrench
     }
 
     /// The force measured by the last tick, N.
@@ -550,40 +560,50 @@ impl Controller {
     }
 
     /// Servo actuation with the compliance on: steps the admittance of the free directions under
-    /// the measured wrench with this tick's stiffness `gains`, and returns the reference moved by
-    /// its offset, with the configured gains to track it (the learned ones act through the
-    /// admittance). Otherwise the reference and the gains as they are (torque actuation keeps the
-    /// paper's formulation). Before the sensor is zeroed, and while it is, the wrench is not
-    /// trusted: the offset relaxes.
+    /// the measured wrench (low-passed at `compliance.wrench_filter_hz`) with the stiffness of
+    /// this tick's learned gains, and returns the reference moved by its offset, with the
+    /// configured gains to track it (the learned ones act through the admittance). With no
+    /// learned gains in the reference (the configured ones are tracking gains, not an impedance),
+    /// and before and while the sensor is zeroed (its wrench is not trusted), the wrench is taken
+    /// as zero and the offset relaxes at the configured stiffness. Otherwise (torque actuation:
+    /// the paper's formulation) the reference and the gains as they are.
     fn comply(
         &mut self,
         r: &Matrix3<f64>,
         reference: &Reference,
         gains: TaskGains,
     ) -> (Reference, TaskGains) {
-        if self.actuation != Actuation::Servo || !self.compliance.config().enabled() {
+        let c = *self.compliance.config();
+        if self.actuation != Actuation::Servo || !c.enabled() {
             return (*reference, gains);
         }
-        let w = &self.last_contact_wrench;
-        let trusted = self.estimator.is_zeroed() && !reference.zero_sensor;
-        let (force, moment) = if trusted {
-            (Vector2::new(w[0], w[1]), Vector3::new(w[3], w[4], w[5]))
+        let active =
+            reference.gains.is_some() && self.estimator.is_zeroed() && !reference.zero_sensor;
+        let w = if active {
+            self.last_contact_wrench
         } else {
-            (Vector2::zeros(), Vector3::zeros())
+            Vector6::zeros()
         };
-        self.compliance
-            .update(&gains, &force, &moment, self.period_s);
+        let h = self.period_s;
+        let alpha = 1.0 - (-std::f64::consts::TAU * c.wrench_filter_hz * h).exp();
+        self.compliance_wrench += (w - self.compliance_wrench) * alpha;
+        let wf = &self.compliance_wrench;
+        // Along the sweep (probe y) the probe does not yield: the friction of sliding is there all
+        // the time and would only make it lag.
+        let force = Vector2::new(wf[0], 0.0);
+        let moment = Vector3::new(wf[3], wf[4], wf[5]);
+        self.compliance.update(&gains, &force, &moment, h);
         let (x, v, a) = self.compliance.linear.state();
         let (th, om, al) = self.compliance.angular.state();
         let lift = |p: &Vector2<f64>| r * Vector3::new(p[0], p[1], 0.0);
-        let mut c = *reference;
-        c.position += lift(&x);
-        c.velocity += lift(&v);
-        c.acceleration += lift(&a);
-        c.rotation = reference.rotation * crate::so3::exp(&th);
-        c.angular_velocity += r * om;
-        c.angular_acceleration += r * al;
-        (c, self.gains)
+        let mut moved = *reference;
+        moved.position += lift(&x);
+        moved.velocity += lift(&v);
+        moved.acceleration += lift(&a);
+        moved.rotation = reference.rotation * crate::so3::exp(&th);
+        moved.angular_velocity += r * om;
+        moved.angular_acceleration += r * al;
+        (moved, self.gains)
     }
 
     /// The compliance's state (servo actuation), for checks and telemetry.

@@ -2,6 +2,7 @@
 //! run would be: they measure what the paper measured. They stand above the service
 //! ([`crate::service`]): they use it, it never uses them.
 pub mod board;
+pub mod compliance;
 pub mod demonstrate;
 pub mod scan;
 
