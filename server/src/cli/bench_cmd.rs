@@ -27,6 +27,9 @@ pub struct BenchArgs {
 enum BenchWhat {
     /// Tick p99 without and with WebSocket clients, and REST p99 under load, during a scan.
     Server(ServerBenchArgs),
+    /// The servo compliance's A/B bench: a learned profile against stiff fixed gains on a
+    /// breathing, swaying back.
+    Admittance(super::bench_admittance::AdmittanceBenchArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -56,7 +59,10 @@ pub struct ServerBenchArgs {
 }
 
 pub fn run(a: BenchArgs) -> Result<(), CliError> {
-    let BenchWhat::Server(a) = a.what;
+    let a = match a.what {
+        BenchWhat::Server(a) => a,
+        BenchWhat::Admittance(a) => return super::bench_admittance::run_admittance(a),
+    };
     if !(a.phase_s >= 2.0 && a.phase_s <= 120.0) {
         return Err(CliError::Usage(format!(
             "--phase-s: {} is outside [2, 120]",

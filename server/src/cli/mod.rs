@@ -1,6 +1,7 @@
 //! Command-line subcommands.
 mod audit_cmd;
 mod bench_abort;
+mod bench_admittance;
 mod bench_client;
 mod bench_cmd;
 mod demonstrate_cmd;
