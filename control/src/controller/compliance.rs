@@ -1,4 +1,4 @@
-//! The probe's compliance in servo actuation: a 5-D admittance on the measured contact wrench in
+//! The probe's compliance in servo actuation: an admittance on the measured contact wrench in
 //! the directions the contact leaves free (probe `x`, `y`, and the three rotations; the normal has
 //! its own force admittance, `admittance.rs`),
 //! ```text
@@ -6,9 +6,12 @@
 //! ```
 //! where `x` is the offset of the commanded pose from the guidance's reference (probe axes:
 //! `[x, y]` in m, a rotation vector in rad), `w` the contact wrench on the probe (N, N·m), `M` a
-//! virtual mass / inertia, and `K_u^P`, `K_R^P` this tick's stiffness gains (a learned schedule's, or
-//! the configured ones), so the probe yields sideways and in tilt as the profile says. Damping is
-//! coordinated with stiffness at a fixed damping ratio `ζ` (`√` the symmetric matrix square root).
+//! virtual mass / inertia, and `K_u^P`, `K_R^P` this tick's stiffness gains, so the probe yields
+//! sideways and in tilt as the profile says. Damping is coordinated with stiffness at a fixed
+//! damping ratio `ζ` (`√` the symmetric matrix square root); a profile's learned damping gains are
+//! not used here. The controller (`Controller::comply`) feeds it only while a learned profile's
+//! gains are in the reference, with the wrench low-passed and its component along the sweep
+//! (probe `y`) zeroed, and tracks the moved reference with the configured gains.
 //!
 //! **Passivity.** With storage `H = ½ ẋᵀMẋ + ½ xᵀKx`, a time-varying stiffness adds
 //! `½ xᵀK̇x` to `Ḣ`: raising `K` while `x ≠ 0` pumps energy in (a swing, pushed at the ends).
@@ -240,6 +243,10 @@ impl Compliance {
         let k_lin: Matrix2<f64> = gains.ku_p.fixed_view::<2, 2>(0, 0) * self.cfg.mass_kg;
         let k_rot: Matrix3<f64> = gains.kr_p * self.cfg.inertia_kg_m2;
         self.take_stiffness(&k_lin, &k_rot);
+        if !self.initialised {
+            // No valid stiffness yet: no law to step (a mass alone would drift under the wrench).
+            return;
+        }
         let dissipated = self.linear.step(force, h) + self.angular.step(moment, h);
         self.tank_j = (self.tank_j + dissipated).min(self.cfg.tank_capacity_j);
     }
@@ -359,5 +366,37 @@ mod tests {
         let (r, ..) = c.angular.state();
         assert!((x[0] - 1.8 / 3600.0).abs() < 1e-9, "{x}");
         assert!((r[1] - 0.09 / 9.0).abs() < 1e-9, "{r}");
+    }
+
+    #[test]
+    fn bad_settings_are_refused_naming_the_field() {
+        let bad = ComplianceConfig {
+            damping_ratio: 0.0,
+            ..ComplianceConfig::default()
+        };
+        let cfg = crate::controller::ControllerConfig {
+            compliance: bad,
+            ..Default::default()
+        };
+        let e = cfg.validate().expect_err("ζ = 0 is refused").to_string();
+        assert!(e.contains("compliance.damping_ratio"), "{e}");
+        let bad = ComplianceConfig {
+            wrench_filter_hz: -1.0,
+            ..ComplianceConfig::default()
+        };
+        assert_eq!(bad.check().unwrap_err().0, "compliance.wrench_filter_hz");
+    }
+
+    #[test]
+    fn an_indefinite_or_non_finite_stiffness_is_refused_and_the_last_kept() {
+        let mut c = Compliance::new(&ComplianceConfig::default());
+        c.update(&gains(900.0), &Vector2::zeros(), &Vector3::zeros(), 0.004);
+        let mut g = gains(900.0);
+        g.kr_p[(2, 2)] = -50.0;
+        c.update(&g, &Vector2::zeros(), &Vector3::zeros(), 0.004);
+        assert_eq!(c.angular.k[(2, 2)], 9.0);
+        g.kr_p[(2, 2)] = f64::NAN;
+        c.update(&g, &Vector2::zeros(), &Vector3::zeros(), 0.004);
+        assert_eq!(c.angular.k[(2, 2)], 9.0);
     }
 }

@@ -10,7 +10,9 @@
 //!    observer's estimate (`observer.rs`) in torque actuation;
 //! 4. the outer loop, task by task (`tasks/`): posture, free-motion position, orientation and
 //!    contact force fill their rows of `v*`, and the normal task sets `a_n` (damping in torque
-//!    actuation, the admittance law of `admittance.rs` in servo actuation);
+//!    actuation, the admittance law of `admittance.rs` in servo actuation); in servo actuation
+//!    with a learned profile's gains the reference of the free directions is first moved by the
+//!    compliance (`compliance.rs`): the profile's stiffness as an admittance on the sensed wrench;
 //! 5. the inner QP over `u = [τ; f_c]` (`qp.rs`): solved in closed form when no inequality binds
 //!    (`equality_qp.rs`), otherwise by Clarabel, built once and updated in place;
 //! 6. the command: `τ` (torque), or the QP's joint accelerations integrated into a joint target
