@@ -28,12 +28,11 @@
 //! start plus the work the wrench did. `tests` check the identity of step 1 and, under an
 //! adversarial stiffness schedule, the bound (which fails with the tank removed).
 //!
-//! Real-time: fixed-size matrices only, no allocation, no panic (the matrix square root is an
-//! iteration-bounded eigen-decomposition; non-finite or indefinite gains are refused and the law
-//! keeps its last ones).
+//! Real-time: fixed-size matrices only, no allocation, no panic (the matrix square root is in
+//! closed form; non-finite or indefinite gains are refused and the law keeps its last ones).
 
 use super::reference::TaskGains;
-use nalgebra::{Matrix2, Matrix3, SMatrix, SVector, SymmetricEigen, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
 use serde::Deserialize;
 
 /// The `[controller.compliance]` table.
@@ -266,6 +265,9 @@ impl Compliance {
             }
             return;
         }
+        if *k_lin == self.linear.k && *k_rot == self.angular.k {
+            return;
+        }
         let cost = self.linear.stiffness_work(k_lin) + self.angular.stiffness_work(k_rot);
         if !cost.is_finite() {
             return;
@@ -297,29 +299,78 @@ impl Compliance {
 }
 
 /// `(K, 2ζ√(m K))` for a stiffness `k` (symmetrised), or `None` if it is not finite, symmetric
-/// positive semi-definite. `√` is the symmetric square root, by an eigen-decomposition bounded to
-/// 64 sweeps.
-macro_rules! coordinated {
-    ($name:ident, $mat:ty) => {
-        fn $name(k: &$mat, mass: f64, zeta: f64) -> Option<($mat, $mat)> {
-            if !k.iter().all(|v| v.is_finite()) {
-                return None;
-            }
-            let sym = (k + k.transpose()) * 0.5;
-            let eig = SymmetricEigen::try_new(sym, f64::EPSILON, 64)?;
-            let scale = 1.0 + eig.eigenvalues.amax();
-            if eig.eigenvalues.iter().any(|&l| l < -1e-9 * scale) {
-                return None;
-            }
-            let sqrt = eig.eigenvalues.map(|l| l.max(0.0).sqrt());
-            let root =
-                eig.eigenvectors * <$mat>::from_diagonal(&sqrt) * eig.eigenvectors.transpose();
-            Some((sym, root * (2.0 * zeta * mass.sqrt())))
-        }
+/// positive semi-definite. `√` is the symmetric square root in closed form (no iteration): for
+/// 2×2, `√A = (A + √det A · I) / √(tr A + 2√det A)`; for 3×3, from the eigenvalues `λ` (the
+/// trigonometric solution of the characteristic cubic) and `μ = √λ`,
+/// `√A = (p₁p₃ I + (p₁² − p₂) A − A²) / (p₁p₂ − p₃)` with `p` the elementary symmetric
+/// polynomials of `μ`.
+fn coordinated2(k: &Matrix2<f64>, mass: f64, zeta: f64) -> Option<(Matrix2<f64>, Matrix2<f64>)> {
+    if !k.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let a = (k + k.transpose()) * 0.5;
+    let (tr, det) = (a.trace(), a.determinant());
+    let scale = 1e-12 * (1.0 + tr.abs());
+    if tr < -scale || det < -scale * scale.max(tr.abs()) || a[(0, 0)] < -scale || a[(1, 1)] < -scale
+    {
+        return None;
+    }
+    let s = det.max(0.0).sqrt();
+    let t = (tr + 2.0 * s).max(0.0).sqrt();
+    let root = if t > 0.0 {
+        (a + Matrix2::identity() * s) / t
+    } else {
+        Matrix2::zeros()
     };
+    Some((a, root * (2.0 * zeta * mass.sqrt())))
 }
-coordinated!(coordinated2, Matrix2<f64>);
-coordinated!(coordinated3, Matrix3<f64>);
+
+/// See [`coordinated2`].
+fn coordinated3(k: &Matrix3<f64>, mass: f64, zeta: f64) -> Option<(Matrix3<f64>, Matrix3<f64>)> {
+    if !k.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let a = (k + k.transpose()) * 0.5;
+    let l = symmetric_eigenvalues3(&a);
+    let scale = 1e-9 * (1.0 + l[0].abs().max(l[2].abs()));
+    if l.iter().any(|&x| x < -scale) {
+        return None;
+    }
+    let mu = l.map(|x| x.max(0.0).sqrt());
+    let p1 = mu[0] + mu[1] + mu[2];
+    let p2 = mu[0] * mu[1] + mu[0] * mu[2] + mu[1] * mu[2];
+    let p3 = mu[0] * mu[1] * mu[2];
+    let den = p1 * p2 - p3;
+    let root = if den > 1e-300 {
+        (Matrix3::identity() * (p1 * p3) + a * (p1 * p1 - p2) - a * a) / den
+    } else if p1 > 0.0 {
+        // At most one non-zero eigenvalue: √A = A / √λ.
+        a / p1
+    } else {
+        Matrix3::zeros()
+    };
+    Some((a, root * (2.0 * zeta * mass.sqrt())))
+}
+
+/// The eigenvalues of a symmetric 3×3 matrix, descending (the trigonometric solution of its
+/// characteristic cubic).
+fn symmetric_eigenvalues3(a: &Matrix3<f64>) -> [f64; 3] {
+    let p1 = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let q = a.trace() / 3.0;
+    if p1 <= 1e-300 {
+        let mut d = [a[(0, 0)], a[(1, 1)], a[(2, 2)]];
+        d.sort_by(|x, y| y.total_cmp(x));
+        return d;
+    }
+    let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let e1 = q + 2.0 * p * phi.cos();
+    let e3 = q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos();
+    [e1, 3.0 * q - e1 - e3, e3]
+}
 
 #[cfg(test)]
 mod tests {

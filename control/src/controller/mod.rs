@@ -581,6 +581,17 @@ impl Controller {
         }
         let active =
             reference.gains.is_some() && self.estimator.is_zeroed() && !reference.zero_sensor;
+        let (x, v, _) = self.compliance.linear.state();
+        let (th, om, _) = self.compliance.angular.state();
+        let at_rest = x == Vector2::zeros()
+            && v == Vector2::zeros()
+            && th == Vector3::zeros()
+            && om == Vector3::zeros()
+            && self.compliance_wrench == Vector6::zeros();
+        if !active && at_rest {
+            // Nothing to relax: the reference as it is (no profile, or not yet in contact).
+            return (*reference, self.gains);
+        }
         let w = if active {
             self.last_contact_wrench
         } else {
