@@ -10,7 +10,9 @@
 //!    observer's estimate (`observer.rs`) in torque actuation;
 //! 4. the outer loop, task by task (`tasks/`): posture, free-motion position, orientation and
 //!    contact force fill their rows of `v*`, and the normal task sets `a_n` (damping in torque
-//!    actuation, the admittance law of `admittance.rs` in servo actuation);
+//!    actuation, the admittance law of `admittance.rs` in servo actuation); in servo actuation
+//!    with a learned profile's gains the reference of the free directions is first moved by the
+//!    compliance (`compliance.rs`): the profile's stiffness as an admittance on the sensed wrench;
 //! 5. the inner QP over `u = [τ; f_c]` (`qp.rs`): solved in closed form when no inequality binds
 //!    (`equality_qp.rs`), otherwise by Clarabel, built once and updated in place;
 //! 6. the command: `τ` (torque), or the QP's joint accelerations integrated into a joint target
@@ -34,6 +36,7 @@
 //! fails on them exactly as on a real infeasible problem.
 
 pub mod admittance;
+pub mod compliance;
 pub mod config;
 pub mod contact;
 pub mod dls;
@@ -63,6 +66,7 @@ pub use snapshot::QpSnapshot;
 
 use crate::hardware::{Actuation, ArmCommand, ArmState, WrenchSample, MAX_JOINTS};
 use crate::model::{invert_spd_in_place, FrameId, ModelData, ModelError, RobotModel};
+use compliance::Compliance;
 use contact::ContactMaps;
 use dls::DampedLeastSquares;
 use force::ForceEstimator;
@@ -70,7 +74,7 @@ use force_cap::ForceCap;
 use force_rate::ForceRate;
 use friction::JointFriction;
 use limits::TargetLimits;
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector2, Vector3, Vector6};
 use observer::DisturbanceObserver;
 use qp::{InnerQp, QpFailure, QpInputs, QpSetupError};
 use safe::SafeState;
@@ -97,6 +101,10 @@ pub struct Controller {
     friction: JointFriction,
     observer: DisturbanceObserver,
     outer: OuterLoop,
+    /// Servo actuation: the free directions' admittance on the measured wrench.
+    compliance: Compliance,
+    /// The wrench the compliance takes, low-passed (probe axes).
+    compliance_wrench: Vector6<f64>,
     qp: InnerQp,
     /// `M⁻¹`, the Cholesky factor's buffer, and `c + g` with the torque compensations.
     minv: DMatrix<f64>,
@@ -322,6 +330,8 @@ impl Controller {
             n,
             contact,
             outer,
+            compliance: Compliance::new(&cfg.compliance),
+            compliance_wrench: Vector6::zeros(),
             qp,
             minv,
             chol,
@@ -397,6 +407,8 @@ impl Controller {
         self.safe = None;
         self.started = false;
         self.outer.reset();
+        self.compliance.reset();
+        self.compliance_wrench = Vector6::zeros();
         self.force_cap.reset();
     }
 
@@ -425,6 +437,12 @@ impl Controller {
             self.last_contact_wrench[4],
             self.last_contact_wrench[5],
         )
+    }
+
+    /// The sensed contact wrench on the probe at the last tick (probe axes, about the probe
+    /// origin), N and N·m.
+    pub fn contact_wrench(&self) -> &Vector6<f64> {
+        &self.last_contact_wrench
     }
 
     /// The force measured by the last tick, N.
@@ -513,6 +531,8 @@ impl Controller {
         let f_meas = self.sense_contact(&r, ft, reference)?;
         self.invert_mass_matrix()?;
         let gains = reference.gains.unwrap_or(self.gains);
+        let (moved, gains) = self.comply(&r, reference, gains);
+        let reference = &moved;
         self.outer.update(&TaskState {
             q,
             qd,
@@ -540,6 +560,69 @@ impl Controller {
             face_pose: pose,
             qp_iterations: self.qp.iterations(),
         })
+    }
+
+    /// Servo actuation with the compliance on: steps the admittance of the free directions under
+    /// the measured wrench (low-passed at `compliance.wrench_filter_hz`) with the stiffness of
+    /// this tick's learned gains, and returns the reference moved by its offset, with the
+    /// configured gains to track it (the learned ones act through the admittance). With no
+    /// learned gains in the reference (the configured ones are tracking gains, not an impedance),
+    /// and before and while the sensor is zeroed (its wrench is not trusted), the wrench is taken
+    /// as zero and the offset relaxes at the configured stiffness. Otherwise (torque actuation:
+    /// the paper's formulation) the reference and the gains as they are.
+    fn comply(
+        &mut self,
+        r: &Matrix3<f64>,
+        reference: &Reference,
+        gains: TaskGains,
+    ) -> (Reference, TaskGains) {
+        let c = *self.compliance.config();
+        if self.actuation != Actuation::Servo || !c.enabled() {
+            return (*reference, gains);
+        }
+        let active =
+            reference.gains.is_some() && self.estimator.is_zeroed() && !reference.zero_sensor;
+        let (x, v, _) = self.compliance.linear.state();
+        let (th, om, _) = self.compliance.angular.state();
+        let at_rest = x == Vector2::zeros()
+            && v == Vector2::zeros()
+            && th == Vector3::zeros()
+            && om == Vector3::zeros()
+            && self.compliance_wrench == Vector6::zeros();
+        if !active && at_rest {
+            // Nothing to relax: the reference as it is (no profile, or not yet in contact).
+            return (*reference, self.gains);
+        }
+        let w = if active {
+            self.last_contact_wrench
+        } else {
+            Vector6::zeros()
+        };
+        let h = self.period_s;
+        let alpha = 1.0 - (-std::f64::consts::TAU * c.wrench_filter_hz * h).exp();
+        self.compliance_wrench += (w - self.compliance_wrench) * alpha;
+        let wf = &self.compliance_wrench;
+        // Along the sweep (probe y) the probe does not yield: the friction of sliding is there all
+        // the time and would only make it lag.
+        let force = Vector2::new(wf[0], 0.0);
+        let moment = Vector3::new(wf[3], wf[4], wf[5]);
+        self.compliance.update(&gains, &force, &moment, h);
+        let (x, v, a) = self.compliance.linear.state();
+        let (th, om, al) = self.compliance.angular.state();
+        let lift = |p: &Vector2<f64>| r * Vector3::new(p[0], p[1], 0.0);
+        let mut moved = *reference;
+        moved.position += lift(&x);
+        moved.velocity += lift(&v);
+        moved.acceleration += lift(&a);
+        moved.rotation = reference.rotation * crate::so3::exp(&th);
+        moved.angular_velocity += r * om;
+        moved.angular_acceleration += r * al;
+        (moved, self.gains)
+    }
+
+    /// The compliance's state (servo actuation), for checks and telemetry.
+    pub fn compliance(&self) -> &Compliance {
+        &self.compliance
     }
 
     /// The model terms and the contact maps at the control state; in torque actuation, where
