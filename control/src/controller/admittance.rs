@@ -3,7 +3,8 @@
 //! ```text
 //! v_in = k_p e_f + k_i ∫ e_f dt + ḟ_d / k_env,   e_f = f_d − f_meas,   |v_in| ≤ v_max
 //! ```
-//! with `k_p = ω_f / k_env` when a contact stiffness `k_env` is configured (the force loop as fast
+//! with `k_p = ω_f / k_env` for the contact stiffness `k_env` (configured or estimated, see
+//! `stiffness.rs`; the gain's and the yield reflex's may differ before the estimate converges) (the force loop as fast
 //! on soft tissue as on a board), and the yield reflex: when the pressing force is more than the
 //! margin above its reference (a patient moving toward the probe), the probe gives way as fast as
 //! the force's rate says the surface comes (`ḟ / k_env`), plus a gain per newton of the excess, up
@@ -11,6 +12,7 @@
 //! `a_n = g (−v_in − v_n)`. Real-time: no allocation, no panic.
 
 use super::config::AdmittanceConfig;
+use super::stiffness::StiffnessUse;
 
 /// The law's gains and its integral state.
 #[derive(Debug, Clone)]
@@ -41,7 +43,8 @@ impl Admittance {
     }
 
     /// The speed into the back for the force reference `f_d` (rate `f_d_rate`) and the measured
-    /// force `f_meas` (rate `f_meas_rate`, N/s), one period `dt` on.
+    /// force `f_meas` (rate `f_meas_rate`, N/s), one period `dt` on, on a contact of stiffness `k`
+    /// (a non-positive stiffness: the fixed gain `kp_m_per_s_per_n`, no feed-forward).
     pub fn speed(
         &mut self,
         f_d: f64,
@@ -49,9 +52,10 @@ impl Admittance {
         f_meas: f64,
         f_meas_rate: f64,
         dt: f64,
+        k: StiffnessUse,
     ) -> NormalSpeed {
         let c = &self.cfg;
-        let k_env = c.stiffness_estimate_n_per_m;
+        let (k_env, k_yield) = (k.gain_n_per_m, k.yield_n_per_m);
         let e_f = f_d - f_meas;
         self.integral_m_per_s = (self.integral_m_per_s + c.ki_m_per_s2_per_n * e_f * dt)
             .clamp(-c.max_speed_m_per_s, c.max_speed_m_per_s);
@@ -67,8 +71,8 @@ impl Admittance {
         let mut gain = self.velocity_gain_per_s;
         if excess > 0.0 {
             // Give way as fast as the surface comes, and more with the excess.
-            let surface = if k_env > 0.0 {
-                f_meas_rate.max(0.0) / k_env
+            let surface = if k_yield > 0.0 {
+                f_meas_rate.max(0.0) / k_yield
             } else {
                 0.0
             };
@@ -93,24 +97,30 @@ impl Admittance {
 mod tests {
     use super::*;
 
-    fn law(stiffness: f64) -> Admittance {
+    fn law() -> Admittance {
         let cfg = AdmittanceConfig {
-            stiffness_estimate_n_per_m: stiffness,
             yield_gain_m_per_s_per_n: 0.01,
             ..AdmittanceConfig::default()
         };
         Admittance::new(&cfg, 60.0)
     }
 
+    fn k(gain: f64, yielding: f64) -> StiffnessUse {
+        StiffnessUse {
+            gain_n_per_m: gain,
+            yield_n_per_m: yielding,
+        }
+    }
+
     #[test]
     fn too_little_force_moves_in_and_too_much_yields_out() {
-        let mut a = law(0.0);
-        let s = a.speed(10.0, 0.0, 8.0, 0.0, 0.004);
+        let mut a = law();
+        let s = a.speed(10.0, 0.0, 8.0, 0.0, 0.004, k(0.0, 0.0));
         // k_p e_f = 1.2e-3 · 2 N, into the back, at the normal gain.
         assert!((s.speed_in_m_per_s - 2.4e-3).abs() < 1e-12, "{s:?}");
         assert_eq!(s.gain_per_s, 60.0);
         // 4 N over the reference, 2 N past the margin: out at 0.01 m/s/N · 2 N on top of k_p e_f.
-        let s = a.speed(10.0, 0.0, 14.0, 0.0, 0.004);
+        let s = a.speed(10.0, 0.0, 14.0, 0.0, 0.004, k(0.0, 0.0));
         assert!(
             (s.speed_in_m_per_s - (-4.8e-3 - 0.02)).abs() < 1e-12,
             "{s:?}"
@@ -120,11 +130,17 @@ mod tests {
 
     #[test]
     fn with_a_stiffness_the_surface_rate_sets_the_yield_speed() {
-        let mut a = law(2000.0);
+        let mut a = law();
         // The force rises at 200 N/s on 2000 N/m: the surface comes at 0.1 m/s.
-        let s = a.speed(10.0, 0.0, 13.0, 200.0, 0.004);
+        let s = a.speed(10.0, 0.0, 13.0, 200.0, 0.004, k(2000.0, 2000.0));
         let kp_part = (24.0 / 2000.0 * -3.0f64).clamp(-0.02, 0.02);
         let want = kp_part - 0.1 - 0.01 * 1.0;
+        assert!((s.speed_in_m_per_s - want).abs() < 1e-12, "{s:?} vs {want}");
+        // The gain and the yield reflex each take their own stiffness: the gain the high prior
+        // (8000 N/m: a slower loop), the reflex the low one (1000 N/m: the surface at 0.2 m/s).
+        let s = a.speed(10.0, 0.0, 13.0, 200.0, 0.004, k(8000.0, 1000.0));
+        let kp_part = (24.0 / 8000.0 * -3.0f64).clamp(-0.02, 0.02);
+        let want = kp_part - 0.2 - 0.01 * 1.0;
         assert!((s.speed_in_m_per_s - want).abs() < 1e-12, "{s:?} vs {want}");
     }
 }

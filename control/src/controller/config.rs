@@ -114,8 +114,16 @@ pub struct AdmittanceConfig {
     /// `kp_m_per_s_per_n`, so the force loop is as fast on soft tissue as on a board, 1/s.
     pub force_bandwidth_per_s: f64,
     pub ki_m_per_s2_per_n: f64,
-    /// Expected contact stiffness, for the feed-forward of the force reference's rate.
+    /// Contact stiffness for the gain, the feed-forward of the force reference's rate and the
+    /// yield reflex, N/m: `> 0` fixes it; `0` estimates it online from the measured force against
+    /// the measured indentation (see [`super::stiffness`]).
     pub stiffness_estimate_n_per_m: f64,
+    /// The estimator's priors, N/m, used until its estimate has converged: the gain and the rate
+    /// feed-forward assume the stiffest contact expected (`max`: a slower force loop, never an
+    /// unstable one), the yield reflex the softest (`min`: it gives way faster than the surface
+    /// comes, never slower). `0 < min ≤ max`.
+    pub stiffness_prior_min_n_per_m: f64,
+    pub stiffness_prior_max_n_per_m: f64,
     /// Largest normal speed the admittance may command, m/s.
     pub max_speed_m_per_s: f64,
     /// The yield reflex (a patient moving toward the probe): when the pressing force is more than
@@ -136,6 +144,8 @@ impl Default for AdmittanceConfig {
             force_bandwidth_per_s: 24.0,
             ki_m_per_s2_per_n: 0.0,
             stiffness_estimate_n_per_m: 0.0,
+            stiffness_prior_min_n_per_m: 1_000.0,
+            stiffness_prior_max_n_per_m: 10_000.0,
             max_speed_m_per_s: 0.02,
             yield_margin_n: 2.0,
             yield_gain_m_per_s_per_n: 0.0,
@@ -285,6 +295,12 @@ pub enum ConfigError {
     WorkspaceBox { axis: usize, min_m: f64, max_m: f64 },
     #[error(transparent)]
     Holder(crate::bounds::OutOfRange),
+    #[error(
+        "admittance.stiffness_prior_min_n_per_m ({min}) and stiffness_prior_max_n_per_m ({max}) \
+         must satisfy 0 < min <= max, and admittance.stiffness_estimate_n_per_m ({fixed}) must be \
+         >= 0"
+    )]
+    StiffnessPrior { min: f64, max: f64, fixed: f64 },
     /// The configuration could not be turned into TOML to be checked (not expected).
     #[error("{0}")]
     Serialize(String),
@@ -413,6 +429,15 @@ impl ControllerConfig {
         }
         if let Some(h) = &self.holder {
             h.validate().map_err(ConfigError::Holder)?;
+        }
+        let a = &self.admittance;
+        let (min, max, fixed) = (
+            a.stiffness_prior_min_n_per_m,
+            a.stiffness_prior_max_n_per_m,
+            a.stiffness_estimate_n_per_m,
+        );
+        if !(min > 0.0 && min <= max && fixed >= 0.0) {
+            return Err(ConfigError::StiffnessPrior { min, max, fixed });
         }
         self.limits.validate()
     }

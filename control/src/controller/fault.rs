@@ -187,4 +187,7 @@ pub struct TickReport {
     /// Where images are taken; targets and holds stay in the probe frame.
     pub face_pose: Isometry3<f64>,
     pub qp_iterations: u32,
+    /// The back's contact stiffness as the controller estimates it (or as configured), N/m; 0
+    /// before any estimate. See [`super::Controller::stiffness_estimate_n_per_m`].
+    pub stiffness_estimate_n_per_m: f64,
 }

@@ -49,6 +49,7 @@ pub mod qp;
 pub mod reference;
 mod safe;
 pub mod snapshot;
+pub mod stiffness;
 pub mod tasks;
 
 pub use config::{
@@ -73,6 +74,7 @@ use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector3, Vector6};
 use observer::DisturbanceObserver;
 use qp::{InnerQp, QpFailure, QpInputs, QpSetupError};
 use safe::SafeState;
+use stiffness::{Excitation, StiffnessEstimator};
 use tasks::{OuterLoop, TaskState};
 
 /// The two-loop controller. Build once; call [`tick`](Self::tick) every period.
@@ -129,6 +131,12 @@ pub struct Controller {
     last_measured_force: f64,
     /// The contact wrench on the probe from the last tick, probe axes, about the probe origin.
     last_contact_wrench: Vector6<f64>,
+    /// The contact stiffness: configured, or estimated from the measured force against the
+    /// indentation at the measured joints (series with the holder's spring, if there is one).
+    stiffness: StiffnessEstimator,
+    /// Servo: the forward kinematics at the measured joints (the model is evaluated at the
+    /// commanded ones), for the stiffness estimate's indentation.
+    measured_data: ModelData,
 }
 
 /// How long the QP's joint accelerations may stay scaled down to the limit before it is a fault
@@ -238,12 +246,18 @@ impl Controller {
         if let Some(h) = &cfg.holder {
             // Through the holder's spring the probe meets the back in series with it: the force
             // loop and the yield reflex (force rate over stiffness: how fast the back comes) use
-            // the series stiffness while the slide is free.
+            // the series stiffness while the slide is free. A configured stiffness and the priors
+            // are the back's; an estimate (from the arm's side of the spring) is already in series.
             let a = &mut cfg.admittance;
             let k_h = h.stiffness_n_per_m();
-            if a.stiffness_estimate_n_per_m > 0.0 {
-                a.stiffness_estimate_n_per_m =
-                    a.stiffness_estimate_n_per_m * k_h / (a.stiffness_estimate_n_per_m + k_h);
+            for k in [
+                &mut a.stiffness_estimate_n_per_m,
+                &mut a.stiffness_prior_min_n_per_m,
+                &mut a.stiffness_prior_max_n_per_m,
+            ] {
+                if *k > 0.0 {
+                    *k = *k * k_h / (*k + k_h);
+                }
             }
         }
         let n = model.nv();
@@ -300,6 +314,7 @@ impl Controller {
         let mut q_cmd = [0.0; MAX_JOINTS];
         q_cmd[..n].copy_from_slice(q0);
         let period_s = actuation.period_s();
+        let measured_data = ModelData::new(&model);
         Ok(Self {
             estimator: ForceEstimator::new(tool, probe_in_sensor),
             force_rate: ForceRate::new(),
@@ -343,6 +358,12 @@ impl Controller {
             last_pose: pose,
             last_measured_force: 0.0,
             last_contact_wrench: Vector6::zeros(),
+            stiffness: StiffnessEstimator::new(
+                cfg.admittance.stiffness_estimate_n_per_m,
+                cfg.admittance.stiffness_prior_min_n_per_m,
+                cfg.admittance.stiffness_prior_max_n_per_m,
+            ),
+            measured_data,
             cfg,
         })
     }
@@ -431,6 +452,32 @@ impl Controller {
         self.last_measured_force
     }
 
+    /// The contact stiffness estimator (or the configured stiffness).
+    pub fn stiffness(&self) -> &StiffnessEstimator {
+        &self.stiffness
+    }
+
+    /// The back's stiffness as the controller estimates it, N/m (0 before any estimate; the
+    /// configured value when fixed). With a compliant holder the estimate, taken from the arm's
+    /// side of the spring, is the series stiffness `k k_h / (k + k_h)`; this is `k`, the back's
+    /// (the series value itself once it is within 5 % of `k_h`: the holder on its stop).
+    pub fn stiffness_estimate_n_per_m(&self) -> f64 {
+        let k_s = self.stiffness.estimate_n_per_m();
+        if !(k_s.is_finite() && k_s > 0.0) {
+            return 0.0;
+        }
+        if self.stiffness.is_fixed() {
+            return self.cfg.admittance.stiffness_estimate_n_per_m.max(0.0);
+        }
+        match &self.cfg.holder {
+            Some(h) if k_s < 0.95 * h.stiffness_n_per_m() => {
+                let k_h = h.stiffness_n_per_m();
+                k_s * k_h / (k_h - k_s)
+            }
+            _ => k_s,
+        }
+    }
+
     /// One control tick: reads the state, computes the command. Real-time: never allocates,
     /// locks or panics; a fault is reported in the [`TickReport`] and leads to the safe state.
     ///
@@ -510,6 +557,7 @@ impl Controller {
         let pose = self.evaluate_model(q, qd)?;
         let r = pose.rotation.to_rotation_matrix().into_inner();
         let f_meas = self.sense_contact(&r, ft, reference)?;
+        self.estimate_stiffness(arm, ft, reference, &pose, f_meas);
         self.invert_mass_matrix()?;
         let gains = reference.gains.unwrap_or(self.gains);
         self.outer.update(&TaskState {
@@ -524,6 +572,7 @@ impl Controller {
             gains: &gains,
             measured_force_n: f_meas,
             measured_force_rate_n_per_s: self.force_rate.rate_n_per_s(),
+            stiffness: self.stiffness.use_now(),
             dt: self.period_s,
         });
         self.compensate_joint_torques(qd);
@@ -538,7 +587,46 @@ impl Controller {
             probe_pose: pose,
             face_pose: pose,
             qp_iterations: self.qp.iterations(),
+            stiffness_estimate_n_per_m: self.stiffness_estimate_n_per_m(),
         })
+    }
+
+    /// Feeds the stiffness estimator this tick's sensor sample: the measured force against the
+    /// probe's position at the *measured* joints (in servo actuation the model is evaluated at the
+    /// commanded ones, so the forward kinematics are run again at the measured ones), under the
+    /// reference's normal excitation.
+    fn estimate_stiffness(
+        &mut self,
+        arm: &ArmState,
+        ft: &WrenchSample,
+        reference: &Reference,
+        pose: &Isometry3<f64>,
+        f_meas: f64,
+    ) {
+        if self.stiffness.is_fixed() {
+            return;
+        }
+        let measured = match self.actuation {
+            Actuation::Servo => {
+                self.model
+                    .forward_kinematics(&mut self.measured_data, arm.q());
+                self.model.frame_pose(&self.measured_data, self.probe)
+            }
+            _ => *pose,
+        };
+        let axis = measured.rotation * Vector3::z();
+        let excitation = match reference.normal {
+            NormalReference::Force { force_n, .. } => Excitation::Force(force_n),
+            NormalReference::Velocity { speed_m_per_s } => Excitation::Velocity(speed_m_per_s),
+        };
+        self.stiffness.observe(
+            ft.seq,
+            ft.t,
+            &measured.translation.vector,
+            &axis,
+            f_meas,
+            excitation,
+        );
     }
 
     /// The model terms and the contact maps at the control state; in torque actuation, where

@@ -91,6 +91,7 @@ impl Controller {
         // The model data serve the safe state's own poses; a running tick starts afresh.
         self.data_at_q_cmd = false;
         let measured_force_n = self.last_measured_force;
+        let stiffness_estimate_n_per_m = self.stiffness_estimate_n_per_m();
         let report = move |pose, fault| TickReport {
             fault,
             mode: Mode::Safe,
@@ -99,6 +100,7 @@ impl Controller {
             probe_pose: pose,
             face_pose: pose,
             qp_iterations: 0,
+            stiffness_estimate_n_per_m,
         };
         let Some(safe) = self.safe else {
             *command = ArmCommand::Hold;

@@ -71,6 +71,9 @@ pub struct BoardSetup {
     pub sim: SimConfig,
     /// The board's surface plane `x = board_x_m`, outward normal `−x`.
     pub board_x_m: f64,
+    /// The board's contact stiffness in the plant, N/m (default the rigid board's 20 N/mm). The
+    /// controller is not told it (it estimates it) unless `controller.admittance` fixes one.
+    pub board_stiffness_n_per_m: f64,
     /// Stroke start height and direction.
     pub start_z_m: f64,
     pub stroke_speed_m_per_s: f64,
@@ -81,9 +84,10 @@ pub struct BoardSetup {
 impl BoardSetup {
     pub fn new(profile: ForceProfile, actuation: Actuation) -> Self {
         let mut controller = ControllerConfig::default();
-        // The operator tells the controller what it presses on: a rigid board.
-        controller.admittance.stiffness_estimate_n_per_m =
-            ContactMaterial::rigid_board().stiffness_n_per_m;
+        // The controller estimates the board's stiffness online; the operator only says it is a
+        // board, so the priors span boards (5 to 50 N/mm), not backs.
+        controller.admittance.stiffness_prior_min_n_per_m = 5_000.0;
+        controller.admittance.stiffness_prior_max_n_per_m = 50_000.0;
         Self {
             profile,
             actuation,
@@ -93,6 +97,7 @@ impl BoardSetup {
             controller,
             sim: SimConfig::default(),
             board_x_m: 0.45,
+            board_stiffness_n_per_m: ContactMaterial::rigid_board().stiffness_n_per_m,
             start_z_m: 0.15,
             stroke_speed_m_per_s: 0.05,
             rt_priority: None,
@@ -116,6 +121,8 @@ pub struct BoardRow {
     pub position_ref: Vector3<f64>,
     pub rotation_error_deg: f64,
     pub command: [f64; 6],
+    /// The controller's estimate of the contact stiffness, N/m (0: none yet).
+    pub stiffness_estimate_n_per_m: f64,
 }
 
 pub use crate::service::ErrorFigures;
@@ -332,6 +339,7 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
                     position_ref: reference.position,
                     rotation_error_deg: so3::angle_between(&r_true, &self.r_d).to_degrees(),
                     command: cmd,
+                    stiffness_estimate_n_per_m: report.stiffness_estimate_n_per_m,
                 });
             }
         }
@@ -381,7 +389,10 @@ pub fn run(model: &RobotModel, setup: BoardSetup) -> Result<BoardOutcome, BoardE
     let board = FlatBoard::new(
         Vector3::new(setup.board_x_m, 0.0, 0.0),
         -Vector3::x(),
-        ContactMaterial::rigid_board(),
+        ContactMaterial {
+            stiffness_n_per_m: setup.board_stiffness_n_per_m,
+            ..ContactMaterial::rigid_board()
+        },
     )
     .ok_or_else(|| BoardError::Setup("bad board".into()))?;
     let sim = Simulator::new(

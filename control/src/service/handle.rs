@@ -463,14 +463,10 @@ fn prepare_backend(
     }
 }
 
-/// The controller, holding its posture at `q0`; the contact stiffness it assumes is the phantom's
-/// unless configured.
+/// The controller, holding its posture at `q0`. The contact stiffness it assumes is the
+/// configuration's, or (0) its own online estimate: never the phantom's.
 fn prepare_controller(cfg: &ServiceConfig, q0: &[f64]) -> Result<Controller, ServiceError> {
-    let mut controller_cfg = cfg.controller.clone();
-    if controller_cfg.admittance.stiffness_estimate_n_per_m <= 0.0 {
-        controller_cfg.admittance.stiffness_estimate_n_per_m =
-            cfg.phantom.material().stiffness_n_per_m;
-    }
+    let controller_cfg = cfg.controller.clone();
     let mut controller = Controller::new(cfg.model.clone(), controller_cfg, cfg.actuation, q0)
         .map_err(ServiceError::Controller)?;
     controller.set_posture(q0);

@@ -50,6 +50,8 @@ pub struct TaskState<'a> {
     /// Pressing force from the sensor, N, and its rate, N/s.
     pub measured_force_n: f64,
     pub measured_force_rate_n_per_s: f64,
+    /// The contact stiffness the normal direction assumes this tick (estimated or configured).
+    pub stiffness: crate::controller::stiffness::StiffnessUse,
     /// Control period, s.
     pub dt: f64,
 }

@@ -2,7 +2,8 @@
 //! QP's contact constraint `J_c q̈ + J̇_c q̇ = a_n` imposes (METHOD.md's rigid contact is `a_n = 0`).
 //! With `v_n = J_c q̇` along the normal, positive out of the back:
 //! ```text
-//! force reference, torque:  a_n = −D_n (v_n − v_ff),   v_ff = −ḟ_d / k_env   (the contact is a spring)
+//! force reference, torque:  a_n = −D_n (v_n − v_ff),   v_ff = −ḟ_d / k_env   (the contact is a spring;
+//!                                                    k_env configured or estimated: stiffness.rs)
 //! force reference, servo:   a_n = g (−v_in − v_n),      v_in from the admittance law
 //! speed reference:          a_n = g_v (−v_d − v_n)
 //! tangential (n_c = 3):     a_t = −D_n v_t
@@ -20,7 +21,6 @@ pub struct NormalTask {
     nc: usize,
     damping_per_s: f64,
     velocity_gain_per_s: f64,
-    stiffness_n_per_m: f64,
     admittance: Admittance,
 }
 
@@ -31,7 +31,6 @@ impl NormalTask {
             nc,
             damping_per_s: cfg.contact_damping_per_s,
             velocity_gain_per_s: cfg.normal_velocity_gain_per_s,
-            stiffness_n_per_m: cfg.admittance.stiffness_estimate_n_per_m,
             admittance: Admittance::new(&cfg.admittance, cfg.normal_velocity_gain_per_s),
         }
     }
@@ -68,6 +67,7 @@ impl NormalTask {
                         x.measured_force_n,
                         x.measured_force_rate_n_per_s,
                         x.dt,
+                        x.stiffness,
                     );
                     // v_n is outward; the admittance speed is inward.
                     s.gain_per_s * (-s.speed_in_m_per_s - v_n)
@@ -75,7 +75,7 @@ impl NormalTask {
                 _ => {
                     // Damp the normal velocity about the one the force reference's rate needs on
                     // a contact of the expected stiffness (outward positive, so the sign flips).
-                    let k = self.stiffness_n_per_m;
+                    let k = x.stiffness.gain_n_per_m;
                     let v_ff = if k > 0.0 { -rate_n_per_s / k } else { 0.0 };
                     -self.damping_per_s * (v_n - v_ff)
                 }
