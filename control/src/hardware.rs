@@ -185,6 +185,11 @@ pub struct Truth {
     pub contact_normal_force: f64,
     /// Whether any part of the probe face touches the surface.
     pub in_contact: bool,
+    /// The contact's stiffness along the probe axis `a`, `aᵀ K_pp a` with `K_pp` the translational
+    /// block of the contact model's `−∂w/∂x`, N/m: what pressing the face 1 m further along its
+    /// axis would add to the force, with the points in contact now (less than the material's
+    /// stiffness while only part of the face touches a curved back). 0 out of contact.
+    pub contact_stiffness_n_per_m: f64,
 }
 
 /// A change to the world only a simulator can make (fault-injection tests).

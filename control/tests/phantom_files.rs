@@ -40,7 +40,11 @@ fn the_reference_file_loads() {
         (p.tissue_depth_m() - 0.015).abs() < 1e-9,
         "default from BMI"
     );
-    assert!((p.material().stiffness_n_per_m - 4000.0).abs() < 1e-6);
+    // BMI 22's 4 N/mm times the patient's factor (seed 1), 0.8× over L5, 1.25× over T1.
+    let k = 4000.0 * control::phantom::stiffness::patient_factor(1);
+    assert!((p.stiffness_at_n_per_m(0.0) - 0.8 * k).abs() < 1e-6);
+    assert!((p.stiffness_at_n_per_m(p.spine_length_m()) - 1.25 * k).abs() < 1e-6);
+    assert!((p.material().stiffness_n_per_m - 0.5 * (0.8 + 1.25) * k).abs() < 1e-6);
 }
 
 #[test]
@@ -175,6 +179,9 @@ fn optional_fields_override_the_bmi_defaults() {
     let p = load(&text).expect("loads");
     assert!((p.tissue_depth_m() - 0.025).abs() < 1e-12);
     assert!((p.material().stiffness_n_per_m - 2500.0).abs() < 1e-9);
+    // The override is uniform along the spine.
+    assert!((p.stiffness_at_n_per_m(0.0) - 2500.0).abs() < 1e-9);
+    assert!((p.stiffness_at_n_per_m(0.3) - 2500.0).abs() < 1e-9);
     assert_eq!(p.seed(), 9);
     let hump = GOOD.replace("side = \"right\"", "side = \"right\"\nrib_hump_m = 0.0");
     let flat = load(&hump).expect("loads");

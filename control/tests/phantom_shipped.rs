@@ -280,6 +280,11 @@ fn the_back_is_a_surface_the_simulator_takes() {
             "{}",
             q.signed_distance_m
         );
-        assert_eq!(q.material, p.material());
+        // The material, with the local stiffness (L5's, the lumbar one).
+        let local = control::sim::ContactMaterial {
+            stiffness_n_per_m: p.stiffness_at_n_per_m(0.0),
+            ..p.material()
+        };
+        assert_eq!(q.material, local);
     }
 }

@@ -41,6 +41,49 @@ fn a_shortened_scan_on_a_curved_phantom_meets_the_targets() {
         out.lateral_mm
     );
     assert!(out.frames.len() > 300, "{} frames", out.frames.len());
+    stiffness_converged_before_the_sweep(&out, "right-thoracic-25");
+}
+
+/// The controller's own estimate of the back's stiffness (never told it) is within 20 % of the
+/// true local stiffness when the sweep starts: the plant's contact stiffness along the probe axis
+/// there (the face's points in contact on the phantom's material; the truth only in the check).
+fn stiffness_converged_before_the_sweep(out: &scan::ScanOutcome, tag: &str) {
+    let s = &out.stiffness;
+    let (est, truth) = (s.estimate_start_n_per_m, s.true_start_n_per_m);
+    eprintln!(
+        "{tag}: stiffness estimate at the sweep's start {est:.0} N/m, true contact {truth:.0}, \
+         material {:.0}; over the sweep median error {:.1} %, max {:.1} %",
+        s.material_start_n_per_m, s.error_median_pct, s.error_max_pct
+    );
+    assert!(
+        truth > 0.0 && (est - truth).abs() <= 0.2 * truth,
+        "{tag}: stiffness estimate {est:.0} N/m at the sweep's start, true {truth:.0}"
+    );
+}
+
+/// The force target holds on a back half and twice as stiff as the default (the controller
+/// estimating the stiffness, not told it), and the estimate converges on both.
+#[test]
+fn scans_on_half_and_twice_the_stiffness_meet_the_force_target() {
+    for scale in [0.5, 2.0] {
+        let mut ph = phantom("straight");
+        ph.scale_stiffness(scale);
+        let mut setup = ScanSetup::new(Actuation::Servo);
+        setup.length_m = Some(0.02);
+        let out = scan::run(&model(), &ph, setup).expect("scan runs");
+        let tag = format!("straight ×{scale}");
+        assert!(
+            out.completed && out.faults.is_empty(),
+            "{tag}: {:?}",
+            out.faults
+        );
+        assert!(
+            out.force.rms <= 0.3 && out.force.max_abs <= 1.0,
+            "{tag}: force {:?}",
+            out.force
+        );
+        stiffness_converged_before_the_sweep(&out, &tag);
+    }
 }
 
 #[test]

@@ -144,9 +144,10 @@ fn off_the_skin_m(truth: &Truth) -> f64 {
 }
 
 /// How far off the skin a probe backed off by the safe state's distance from pressing `force_n`
-/// must be at least, m: the distance less the tissue's compression at that force, less 2 mm.
+/// must be at least, m: the distance less the tissue's compression at that force (on its softest
+/// part), less 2 mm.
 fn backed_off_floor_m(force_n: f64) -> f64 {
-    let k = phantom().material().stiffness_n_per_m;
+    let k = phantom().stiffness_profile().range().0;
     SafeConfig::default().retract_distance_m - force_n / k - 0.002
 }
 

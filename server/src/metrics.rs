@@ -379,6 +379,7 @@ mod tests {
             update_us,
             dropped: 0,
             ft_wrench: [0.0; 6],
+            stiffness_estimate_n_per_m: 0.0,
         }
     }
 

@@ -19,12 +19,16 @@
 //! the *reference* asks for (`Δf_d` with a force reference, `k̂ v_d Δt` with an inward velocity
 //! reference, both in newtons),
 //! ```text
-//! S_zf ← λ S_zf + z Δf,   S_zx ← λ S_zx + z Δx,   k̂ = S_zf / S_zx,   λ = exp(−Δt / T_mem)
+//! S_zf ← λ S_zf + z Δf,   S_zx ← λ S_zx + z Δx,   k̂ = S_zf / S_zx
 //! ```
 //! Forgetting runs only on increments that carry an instrument (directional forgetting): while the
 //! reference is constant (a constant-force sweep) the estimate is held, not forgotten; whenever the
 //! reference moves (the approach from contact onset, the force ramp, a varying force profile, the
-//! lift) it is updated with memory `T_mem` ([`MEMORY_S`]). Each increment's residual
+//! lift) it is updated. The memory runs along the reference-driven force, not time,
+//! `λ = exp(−|z| / F_mem)` ([`MEMORY_N`]): the estimate is the slope over the last few newtons of
+//! loading, the contact's tangent near the force it now presses with (on a curved back the face
+//! touches with more of itself as it presses: the slope at 2 N is not the slope at 10 N). Each
+//! increment's residual
 //! `Δf − k̂ Δx` is clipped (Huber) at [`RESIDUAL_CLIP_N`] plus 30 % of the prediction, so that a
 //! surface jump or a sensor spike cannot pull the estimate far. Sensor bias is removed by the
 //! zeroing and cancels in increments; the sensor's white noise averages out in the sums.
@@ -49,8 +53,8 @@ pub const CONTACT_N: f64 = 0.5;
 pub const INCREMENT_S: f64 = 0.02;
 /// Longest gap between the two ends of an increment, s: beyond it the increment is dropped.
 const MAX_GAP_S: f64 = 0.1;
-/// Memory of the estimate along the time the reference moves, s.
-pub const MEMORY_S: f64 = 1.0;
+/// Memory of the estimate along the force the reference moves through, N.
+pub const MEMORY_N: f64 = 2.0;
 /// Reference-driven force the instrument must have accumulated before the estimate is used, N.
 pub const CONVERGED_N: f64 = 1.5;
 /// The constant part of the residual clip, N (a few times the noise of a difference).
@@ -216,7 +220,8 @@ impl StiffnessEstimator {
             let clip = RESIDUAL_CLIP_N + 0.3 * predicted.abs();
             df = predicted + (df - predicted).clamp(-clip, clip);
         }
-        let lambda = (-dt / MEMORY_S).exp();
+        // Forgetting as much as the increment brings.
+        let lambda = (-z.abs() / MEMORY_N).exp();
         self.s_zf = lambda * self.s_zf + z * df;
         self.s_zx = lambda * self.s_zx + z * dx;
         self.excitation_n = lambda * self.excitation_n + z.abs();
@@ -228,18 +233,15 @@ impl StiffnessEstimator {
     }
 
     /// The instrument of the increment from `a` to `b`, N: the force increment the reference asked
-    /// for. A velocity reference asks for `k v Δt` (with the best stiffness known so far); a switch
-    /// between reference kinds carries none.
+    /// for. A velocity reference asks for `k v Δt`, taken with the priors' geometric mean for `k`
+    /// (not the running estimate: that carries the sensor's last noise, which the increment's `Δf`
+    /// carries too, and the two would correlate into a bias); a switch between reference kinds
+    /// carries none.
     fn instrument(&self, a: &Sample, b: &Sample, dt: f64) -> f64 {
         match (a.excitation, b.excitation) {
             (Excitation::Force(fa), Excitation::Force(fb)) => fb - fa,
             (Excitation::Velocity(va), Excitation::Velocity(vb)) => {
-                let k = if self.estimate.is_finite() {
-                    self.estimate.clamp(self.prior_min, self.prior_max)
-                } else {
-                    (self.prior_min * self.prior_max).sqrt()
-                };
-                0.5 * (va + vb) * dt * k
+                0.5 * (va + vb) * dt * (self.prior_min * self.prior_max).sqrt()
             }
             _ => 0.0,
         }
@@ -309,7 +311,7 @@ mod tests {
             if t < 0.8 {
                 0.0
             } else {
-                0.001 * (3.0 * t).sin()
+                0.001 * (3.0 * (t - 0.8)).sin()
             }
         };
         let f_of = |t: f64| {

@@ -123,6 +123,8 @@ pub struct BoardRow {
     pub command: [f64; 6],
     /// The controller's estimate of the contact stiffness, N/m (0: none yet).
     pub stiffness_estimate_n_per_m: f64,
+    /// Truth: the plant's contact stiffness along the probe axis, N/m (NaN on drivers).
+    pub contact_stiffness_true_n_per_m: f64,
 }
 
 pub use crate::service::ErrorFigures;
@@ -144,6 +146,8 @@ pub struct BoardOutcome {
     pub stats: LoopStats,
     /// Whether the stroke ran to its end.
     pub completed: bool,
+    /// The controller's estimate of the board's stiffness over the stroke against the plant's.
+    pub stiffness: super::tissue::StiffnessFigures,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -340,6 +344,10 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
                     rotation_error_deg: so3::angle_between(&r_true, &self.r_d).to_degrees(),
                     command: cmd,
                     stiffness_estimate_n_per_m: report.stiffness_estimate_n_per_m,
+                    contact_stiffness_true_n_per_m: self
+                        .io
+                        .truth
+                        .map_or(f64::NAN, |tr| tr.contact_stiffness_n_per_m),
                 });
             }
         }
@@ -454,7 +462,14 @@ pub fn run_with_hardware<H: Hardware + 'static>(
             da.to_degrees()
         )));
     }
-    run_on(model, setup, hw, &q0, want)
+    // No plant here: the board's true stiffness is not known.
+    let mut out = run_on(model, setup, hw, &q0, want)?;
+    out.stiffness = super::tissue::StiffnessFigures::of(
+        out.rows
+            .iter()
+            .map(|r| (r.stiffness_estimate_n_per_m, f64::NAN, f64::NAN)),
+    );
+    Ok(out)
 }
 
 fn run_on<H: Hardware + 'static>(
@@ -514,7 +529,16 @@ fn run_on<H: Hardware + 'static>(
         .iter()
         .map(|r| r.rotation_error_deg)
         .fold(0.0, f64::max);
+    let k_true = setup.board_stiffness_n_per_m;
+    let stiffness = super::tissue::StiffnessFigures::of(rows.iter().map(|r| {
+        (
+            r.stiffness_estimate_n_per_m,
+            r.contact_stiffness_true_n_per_m,
+            k_true,
+        )
+    }));
     Ok(BoardOutcome {
+        stiffness,
         force_true,
         force_measured,
         position_mm,

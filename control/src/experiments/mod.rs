@@ -4,5 +4,6 @@
 pub mod board;
 pub mod demonstrate;
 pub mod scan;
+pub mod tissue;
 
 pub use crate::service::io::{Watchdog, FAULT_DISCONNECTED, FAULT_INVALID_DATA};

@@ -96,6 +96,9 @@ pub use crate::service::{FrameRecord, ScanRow};
 /// What a scan measured.
 pub struct ScanOutcome {
     pub rows: Vec<ScanRow>,
+    /// The controller's contact-stiffness estimate over the sweep against the phantom's local
+    /// stiffness (truth).
+    pub stiffness: super::tissue::StiffnessFigures,
     pub frames: Vec<FrameRecord>,
     /// The sweep frames' pixels, frame-major: frame `k` of `frames` is
     /// `pixels[k·w·h .. (k+1)·w·h]` with `(w, h) = frame_size` (row-major, as [`Frame::pixels`]).
@@ -344,6 +347,13 @@ fn run_inner(
         force_setpoint_n: result.force_setpoint_n,
         stats,
         frames_dropped: result.frames.len().saturating_sub(frames.len()),
+        stiffness: super::tissue::StiffnessFigures::of(result.rows.iter().map(|r| {
+            (
+                r.stiffness_estimate_n_per_m,
+                r.contact_stiffness_true_n_per_m,
+                r.stiffness_true_n_per_m,
+            )
+        })),
         rows: result.rows,
         frames,
         pixels,

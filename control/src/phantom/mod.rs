@@ -47,10 +47,12 @@
 
 mod reach;
 pub mod spec;
+pub mod stiffness;
 mod surface;
 
 pub use reach::{ProbePlacement, ReachError, ReachReport};
 pub use spec::{CurveKind, CurveSpec, PhantomError, PhantomSpec, Side};
+pub use stiffness::StiffnessProfile;
 pub use surface::BackSurface;
 
 use crate::sim::ContactMaterial;
@@ -78,6 +80,7 @@ pub struct Level(u8);
 impl Level {
     pub const T1: Level = Level(0);
     pub const T2: Level = Level(1);
+    pub const T10: Level = Level(9);
     pub const T11: Level = Level(10);
     pub const T12: Level = Level(11);
     pub const L1: Level = Level(12);
@@ -386,6 +389,8 @@ pub struct Phantom {
     tissue_depth_m: f64,
     fat_m: f64,
     material: ContactMaterial,
+    /// The back's stiffness along the spine (see [`stiffness`]).
+    stiffness: StiffnessProfile,
     /// Tip heights by level index (T1 = spine length .. L5 = 0).
     heights: [f64; LEVELS],
     coronal: CoronalCurve,
@@ -578,8 +583,17 @@ impl Phantom {
             .collect();
         let tissue_depth_m = spec.tissue_depth();
         let fat_m = spec::default_fat_m(spec.bmi).min(0.7 * tissue_depth_m);
+        let stiffness = match spec.tissue_stiffness_n_per_mm {
+            Some(k) => StiffnessProfile::uniform(k * 1000.0),
+            None => StiffnessProfile::default_for(
+                spec.stiffness_n_per_mm() * 1000.0,
+                spec.seed.unwrap_or(1),
+                heights[Level::L1.index()],
+                heights[Level::T10.index()],
+            ),
+        };
         let material = ContactMaterial {
-            stiffness_n_per_m: spec.stiffness_n_per_mm() * 1000.0,
+            stiffness_n_per_m: stiffness.mean(),
             hunt_crossley_s_per_m: 20.0,
             friction_mu: 0.15,
             viscous_n_s_per_m: 5.0,
@@ -589,6 +603,7 @@ impl Phantom {
             tissue_depth_m,
             fat_m,
             material,
+            stiffness,
             heights,
             coronal,
             rotation,
@@ -710,10 +725,29 @@ impl Phantom {
         self.spec.seed.unwrap_or(1)
     }
 
-    /// What the probe presses into: the tissue's stiffness, Hunt–Crossley damping 20 s/m, gel
-    /// friction μ = 0.15, viscous drag 5 N·s/m.
+    /// What the probe presses into: Hunt–Crossley damping 20 s/m, gel friction μ = 0.15, viscous
+    /// drag 5 N·s/m, and the tissue's stiffness, here the mean of its profile along the spine
+    /// ([`Phantom::stiffness_at_n_per_m`] is the local one the contact model uses). Truth: nothing
+    /// in the loop reads it.
     pub fn material(&self) -> ContactMaterial {
         self.material
+    }
+
+    /// The back's stiffness along the spine (truth).
+    pub fn stiffness_profile(&self) -> &StiffnessProfile {
+        &self.stiffness
+    }
+
+    /// The back's stiffness under the probe face at height `s` along the spine, N/m (truth).
+    pub fn stiffness_at_n_per_m(&self, s: f64) -> f64 {
+        self.stiffness.at(s)
+    }
+
+    /// Makes the whole back `factor` times as stiff (for evaluations over stiffness; `factor` > 0).
+    pub fn scale_stiffness(&mut self, factor: f64) {
+        self.stiffness = self.stiffness.scaled(factor);
+        self.material.stiffness_n_per_m = self.stiffness.mean();
+        self.surface = BackSurface::new(self);
     }
 
     /// The back surface for the contact model (a cheap clone).

@@ -166,8 +166,10 @@ pub struct PhantomSpec {
     /// 35).
     #[serde(default)]
     pub tissue_depth_m: Option<f64>,
-    /// Normal stiffness of the back under the whole probe face, N/mm, in [0.2, 50]. Default from
-    /// `bmi` (4 N/mm at 22, 2.7 N/mm at 35).
+    /// Normal stiffness of the back under the whole probe face, N/mm, in [0.2, 50], uniform along
+    /// the spine. Default: a profile from `bmi` (4 N/mm at 22, 2.7 N/mm at 35), the patient (a
+    /// factor 0.8–1.25 drawn from `seed`) and the level (0.8× lumbar, 1.25× thoracic); see
+    /// [`super::stiffness`].
     #[serde(default)]
     pub tissue_stiffness_n_per_mm: Option<f64>,
     /// Seed of the phantom's tissue texture (fat septa, muscle striations). Default 1.
@@ -218,7 +220,8 @@ pub fn default_tissue_depth_m(bmi: f64) -> f64 {
     (0.015 + 0.0016 * (bmi - 22.0)).clamp(0.006, 0.06)
 }
 
-/// Default stiffness of the back under the probe face for a body mass index, N/mm.
+/// Default stiffness of the back under the probe face for a body mass index, N/mm, before the
+/// patient's and the level's factors (see [`super::stiffness`]).
 pub fn default_stiffness_n_per_mm(bmi: f64) -> f64 {
     (4.0 - 0.1 * (bmi - 22.0)).clamp(1.5, 6.0)
 }

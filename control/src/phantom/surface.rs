@@ -14,7 +14,7 @@
 //! `H_i`) and dipping by 0.3 `H_i` on the concave side. The signed distance is the first-order
 //! `(n − h)/√(1 + |∇h|²)`, exact on the surface; the gradient is analytic.
 
-use super::{CoronalCurve, Phantom, PhantomFrame, RaisedCosine, LEVELS};
+use super::{CoronalCurve, Phantom, PhantomFrame, RaisedCosine, StiffnessProfile, LEVELS};
 use crate::sim::{ContactMaterial, Surface, SurfaceQuery};
 use nalgebra::Vector3;
 
@@ -35,6 +35,8 @@ const CONCAVE_DIP: f64 = 0.3;
 pub struct BackSurface {
     frame: PhantomFrame,
     material: ContactMaterial,
+    /// The stiffness along the spine: a query's material has the one at its height `s`.
+    stiffness: StiffnessProfile,
     depth_m: f64,
     muscle_m: f64,
     muscle_r_m: f64,
@@ -75,6 +77,7 @@ impl BackSurface {
                 out: Vector3::z(),
             },
             material: ContactMaterial::soft_tissue(),
+            stiffness: StiffnessProfile::uniform(ContactMaterial::soft_tissue().stiffness_n_per_m),
             depth_m: 0.0,
             muscle_m: 0.0,
             muscle_r_m: 0.03,
@@ -122,6 +125,7 @@ impl BackSurface {
         let mut s = Self {
             frame: *ph.frame(),
             material: ph.material(),
+            stiffness: *ph.stiffness_profile(),
             depth_m: ph.tissue_depth_m(),
             muscle_m: 0.0010 + 0.0015 * t,
             muscle_r_m: 0.030 + 0.010 * t,
@@ -222,6 +226,7 @@ impl BackSurface {
         &self.frame
     }
 
+    /// The material but for its stiffness, which varies along the spine (see `query`).
     pub fn material(&self) -> &ContactMaterial {
         &self.material
     }
@@ -236,7 +241,10 @@ impl Surface for BackSurface {
         SurfaceQuery {
             signed_distance_m: (l.z - h) / norm,
             normal: self.frame.dir_to_world(&n_local),
-            material: self.material,
+            material: ContactMaterial {
+                stiffness_n_per_m: self.stiffness.at(l.y),
+                ..self.material
+            },
         }
     }
 }

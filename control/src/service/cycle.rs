@@ -219,7 +219,16 @@ impl ServiceCycle {
         };
         task.last_moment = self.controller.contact_moment();
         task.note_force(seen.map_or(f64::NAN, |s| s.force_n));
-        task.record_row(t, seen, report.measured_force_n, reference);
+        task.record_row(
+            t,
+            seen,
+            report.measured_force_n,
+            reference,
+            report.stiffness_estimate_n_per_m,
+            self.io
+                .truth
+                .map_or(f64::NAN, |tr| tr.contact_stiffness_n_per_m),
+        );
         if report.mode == Mode::Safe {
             task.end.get_or_insert(ScanEnd::Aborted);
             safe_state_done(&self.controller, t, &mut task.fault_t)
@@ -512,6 +521,7 @@ impl ServiceCycle {
             update_us: self.last_update_us,
             dropped: self.dropped,
             ft_wrench: self.io.ft.wrench.into(),
+            stiffness_estimate_n_per_m: self.controller.stiffness_estimate_n_per_m(),
         }
     }
 }

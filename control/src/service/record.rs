@@ -47,6 +47,13 @@ pub struct ScanRow {
     pub probe_r_m: f64,
     pub offset_filtered_m: f64,
     pub locked: bool,
+    /// The controller's estimate of the back's contact stiffness, N/m (0: none yet).
+    pub stiffness_estimate_n_per_m: f64,
+    /// Truth: the phantom's material stiffness at the probe's height `s_m`, N/m (evaluation only).
+    pub stiffness_true_n_per_m: f64,
+    /// Truth: the contact's stiffness along the probe axis in the plant (the points of the face in
+    /// contact now; see [`crate::hardware::Truth`]), N/m; NaN without a simulator.
+    pub contact_stiffness_true_n_per_m: f64,
 }
 
 /// One frame's record: when, where, and what the detector said.

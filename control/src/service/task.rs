@@ -491,6 +491,8 @@ impl ScanTask {
         seen: Option<Seen>,
         measured: f64,
         reference: &Reference,
+        stiffness_estimate_n_per_m: f64,
+        contact_stiffness_true_n_per_m: f64,
     ) {
         let (Some(Phase::Sweep { t0, .. }), Some(seen)) = (self.phase, seen) else {
             return;
@@ -519,6 +521,9 @@ impl ScanTask {
             probe_r_m: l.x,
             offset_filtered_m: self.guidance.offset_m(),
             locked: self.guidance.locked(),
+            stiffness_estimate_n_per_m,
+            stiffness_true_n_per_m: self.phantom.stiffness_at_n_per_m(l.y),
+            contact_stiffness_true_n_per_m,
         });
     }
 

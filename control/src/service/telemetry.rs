@@ -107,11 +107,14 @@ pub struct Sample {
     /// as the sensor gives it (`force_measured_n` is the controller's estimate of the contact
     /// force from it).
     pub ft_wrench: [f64; 6],
+    /// The controller's estimate of the back's contact stiffness, N/m (0 before any estimate; the
+    /// configured one when fixed).
+    pub stiffness_estimate_n_per_m: f64,
 }
 
 /// The fields of a serialised [`Sample`], in their order: the wire format (`force_true_n` is not
 /// one of them).
-pub const SAMPLE_FIELDS: [&str; 16] = [
+pub const SAMPLE_FIELDS: [&str; 17] = [
     "seq",
     "t",
     "scan_id",
@@ -128,6 +131,7 @@ pub const SAMPLE_FIELDS: [&str; 16] = [
     "update_us",
     "dropped",
     "ft_wrench",
+    "stiffness_estimate_n_per_m",
 ];
 
 /// Fault codes in telemetry for the controller's own faults.
@@ -170,7 +174,7 @@ pub fn fault_code(f: &Fault) -> u16 {
     }
 }
 
-const SAMPLE_WORDS: usize = 32;
+const SAMPLE_WORDS: usize = 33;
 
 impl Words<SAMPLE_WORDS> for Sample {
     fn to_words(&self, w: &mut [u64; SAMPLE_WORDS]) {
@@ -199,6 +203,7 @@ impl Words<SAMPLE_WORDS> for Sample {
         for i in 0..6 {
             w[26 + i] = f64_to_word(self.ft_wrench[i]);
         }
+        w[32] = f64_to_word(self.stiffness_estimate_n_per_m);
     }
     fn from_words(w: &[u64; SAMPLE_WORDS]) -> Self {
         Self {
@@ -219,6 +224,7 @@ impl Words<SAMPLE_WORDS> for Sample {
             update_us: word_to_f64(w[24]),
             dropped: w[25],
             ft_wrench: std::array::from_fn(|i| word_to_f64(w[26 + i])),
+            stiffness_estimate_n_per_m: word_to_f64(w[32]),
         }
     }
 }
@@ -374,6 +380,7 @@ mod tests {
             update_us: 40.0,
             dropped: 0,
             ft_wrench: [0.0, 0.0, 9.5, 0.0, 0.0, 0.0],
+            stiffness_estimate_n_per_m: 3000.0,
         };
         let text = serde_json::to_string(&s).expect("serialises");
         let names = SAMPLE_FIELDS;

@@ -465,12 +465,20 @@ impl Plant {
             (self.probe_pose.translation.vector - axis * self.holder_deflection_m()).into(),
             self.probe_pose.rotation,
         );
+        let k = &self.contact_state.stiffness;
+        let mut contact_stiffness_n_per_m = 0.0;
+        for i in 0..3 {
+            for j in 0..3 {
+                contact_stiffness_n_per_m += axis[i] * k[(i, j)] * axis[j];
+            }
+        }
         Truth {
             t: self.time_s(),
             probe_pose: face,
             contact_wrench: self.contact_state.wrench,
             contact_normal_force: self.contact_state.normal_force_n,
             in_contact: self.contact_state.in_contact(),
+            contact_stiffness_n_per_m,
         }
     }
 

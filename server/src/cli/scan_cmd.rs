@@ -74,6 +74,14 @@ pub struct ScanArgs {
     /// has `peak_force_n` and `events`.
     #[arg(long = "inject", value_parser = parse_injection)]
     inject: Vec<control::inject::Injection>,
+    /// The phantom's back, times as stiff as its file makes it (0.1–10; the profile along the
+    /// spine is kept). The controller is not told: it estimates the stiffness online.
+    #[arg(long = "stiffness-scale", default_value_t = 1.0)]
+    stiffness_scale: f64,
+    /// Hand the controller the phantom's true stiffness at the sweep's start instead (the old
+    /// behaviour, for comparison with the estimate; fixed for the whole scan).
+    #[arg(long = "tell-stiffness")]
+    tell_stiffness: bool,
     /// Print one JSON object (the only output format).
     #[arg(long)]
     json: bool,
@@ -119,7 +127,15 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
     let urdf = crate::cli::resolve_config_path(&a.urdf);
     let model = RobotModel::from_urdf_file(&urdf).map_err(|e| CliError::Usage(e.to_string()))?;
     let phantom_path = crate::cli::resolve_config_path(&a.phantom);
-    let phantom = Phantom::from_file(&phantom_path).map_err(|e| CliError::Usage(e.to_string()))?;
+    let mut phantom =
+        Phantom::from_file(&phantom_path).map_err(|e| CliError::Usage(e.to_string()))?;
+    if !(0.1..=10.0).contains(&a.stiffness_scale) {
+        return Err(CliError::Usage(format!(
+            "--stiffness-scale: {} is outside [0.1, 10]",
+            a.stiffness_scale
+        )));
+    }
+    phantom.scale_stiffness(a.stiffness_scale);
     let mut setup = ScanSetup::new(a.actuation);
     let mut hardware = control::hw::config::HardwareConfig::default();
     let mut calibration = None;
@@ -172,6 +188,10 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
     setup.start_lateral_m = a.start_offset_mm / 1000.0;
     setup.guidance.speed_m_per_s = a.speed_mm_s / 1000.0;
     setup.rt_priority = (a.rt_priority > 0).then_some(a.rt_priority);
+    if a.tell_stiffness {
+        setup.controller.admittance.stiffness_estimate_n_per_m =
+            phantom.stiffness_at_n_per_m(setup.start_s_m);
+    }
     if let Some(p) = &a.profile {
         let profile = crate::cli::learn_cmd::read_profile(p)?;
         setup.profile = Some(
@@ -285,6 +305,19 @@ pub fn run(a: ScanArgs) -> Result<(), CliError> {
             "realtime_policy": s.realtime_policy,
         },
         "faults": faults,
+        // The world the controller was not told about. `stiffness_n_per_mm` is truth (the
+        // phantom's local material stiffness under the probe at the sweep's end), the estimate is
+        // the controller's there; `stiffness` adds the sweep's start, the plant's contact
+        // stiffness along the probe axis (truth) and the estimate's error against it.
+        "world": {
+            "stiffness_n_per_mm": out.stiffness.material_end_n_per_m / 1000.0,
+            "stiffness_estimate_n_per_mm": out.stiffness.estimate_end_n_per_m / 1000.0,
+            "stiffness_sweep_start_n_per_mm": out.stiffness.material_start_n_per_m / 1000.0,
+            "stiffness_estimate_sweep_start_n_per_mm": out.stiffness.estimate_start_n_per_m / 1000.0,
+            "stiffness_scale": a.stiffness_scale,
+            "stiffness_told": a.tell_stiffness,
+        },
+        "stiffness": super::sim_cmd::stiffness_json(&out.stiffness),
         "curves": recon.as_ref().map(super::reconstruct_cmd::curves_json),
         "truth": super::reconstruct_cmd::truth_json(&phantom),
         "reconstruction": recon.as_ref().map(super::reconstruct_cmd::recon_json),

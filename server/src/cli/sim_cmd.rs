@@ -50,9 +50,35 @@ pub struct BoardArgs {
     /// TOML file with `[controller]` and `[sim]` tables overriding the defaults.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// The plant's board stiffness, times the rigid board's 20 N/mm (0.1–10). The controller is
+    /// not told it: it estimates it online.
+    #[arg(long = "stiffness-scale", default_value_t = 1.0)]
+    stiffness_scale: f64,
+    /// Hand the controller the plant's true board stiffness instead (the old behaviour, for
+    /// comparison with the estimate).
+    #[arg(long = "tell-stiffness")]
+    tell_stiffness: bool,
     /// Print one JSON object (the only output format).
     #[arg(long)]
     json: bool,
+}
+
+/// The JSON of a stiffness estimate against its truth (`"true_*"`: the plant's contact stiffness
+/// along the probe axis, `"material_*"`: the surface material's; both truth, null when unknown).
+pub(crate) fn stiffness_json(
+    f: &control::experiments::tissue::StiffnessFigures,
+) -> serde_json::Value {
+    let mm = |x: f64| x / 1000.0;
+    json!({
+        "estimate_start_n_per_mm": mm(f.estimate_start_n_per_m),
+        "estimate_end_n_per_mm": mm(f.estimate_end_n_per_m),
+        "true_start_n_per_mm": mm(f.true_start_n_per_m),
+        "true_end_n_per_mm": mm(f.true_end_n_per_m),
+        "material_start_n_per_mm": mm(f.material_start_n_per_m),
+        "material_end_n_per_mm": mm(f.material_end_n_per_m),
+        "error_median_pct": f.error_median_pct,
+        "error_max_pct": f.error_max_pct,
+    })
 }
 
 /// An experiment's `--config FILE`: its `[controller]` and `[sim]` tables (validated) and its
@@ -146,15 +172,38 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
             a.duration
         )));
     }
+    if !(0.1..=10.0).contains(&a.stiffness_scale) {
+        return Err(CliError::Usage(format!(
+            "--stiffness-scale: {} is outside [0.1, 10]",
+            a.stiffness_scale
+        )));
+    }
     let urdf = crate::cli::resolve_config_path(&a.urdf);
     let model = RobotModel::from_urdf_file(&urdf).map_err(|e| CliError::Usage(e.to_string()))?;
     let mut setup = BoardSetup::new(a.reference, a.actuation);
     let mut hardware = control::hw::config::HardwareConfig::default();
     if let Some(path) = &a.config {
         let (controller, sim, hw) = read_config(path)?;
+        // The board run's priors span boards, not backs, unless the file says otherwise.
+        let priors = &setup.controller.admittance;
+        let (lo, hi) = (
+            priors.stiffness_prior_min_n_per_m,
+            priors.stiffness_prior_max_n_per_m,
+        );
         setup.controller = controller;
+        let defaults = control::controller::AdmittanceConfig::default();
+        let a = &mut setup.controller.admittance;
+        if a.stiffness_prior_min_n_per_m == defaults.stiffness_prior_min_n_per_m
+            && a.stiffness_prior_max_n_per_m == defaults.stiffness_prior_max_n_per_m
+        {
+            (a.stiffness_prior_min_n_per_m, a.stiffness_prior_max_n_per_m) = (lo, hi);
+        }
         setup.sim = sim;
         hardware = hw;
+    }
+    setup.board_stiffness_n_per_m *= a.stiffness_scale;
+    if a.tell_stiffness {
+        setup.controller.admittance.stiffness_estimate_n_per_m = setup.board_stiffness_n_per_m;
     }
     let on_drivers = !hardware.is_simulated();
     check_drivers(on_drivers, a.speed, a.actuation)?;
@@ -188,6 +237,7 @@ fn run_board(a: BoardArgs) -> Result<(), CliError> {
         "force_measured": {"rms_n": out.force_measured.rms, "max_abs_n": out.force_measured.max_abs},
         "position": {"rms_mm": out.position_mm.rms, "max_mm": out.position_mm.max_abs},
         "orientation": {"max_deg": out.orientation_max_deg},
+        "stiffness": stiffness_json(&out.stiffness),
         "tick": {
             "p50_us": s.update_time.percentile_us(50.0),
             "p99_us": s.update_time.percentile_us(99.0),

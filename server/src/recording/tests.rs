@@ -24,6 +24,7 @@ fn sample(seq: u64, t: f64, scan_id: Option<i64>) -> Sample {
         update_us: 120.0,
         dropped: 0,
         ft_wrench: [0.5, -0.25, 9.5, 0.01, -0.02, 0.003],
+        stiffness_estimate_n_per_m: 0.0,
     }
 }
 
