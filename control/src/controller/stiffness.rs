@@ -29,8 +29,9 @@
 //! loading, the contact's tangent near the force it now presses with (on a curved back the face
 //! touches with more of itself as it presses: the slope at 2 N is not the slope at 10 N). Each
 //! increment's residual
-//! `Δf − k̂ Δx` is clipped (Huber) at [`RESIDUAL_CLIP_N`] plus 30 % of the prediction, so that a
-//! surface jump or a sensor spike cannot pull the estimate far. Sensor bias is removed by the
+//! `Δf − k̂ Δx` is clipped (Huber) at [`RESIDUAL_CLIP_N`] plus 30 % of the prediction (until the
+//! estimate has converged, the priors' geometric mean predicts), so that a surface jump, the transient of
+//! touching a stiff surface or a sensor spike cannot pull the estimate far. Sensor bias is removed by the
 //! zeroing and cancels in increments; the sensor's white noise averages out in the sums.
 //!
 //! # Before the estimate exists: which error is safe
@@ -215,11 +216,17 @@ impl StiffnessEstimator {
             return;
         }
         let (dx, mut df) = (axis.dot(&(p_m - a.p)), f_n - a.f);
-        if self.estimate.is_finite() {
-            let predicted = self.estimate * dx;
-            let clip = RESIDUAL_CLIP_N + 0.3 * predicted.abs();
-            df = predicted + (df - predicted).clamp(-clip, clip);
-        }
+        // Until the estimate has converged the prediction is the priors' geometric mean's: the
+        // first increments after touch (an impact's transient on a stiff surface, a ratio of
+        // small sums) cannot seed it.
+        let k_pred = if self.converged() {
+            self.estimate
+        } else {
+            (self.prior_min * self.prior_max).sqrt()
+        };
+        let predicted = k_pred * dx;
+        let clip = RESIDUAL_CLIP_N + 0.3 * predicted.abs();
+        df = predicted + (df - predicted).clamp(-clip, clip);
         // Forgetting as much as the increment brings.
         let lambda = (-z.abs() / MEMORY_N).exp();
         self.s_zf = lambda * self.s_zf + z * df;
