@@ -71,6 +71,9 @@ pub struct BoardSetup {
     pub sim: SimConfig,
     /// The board's surface plane `x = board_x_m`, outward normal `−x`.
     pub board_x_m: f64,
+    /// The board's contact stiffness in the plant, N/m (default the rigid board's 20 N/mm). The
+    /// controller is not told it (it estimates it) unless `controller.admittance` fixes one.
+    pub board_stiffness_n_per_m: f64,
     /// Stroke start height and direction.
     pub start_z_m: f64,
     pub stroke_speed_m_per_s: f64,
@@ -81,9 +84,10 @@ pub struct BoardSetup {
 impl BoardSetup {
     pub fn new(profile: ForceProfile, actuation: Actuation) -> Self {
         let mut controller = ControllerConfig::default();
-        // The operator tells the controller what it presses on: a rigid board.
-        controller.admittance.stiffness_estimate_n_per_m =
-            ContactMaterial::rigid_board().stiffness_n_per_m;
+        // The controller estimates the board's stiffness online; the operator only says it is a
+        // board, so the priors span boards (5 to 50 N/mm), not backs.
+        controller.admittance.stiffness_prior_min_n_per_m = 5_000.0;
+        controller.admittance.stiffness_prior_max_n_per_m = 50_000.0;
         Self {
             profile,
             actuation,
@@ -93,6 +97,7 @@ impl BoardSetup {
             controller,
             sim: SimConfig::default(),
             board_x_m: 0.45,
+            board_stiffness_n_per_m: ContactMaterial::rigid_board().stiffness_n_per_m,
             start_z_m: 0.15,
             stroke_speed_m_per_s: 0.05,
             rt_priority: None,
@@ -116,6 +121,10 @@ pub struct BoardRow {
     pub position_ref: Vector3<f64>,
     pub rotation_error_deg: f64,
     pub command: [f64; 6],
+    /// The controller's estimate of the contact stiffness, N/m (0: none yet).
+    pub stiffness_estimate_n_per_m: f64,
+    /// Truth: the plant's contact stiffness along the probe axis, N/m (NaN on drivers).
+    pub contact_stiffness_true_n_per_m: f64,
 }
 
 pub use crate::service::ErrorFigures;
@@ -137,6 +146,8 @@ pub struct BoardOutcome {
     pub stats: LoopStats,
     /// Whether the stroke ran to its end.
     pub completed: bool,
+    /// The controller's estimate of the board's stiffness over the stroke against the plant's.
+    pub stiffness: super::tissue::StiffnessFigures,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -332,6 +343,11 @@ impl<H: Hardware + ?Sized> Cycle<H> for BoardCycle {
                     position_ref: reference.position,
                     rotation_error_deg: so3::angle_between(&r_true, &self.r_d).to_degrees(),
                     command: cmd,
+                    stiffness_estimate_n_per_m: report.stiffness_estimate_n_per_m,
+                    contact_stiffness_true_n_per_m: self
+                        .io
+                        .truth
+                        .map_or(f64::NAN, |tr| tr.contact_stiffness_n_per_m),
                 });
             }
         }
@@ -381,7 +397,10 @@ pub fn run(model: &RobotModel, setup: BoardSetup) -> Result<BoardOutcome, BoardE
     let board = FlatBoard::new(
         Vector3::new(setup.board_x_m, 0.0, 0.0),
         -Vector3::x(),
-        ContactMaterial::rigid_board(),
+        ContactMaterial {
+            stiffness_n_per_m: setup.board_stiffness_n_per_m,
+            ..ContactMaterial::rigid_board()
+        },
     )
     .ok_or_else(|| BoardError::Setup("bad board".into()))?;
     let sim = Simulator::new(
@@ -443,7 +462,14 @@ pub fn run_with_hardware<H: Hardware + 'static>(
             da.to_degrees()
         )));
     }
-    run_on(model, setup, hw, &q0, want)
+    // No plant here: the board's true stiffness is not known.
+    let mut out = run_on(model, setup, hw, &q0, want)?;
+    out.stiffness = super::tissue::StiffnessFigures::of(
+        out.rows
+            .iter()
+            .map(|r| (r.stiffness_estimate_n_per_m, f64::NAN, f64::NAN)),
+    );
+    Ok(out)
 }
 
 fn run_on<H: Hardware + 'static>(
@@ -503,7 +529,16 @@ fn run_on<H: Hardware + 'static>(
         .iter()
         .map(|r| r.rotation_error_deg)
         .fold(0.0, f64::max);
+    let k_true = setup.board_stiffness_n_per_m;
+    let stiffness = super::tissue::StiffnessFigures::of(rows.iter().map(|r| {
+        (
+            r.stiffness_estimate_n_per_m,
+            r.contact_stiffness_true_n_per_m,
+            k_true,
+        )
+    }));
     Ok(BoardOutcome {
+        stiffness,
         force_true,
         force_measured,
         position_mm,
