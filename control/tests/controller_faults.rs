@@ -580,12 +580,26 @@ fn force_cap(actuation: Actuation) {
             k_seen += 1;
         }
     }
-    // Two samples: fault on the second, force over the cap.
+    // The single spike may have made the yield reflex give way (it reads the spike as the back
+    // coming at the probe); the force settles back at the setpoint before the two-sample spike.
+    let t_spike = rig.t();
+    while (rig.ctrl.measured_force_n() - 15.0).abs() > 0.5 {
+        assert_eq!(rig.step(&reference).mode, Mode::Running);
+        assert!(
+            rig.t() - t_spike < 2.0,
+            "{actuation:?}: the force did not settle after the spike"
+        );
+    }
+    // Two samples: fault on the second, force over the cap. The reading sticks at twice the first
+    // one's (a sensor fault): doubling each live sample would let the yield reflex, which takes the
+    // first for the back coming at the probe, unload the probe below half the cap within one
+    // sample (servo: 13 → 5 N in 10 ms on the rigid board), and no second sample would be over it.
     let start_seq = rig.ft.seq + 1;
+    let mut stuck = None;
     let fault = loop {
         let r = rig.step_with(&reference, |_, ft| {
             if ft.seq >= start_seq {
-                ft.wrench *= 2.0;
+                ft.wrench = *stuck.get_or_insert(ft.wrench * 2.0);
             }
         });
         if let Some(f) = r.fault {

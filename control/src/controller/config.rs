@@ -31,7 +31,7 @@ pub struct ControllerConfig {
     pub admittance: AdmittanceConfig,
     /// Servo actuation: the admittance of the free directions on the measured wrench
     /// (`compliance.rs`).
-    pub compliance: super::compliance::ComplianceConfig,
+    pub compliance: super::compliance_config::ComplianceConfig,
     pub friction_compensation: FrictionCompensation,
     /// Bandwidth of the joint disturbance observer (torque actuation), Hz; 0 turns it off. It
     /// estimates what the nominal model misses (link masses, friction) from the measured motion,
@@ -61,7 +61,7 @@ impl Default for ControllerConfig {
             contact_damping_per_s: 400.0,
             normal_velocity_gain_per_s: 60.0,
             admittance: AdmittanceConfig::default(),
-            compliance: super::compliance::ComplianceConfig::default(),
+            compliance: super::compliance_config::ComplianceConfig::default(),
             friction_compensation: FrictionCompensation::default(),
             disturbance_observer_hz: 80.0,
             safe: SafeConfig::default(),

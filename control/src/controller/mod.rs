@@ -35,8 +35,10 @@
 //! faults before the QP), so the QP's pressing-force bounds are crossed for one solve and Clarabel
 //! fails on them exactly as on a real infeasible problem.
 
+mod adapt;
 pub mod admittance;
 pub mod compliance;
+pub mod compliance_config;
 pub mod config;
 pub mod contact;
 pub mod dls;
@@ -75,11 +77,11 @@ use force_cap::ForceCap;
 use force_rate::ForceRate;
 use friction::JointFriction;
 use limits::TargetLimits;
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector2, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Vector3, Vector6};
 use observer::DisturbanceObserver;
 use qp::{InnerQp, QpFailure, QpInputs, QpSetupError};
 use safe::SafeState;
-use stiffness::{Excitation, StiffnessEstimator};
+use stiffness::StiffnessEstimator;
 use tasks::{OuterLoop, TaskState};
 
 /// The two-loop controller. Build once; call [`tick`](Self::tick) every period.
@@ -460,41 +462,9 @@ impl Controller {
         )
     }
 
-    /// The sensed contact wrench on the probe at the last tick (probe axes, about the probe
-    /// origin), N and N·m.
-    pub fn contact_wrench(&self) -> &Vector6<f64> {
-        &self.last_contact_wrench
-    }
-
     /// The force measured by the last tick, N.
     pub fn measured_force_n(&self) -> f64 {
         self.last_measured_force
-    }
-
-    /// The contact stiffness estimator (or the configured stiffness).
-    pub fn stiffness(&self) -> &StiffnessEstimator {
-        &self.stiffness
-    }
-
-    /// The back's stiffness as the controller estimates it, N/m (0 before any estimate; the
-    /// configured value when fixed). With a compliant holder the estimate, taken from the arm's
-    /// side of the spring, is the series stiffness `k k_h / (k + k_h)`; this is `k`, the back's
-    /// (the series value itself once it is within 5 % of `k_h`: the holder on its stop).
-    pub fn stiffness_estimate_n_per_m(&self) -> f64 {
-        let k_s = self.stiffness.estimate_n_per_m();
-        if !(k_s.is_finite() && k_s > 0.0) {
-            return 0.0;
-        }
-        if self.stiffness.is_fixed() {
-            return self.cfg.admittance.stiffness_estimate_n_per_m.max(0.0);
-        }
-        match &self.cfg.holder {
-            Some(h) if k_s < 0.95 * h.stiffness_n_per_m() => {
-                let k_h = h.stiffness_n_per_m();
-                k_s * k_h / (k_h - k_s)
-            }
-            _ => k_s,
-        }
     }
 
     /// One control tick: reads the state, computes the command. Real-time: never allocates,
@@ -610,107 +580,6 @@ impl Controller {
             qp_iterations: self.qp.iterations(),
             stiffness_estimate_n_per_m: self.stiffness_estimate_n_per_m(),
         })
-    }
-
-    /// Servo actuation with the compliance on: steps the admittance of the free directions under
-    /// the measured wrench (low-passed at `compliance.wrench_filter_hz`) with the stiffness of
-    /// this tick's learned gains, and returns the reference moved by its offset, with the
-    /// configured gains to track it (the learned ones act through the admittance). With no
-    /// learned gains in the reference (the configured ones are tracking gains, not an impedance),
-    /// and before and while the sensor is zeroed (its wrench is not trusted), the wrench is taken
-    /// as zero and the offset relaxes at the configured stiffness. Otherwise (torque actuation:
-    /// the paper's formulation) the reference and the gains as they are.
-    fn comply(
-        &mut self,
-        r: &Matrix3<f64>,
-        reference: &Reference,
-        gains: TaskGains,
-    ) -> (Reference, TaskGains) {
-        let c = *self.compliance.config();
-        if self.actuation != Actuation::Servo || !c.enabled() {
-            return (*reference, gains);
-        }
-        let active =
-            reference.gains.is_some() && self.estimator.is_zeroed() && !reference.zero_sensor;
-        let (x, v, _) = self.compliance.linear.state();
-        let (th, om, _) = self.compliance.angular.state();
-        let at_rest = x == Vector2::zeros()
-            && v == Vector2::zeros()
-            && th == Vector3::zeros()
-            && om == Vector3::zeros()
-            && self.compliance_wrench == Vector6::zeros();
-        if !active && at_rest {
-            // Nothing to relax: the reference as it is (no profile, or not yet in contact).
-            return (*reference, self.gains);
-        }
-        let w = if active {
-            self.last_contact_wrench
-        } else {
-            Vector6::zeros()
-        };
-        let h = self.period_s;
-        let alpha = 1.0 - (-std::f64::consts::TAU * c.wrench_filter_hz * h).exp();
-        self.compliance_wrench += (w - self.compliance_wrench) * alpha;
-        let wf = &self.compliance_wrench;
-        // Along the sweep (probe y) the probe does not yield: the friction of sliding is there all
-        // the time and would only make it lag.
-        let force = Vector2::new(wf[0], 0.0);
-        let moment = Vector3::new(wf[3], wf[4], wf[5]);
-        self.compliance.update(&gains, &force, &moment, h);
-        let (x, v, a) = self.compliance.linear.state();
-        let (th, om, al) = self.compliance.angular.state();
-        let lift = |p: &Vector2<f64>| r * Vector3::new(p[0], p[1], 0.0);
-        let mut moved = *reference;
-        moved.position += lift(&x);
-        moved.velocity += lift(&v);
-        moved.acceleration += lift(&a);
-        moved.rotation = reference.rotation * crate::so3::exp(&th);
-        moved.angular_velocity += r * om;
-        moved.angular_acceleration += r * al;
-        (moved, self.gains)
-    }
-
-    /// The compliance's state (servo actuation), for checks and telemetry.
-    pub fn compliance(&self) -> &Compliance {
-        &self.compliance
-    }
-
-    /// Feeds the stiffness estimator this tick's sensor sample: the measured force against the
-    /// probe's position at the *measured* joints (in servo actuation the model is evaluated at the
-    /// commanded ones, so the forward kinematics are run again at the measured ones), under the
-    /// reference's normal excitation.
-    fn estimate_stiffness(
-        &mut self,
-        arm: &ArmState,
-        ft: &WrenchSample,
-        reference: &Reference,
-        pose: &Isometry3<f64>,
-        f_meas: f64,
-    ) {
-        if self.stiffness.is_fixed() {
-            return;
-        }
-        let measured = match self.actuation {
-            Actuation::Servo => {
-                self.model
-                    .forward_kinematics(&mut self.measured_data, arm.q());
-                self.model.frame_pose(&self.measured_data, self.probe)
-            }
-            _ => *pose,
-        };
-        let axis = measured.rotation * Vector3::z();
-        let excitation = match reference.normal {
-            NormalReference::Force { force_n, .. } => Excitation::Force(force_n),
-            NormalReference::Velocity { speed_m_per_s } => Excitation::Velocity(speed_m_per_s),
-        };
-        self.stiffness.observe(
-            ft.seq,
-            ft.t,
-            &measured.translation.vector,
-            &axis,
-            f_meas,
-            excitation,
-        );
     }
 
     /// The model terms and the contact maps at the control state; in torque actuation, where

@@ -583,15 +583,7 @@ impl Phantom {
             .collect();
         let tissue_depth_m = spec.tissue_depth();
         let fat_m = spec::default_fat_m(spec.bmi).min(0.7 * tissue_depth_m);
-        let stiffness = match spec.tissue_stiffness_n_per_mm {
-            Some(k) => StiffnessProfile::uniform(k * 1000.0),
-            None => StiffnessProfile::default_for(
-                spec.stiffness_n_per_mm() * 1000.0,
-                spec.seed.unwrap_or(1),
-                heights[Level::L1.index()],
-                heights[Level::T10.index()],
-            ),
-        };
+        let stiffness = StiffnessProfile::of_spec(&spec, &heights);
         let material = ContactMaterial {
             stiffness_n_per_m: stiffness.mean(),
             hunt_crossley_s_per_m: 20.0,
@@ -731,23 +723,6 @@ impl Phantom {
     /// in the loop reads it.
     pub fn material(&self) -> ContactMaterial {
         self.material
-    }
-
-    /// The back's stiffness along the spine (truth).
-    pub fn stiffness_profile(&self) -> &StiffnessProfile {
-        &self.stiffness
-    }
-
-    /// The back's stiffness under the probe face at height `s` along the spine, N/m (truth).
-    pub fn stiffness_at_n_per_m(&self, s: f64) -> f64 {
-        self.stiffness.at(s)
-    }
-
-    /// Makes the whole back `factor` times as stiff (for evaluations over stiffness; `factor` > 0).
-    pub fn scale_stiffness(&mut self, factor: f64) {
-        self.stiffness = self.stiffness.scaled(factor);
-        self.material.stiffness_n_per_m = self.stiffness.mean();
-        self.surface = BackSurface::new(self);
     }
 
     /// The back surface for the contact model (a cheap clone).

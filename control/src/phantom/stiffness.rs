@@ -121,3 +121,40 @@ mod tests {
         assert_eq!(p.scaled(2.0).at(0.3), 2.0 * p.at(0.3));
     }
 }
+
+impl StiffnessProfile {
+    /// The profile of a phantom file: its `tissue_stiffness_n_per_mm` everywhere when it has one,
+    /// otherwise [`StiffnessProfile::default_for`] its BMI's stiffness, its seed and the heights of
+    /// L1 and T10 among the tips' `heights` (by level index).
+    pub(super) fn of_spec(spec: &super::PhantomSpec, heights: &[f64]) -> Self {
+        use super::Level;
+        match spec.tissue_stiffness_n_per_mm {
+            Some(k) => Self::uniform(k * 1000.0),
+            None => Self::default_for(
+                spec.stiffness_n_per_mm() * 1000.0,
+                spec.seed.unwrap_or(1),
+                heights[Level::L1.index()],
+                heights[Level::T10.index()],
+            ),
+        }
+    }
+}
+
+impl super::Phantom {
+    /// The back's stiffness along the spine (truth).
+    pub fn stiffness_profile(&self) -> &StiffnessProfile {
+        &self.stiffness
+    }
+
+    /// The back's stiffness under the probe face at height `s` along the spine, N/m (truth).
+    pub fn stiffness_at_n_per_m(&self, s: f64) -> f64 {
+        self.stiffness.at(s)
+    }
+
+    /// Makes the whole back `factor` times as stiff (for evaluations over stiffness; `factor` > 0).
+    pub fn scale_stiffness(&mut self, factor: f64) {
+        self.stiffness = self.stiffness.scaled(factor);
+        self.material.stiffness_n_per_m = self.stiffness.mean();
+        self.surface = super::BackSurface::new(self);
+    }
+}
