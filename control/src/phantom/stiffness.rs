@@ -98,30 +98,6 @@ pub fn patient_factor(seed: u64) -> f64 {
     rng.range(-l, l).exp()
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn soft_lumbar_stiff_thoracic_and_patients_differ() {
-        let p = StiffnessProfile::default_for(4000.0, 1, 0.15, 0.25);
-        let f = patient_factor(1);
-        assert!((p.at(0.0) - 4000.0 * f * 0.8).abs() < 1e-9);
-        assert!((p.at(0.4) - 4000.0 * f * 1.25).abs() < 1e-9);
-        let mid = p.at(0.2);
-        assert!(p.at(0.0) < mid && mid < p.at(0.4));
-        let factors: Vec<f64> = (1..=20).map(patient_factor).collect();
-        assert!(factors.iter().all(|f| (0.8..=1.25).contains(f)));
-        let (lo, hi) = factors
-            .iter()
-            .fold((f64::MAX, 0.0f64), |(a, b), f| (a.min(*f), b.max(*f)));
-        assert!(hi / lo > 1.3, "patients barely differ: {lo}..{hi}");
-        let u = StiffnessProfile::uniform(2500.0);
-        assert_eq!((u.at(0.0), u.at(0.4)), (2500.0, 2500.0));
-        assert_eq!(p.scaled(2.0).at(0.3), 2.0 * p.at(0.3));
-    }
-}
-
 impl StiffnessProfile {
     /// The profile of a phantom file: its `tissue_stiffness_n_per_mm` everywhere when it has one,
     /// otherwise [`StiffnessProfile::default_for`] its BMI's stiffness, its seed and the heights of
@@ -156,5 +132,29 @@ impl super::Phantom {
         self.stiffness = self.stiffness.scaled(factor);
         self.material.stiffness_n_per_m = self.stiffness.mean();
         self.surface = super::BackSurface::new(self);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn soft_lumbar_stiff_thoracic_and_patients_differ() {
+        let p = StiffnessProfile::default_for(4000.0, 1, 0.15, 0.25);
+        let f = patient_factor(1);
+        assert!((p.at(0.0) - 4000.0 * f * 0.8).abs() < 1e-9);
+        assert!((p.at(0.4) - 4000.0 * f * 1.25).abs() < 1e-9);
+        let mid = p.at(0.2);
+        assert!(p.at(0.0) < mid && mid < p.at(0.4));
+        let factors: Vec<f64> = (1..=20).map(patient_factor).collect();
+        assert!(factors.iter().all(|f| (0.8..=1.25).contains(f)));
+        let (lo, hi) = factors
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(a, b), f| (a.min(*f), b.max(*f)));
+        assert!(hi / lo > 1.3, "patients barely differ: {lo}..{hi}");
+        let u = StiffnessProfile::uniform(2500.0);
+        assert_eq!((u.at(0.0), u.at(0.4)), (2500.0, 2500.0));
+        assert_eq!(p.scaled(2.0).at(0.3), 2.0 * p.at(0.3));
     }
 }
