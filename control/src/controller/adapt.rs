@@ -118,7 +118,9 @@ impl Controller {
         pose: &Isometry3<f64>,
         f_meas: f64,
     ) {
-        if self.stiffness.is_fixed() {
+        // Only a new sensor sample is observed: the forward kinematics below are not run again on
+        // the ticks between the FT300's samples.
+        if !self.stiffness.takes(ft.seq) {
             return;
         }
         let measured = match self.actuation {

@@ -163,6 +163,13 @@ impl StiffnessEstimator {
         }
     }
 
+    /// Whether [`observe`](Self::observe) would take sensor sample `seq`: the estimate is not
+    /// fixed and the sample is not the one it last took (the sensor's 100 Hz samples span several
+    /// ticks), so a caller can skip preparing an observation that would be dropped.
+    pub fn takes(&self, seq: u64) -> bool {
+        self.fixed.is_none() && self.last_seq != Some(seq)
+    }
+
     /// Takes the sensor sample `seq` (taken at `t`, s) with the pressing force `f_n`, the probe's
     /// measured position `p_m` and its axis `axis` (unit, into the back), under the reference's
     /// `excitation`. An increment's indentation is `axis · (p − p_start)` with this sample's axis
@@ -178,7 +185,7 @@ impl StiffnessEstimator {
         f_n: f64,
         excitation: Excitation,
     ) {
-        if self.fixed.is_some() || self.last_seq == Some(seq) {
+        if !self.takes(seq) {
             return;
         }
         self.last_seq = Some(seq);
